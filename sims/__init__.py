@@ -1,0 +1,1 @@
+"""sims: MJX quadcopter model, scenario maps, camera, closed-loop rollouts and missions."""

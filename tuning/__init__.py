@@ -1,0 +1,1 @@
+"""tuning: vmapped sweeps, Taguchi designs and gradient tuning of the user parameters."""
