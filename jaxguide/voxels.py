@@ -1,0 +1,377 @@
+"""Voxel maps: the map pytree, world <-> index conversion, the distance transform, ray casting.
+
+A :class:`VoxelMap` is a regular grid of ``nx x ny x nz`` voxels with (possibly anisotropic)
+edges ``voxel = (vx, vy, vz)`` in metres.  ``origin`` is the world position of the centre of
+voxel (0, 0, 0), so voxel ``i`` covers ``origin + (i - 1/2) voxel <= x < origin + (i + 1/2) voxel``
+and ``index = floor((x - origin) / voxel + 1/2)`` (round half up, so a point on a face belongs
+to the voxel above it, the same convention the ray caster uses when it crosses that face).
+
+The obstacles' set is ``O = occupied & explored`` (Remark 3.1: unexplored voxels count as free).
+
+``distance_transform`` computes, for every voxel centre, the exact Euclidean distance d2 (m) to
+the nearest O voxel centre and that voxel's index, in JAX, by three separable 1-D passes
+(Felzenszwalb & Huttenlocher's decomposition of the squared EDT, with voxel-size weights):
+
+    pass x:  g1[i, j, k] = min_{i'} (O[i', j, k] ? ((i - i') vx)^2 : inf)
+    pass y:  g2[i, j, k] = min_{j'} g1[i, j', k] + ((j - j') vy)^2
+    pass z:  d2^2[i, j, k] = min_{k'} g2[i, j, k'] + ((k - k') vz)^2
+
+Pass x is linear (nearest O to the left and to the right by a running max / min).  Passes y and
+z evaluate the 1-D lower envelope as a dense min-plus product over the line (O(n^2) per line
+instead of the sequential O(n) parabola scan): on a CPU, XLA fuses it into one vectorised
+reduction, which is much faster than a scanned, data-dependent envelope construction, and it is
+exact all the same.  Ties in the argmin go to the smallest index along the pass.
+
+``ray_cast`` is the Amanatides & Woo voxel traversal, batched over rays with ``vmap`` and driven by
+a ``lax.scan`` of static length ``max_steps``.
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+__all__ = [
+    "VoxelMap",
+    "make_map",
+    "check_map",
+    "obstacles",
+    "world_to_index",
+    "index_to_world",
+    "in_bounds",
+    "distance_transform",
+    "distance_transform_np",
+    "DistanceField",
+    "ray_cast",
+    "RayCast",
+    "scatter_mask",
+]
+
+
+@functools.partial(
+    jax.tree_util.register_dataclass,
+    data_fields=["occupied", "explored", "origin", "voxel"],
+    meta_fields=[],
+)
+@dataclass(frozen=True)
+class VoxelMap:
+    """A voxel map (SPEC, Voxel map).  All fields are pytree leaves.
+
+    Attributes:
+        occupied: bool[nx, ny, nz], the ground truth (what the camera sees).
+        explored: bool[nx, ny, nz], voxels classified by the navigation system so far.
+        origin: f[3], world position (m) of the centre of voxel (0, 0, 0).
+        voxel: f[3], voxel edges (m) along x, y, z.
+    """
+
+    occupied: Any
+    explored: Any
+    origin: Any
+    voxel: Any
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        """Grid shape (nx, ny, nz) (static)."""
+        return tuple(int(s) for s in self.occupied.shape[-3:])
+
+    def replace(self, **kw) -> VoxelMap:
+        """A copy with the given fields replaced."""
+        d = {k: getattr(self, k) for k in ("occupied", "explored", "origin", "voxel")}
+        d.update(kw)
+        return VoxelMap(**d)
+
+
+def check_map(m: VoxelMap) -> VoxelMap:
+    """Validate a concrete map at the API boundary; returns it unchanged.
+
+    Raises:
+        ValueError: naming the field and its allowed form, if ``occupied`` / ``explored`` are not
+            3-D arrays of equal shape (each axis >= 1), or ``origin`` / ``voxel`` are not 3 finite
+            numbers (``voxel`` > 0).
+    """
+    occ = np.shape(m.occupied)
+    exp = np.shape(m.explored)
+    if len(occ) != 3 or min(occ, default=0) < 1:
+        raise ValueError(f"map.occupied must be a 3-D array [nx, ny, nz] with every axis >= 1, got shape {occ}")
+    if exp != occ:
+        raise ValueError(f"map.explored must have the shape of map.occupied {occ}, got {exp}")
+    for name in ("origin", "voxel"):
+        v = getattr(m, name)
+        if np.shape(v) != (3,):
+            raise ValueError(f"map.{name} must have shape (3,), got {np.shape(v)}")
+        if isinstance(v, jax.core.Tracer):
+            continue
+        a = np.asarray(v, dtype=float)
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"map.{name} must be finite, got {a.tolist()}")
+    if not isinstance(m.voxel, jax.core.Tracer) and not np.all(np.asarray(m.voxel, dtype=float) > 0):
+        raise ValueError(f"map.voxel must be > 0 on every axis, got {np.asarray(m.voxel).tolist()}")
+    return m
+
+
+def make_map(occupied, explored=None, origin=(0.0, 0.0, 0.0), voxel=0.2) -> VoxelMap:
+    """Build and validate a :class:`VoxelMap` (NumPy leaves; pass it to jitted functions as is).
+
+    Args:
+        occupied: bool[nx, ny, nz].
+        explored: bool[nx, ny, nz] or None (nothing explored) or True (everything explored).
+        origin: 3 numbers, world position (m) of the centre of voxel (0, 0, 0).
+        voxel: a number or 3 numbers, voxel edges (m).
+
+    Raises:
+        ValueError: on shape mismatch, non-finite origin or non-positive voxel (see
+            :func:`check_map`).
+    """
+    occ = np.asarray(occupied, dtype=bool)
+    if explored is None:
+        exp = np.zeros_like(occ)
+    elif explored is True:
+        exp = np.ones_like(occ)
+    else:
+        exp = np.asarray(explored, dtype=bool)
+    org = np.asarray(origin, dtype=float)
+    vox = np.broadcast_to(np.asarray(voxel, dtype=float), (3,)).copy() if np.ndim(voxel) == 0 else np.asarray(
+        voxel, dtype=float
+    )
+    return check_map(VoxelMap(occ, exp, org, vox))
+
+
+def obstacles(m: VoxelMap):
+    """The obstacles' set O = occupied & explored, bool[nx, ny, nz] (Remark 3.1)."""
+    return jnp.logical_and(m.occupied, m.explored)
+
+
+def world_to_index(m: VoxelMap, x):
+    """Voxel index int32[..., 3] of world points x f[..., 3] (m): floor((x - origin) / voxel + 1/2).
+
+    Indices may lie outside the grid; test with :func:`in_bounds`.
+    """
+    u = (jnp.asarray(x) - m.origin) / m.voxel
+    return jnp.floor(u + 0.5).astype(jnp.int32)
+
+
+def index_to_world(m: VoxelMap, idx):
+    """World position f[..., 3] (m) of the centres of voxels idx int[..., 3]."""
+    return m.origin + jnp.asarray(idx) * m.voxel
+
+
+def in_bounds(m: VoxelMap, idx):
+    """bool[...]: voxel indices idx int[..., 3] lie inside the grid."""
+    shape = jnp.asarray(m.shape, dtype=jnp.int32)
+    idx = jnp.asarray(idx)
+    return jnp.all((idx >= 0) & (idx < shape), axis=-1)
+
+
+# ----------------------------------------------------------------------------------------------
+# distance transform
+
+
+class DistanceField(NamedTuple):
+    """Result of :func:`distance_transform`.
+
+    Attributes:
+        d2: f[nx, ny, nz], Euclidean distance (m) from each voxel centre to the nearest O voxel
+            centre (0 on O; inf everywhere when O is empty).
+        nearest: int32[nx, ny, nz, 3], index of that O voxel (-1 when O is empty).
+        has_O: bool scalar, O is not empty.
+    """
+
+    d2: Any
+    nearest: Any
+    has_O: Any
+
+
+def _pass_x(O, vx, dtype):
+    """Exact 1-D nearest O along axis 0: (squared distance, nearest i')."""
+    nx = O.shape[0]
+    i = jnp.arange(nx, dtype=jnp.int32)[:, None, None]
+    big = jnp.int32(1 << 30)
+    left = jax.lax.cummax(jnp.where(O, i, -big), axis=0)  # nearest O at or before i
+    right = jax.lax.cummin(jnp.where(O, i, big), axis=0, reverse=True)  # at or after i
+    dl = (i - left).astype(dtype)
+    dr = (right - i).astype(dtype)
+    # ties go to the smaller index (left)
+    use_left = dl <= dr
+    nearest = jnp.where(use_left, left, right)
+    dist = jnp.where(use_left, dl, dr) * vx
+    any_o = (left >= 0) | (right < big)
+    g = jnp.where(any_o, dist * dist, jnp.inf)
+    return g.astype(dtype), nearest
+
+
+def _min_plus(g, v, axis):
+    """Lower envelope along ``axis``: min_{j'} g[.., j', ..] + ((j - j') v)^2 and its argmin j'."""
+    g = jnp.moveaxis(g, axis, -1)  # [..., n_in]
+    n = g.shape[-1]
+    j = jnp.arange(n)
+    w = ((j[:, None] - j[None, :]).astype(g.dtype) * v) ** 2  # [n_out, n_in]
+    tot = g[..., None, :] + w  # [..., n_out, n_in]
+    best = jnp.min(tot, axis=-1)
+    arg = jnp.argmin(tot, axis=-1).astype(jnp.int32)
+    return jnp.moveaxis(best, -1, axis), jnp.moveaxis(arg, -1, axis)
+
+
+@jax.jit
+def distance_transform(m: VoxelMap) -> DistanceField:
+    """Exact Euclidean distance transform of O with nearest-O indices, in JAX.
+
+    Args:
+        m: the map; O = occupied & explored.  Voxel edges may differ per axis.
+
+    Returns:
+        :class:`DistanceField` ``(d2 f[nx, ny, nz] (m), nearest int32[nx, ny, nz, 3], has_O bool)``;
+        d2 = inf and nearest = -1 everywhere when O is empty.  The float dtype is that of
+        ``m.voxel`` (float64 under x64).  Equals ``scipy.ndimage.distance_transform_edt(~O,
+        sampling=voxel, return_indices=True)`` up to rounding (indices equal where the nearest O
+        voxel is unique).
+    """
+    O = obstacles(m)
+    vox = jnp.asarray(m.voxel)
+    dtype = jnp.result_type(vox.dtype, jnp.float32)
+    vox = vox.astype(dtype)
+    nx, ny, nz = O.shape
+    g1, ix = _pass_x(O, vox[0], dtype)  # ix[i, j, k]: nearest i' on row (., j, k)
+    g2, jy = _min_plus(g1, vox[1], axis=1)  # jy[i, j, k]: best j'
+    ix2 = jnp.take_along_axis(ix, jy, axis=1)  # nearest i' of (i, jy, k)
+    g3, kz = _min_plus(g2, vox[2], axis=2)  # kz[i, j, k]: best k'
+    ix3 = jnp.take_along_axis(ix2, kz, axis=2)
+    jy3 = jnp.take_along_axis(jy, kz, axis=2)
+    has_O = jnp.any(O)
+    nearest = jnp.stack([ix3, jy3, kz], axis=-1)
+    nearest = jnp.where(has_O, nearest, -1).astype(jnp.int32)
+    d2 = jnp.where(has_O, jnp.sqrt(g3), jnp.inf)
+    return DistanceField(d2, nearest, has_O)
+
+
+def distance_transform_np(m: VoxelMap) -> DistanceField:
+    """The same transform with ``scipy.ndimage.distance_transform_edt`` (NumPy in, NumPy out)."""
+    from scipy import ndimage
+
+    O = np.asarray(m.occupied, dtype=bool) & np.asarray(m.explored, dtype=bool)
+    if not O.any():
+        return DistanceField(
+            np.full(O.shape, np.inf), np.full(O.shape + (3,), -1, dtype=np.int32), np.bool_(False)
+        )
+    d, idx = ndimage.distance_transform_edt(
+        ~O, sampling=np.asarray(m.voxel, dtype=float), return_distances=True, return_indices=True
+    )
+    return DistanceField(d, np.moveaxis(idx, 0, -1).astype(np.int32), np.bool_(True))
+
+
+# ----------------------------------------------------------------------------------------------
+# ray casting
+
+
+class RayCast(NamedTuple):
+    """Result of :func:`ray_cast` for R rays.
+
+    Attributes:
+        voxels: int32[R, max_steps, 3], traversed voxels in order (-1 where not valid).
+        valid: bool[R, max_steps], the first n entries of each row.
+        hit: bool[R], the ray stopped at a stop_mask voxel (which is its last valid entry).
+        n: int32[R], number of traversed voxels.
+    """
+
+    voxels: Any
+    valid: Any
+    hit: Any
+    n: Any
+
+
+def _cast_one(stop_mask, origin, voxel, shape, p, d, t_max, max_steps):
+    dtype = voxel.dtype
+    u = (p - origin) / voxel  # position in voxel units
+    idx0 = jnp.floor(u + 0.5).astype(jnp.int32)
+    pos = d > 0
+    neg = d < 0
+    step = jnp.where(pos, 1, jnp.where(neg, -1, 0)).astype(jnp.int32)
+    absd = jnp.abs(d)
+    safe = jnp.where(absd > 0, absd, 1.0)
+    # parameter t (m along the unit ray) of the first face crossing on each axis
+    bound = idx0.astype(dtype) + jnp.where(pos, 0.5, -0.5)
+    t_next0 = jnp.where(absd > 0, jnp.abs(bound - u) * voxel / safe, jnp.inf)
+    t_delta = jnp.where(absd > 0, voxel / safe, jnp.inf)
+    inside0 = jnp.all((idx0 >= 0) & (idx0 < shape))
+    active0 = inside0 & (t_max >= 0)
+
+    def body(carry, _):
+        idx, t_next, active, hit, n = carry
+        safe_idx = jnp.clip(idx, 0, shape - 1)
+        stops = stop_mask[safe_idx[0], safe_idx[1], safe_idx[2]]
+        rec = jnp.where(active, idx, -1)
+        valid = active
+        n = n + active.astype(jnp.int32)
+        hit = hit | (active & stops)
+        # advance along the axis whose face is crossed first (ties: smallest axis)
+        a = jnp.argmin(t_next)
+        t_enter = t_next[a]
+        idx_new = idx.at[a].add(step[a])
+        t_next_new = t_next.at[a].add(t_delta[a])
+        inside = jnp.all((idx_new >= 0) & (idx_new < shape))
+        active_new = active & ~stops & (t_enter <= t_max) & inside
+        return (idx_new, t_next_new, active_new, hit, n), (rec, valid)
+
+    init = (idx0, t_next0, active0, jnp.bool_(False), jnp.int32(0))
+    (_, _, _, hit, n), (vox, valid) = jax.lax.scan(body, init, None, length=max_steps)
+    return vox, valid, hit, n
+
+
+@functools.partial(jax.jit, static_argnames=("max_steps",))
+def ray_cast(m: VoxelMap, origins, dirs, t_max, stop_mask, max_steps: int) -> RayCast:
+    """Batched Amanatides-Woo traversal of R rays through the grid.
+
+    A ray starts in the voxel containing its origin and visits every voxel its segment
+    ``origin + t dir, 0 <= t <= t_max`` enters, in order.  It stops after the first ``stop_mask``
+    voxel (which it includes, ``hit`` = True), when the next face crossing lies beyond ``t_max``,
+    on leaving the grid, or after ``max_steps`` voxels.  An origin outside the grid (or t_max < 0)
+    gives ``n = 0``.  When a ray crosses an edge or corner exactly, it steps one axis at a time
+    (x before y before z), visiting one face neighbour in between.
+
+    Args:
+        m: the map (only its shape, origin and voxel are used).
+        origins: f[R, 3], ray origins (m, world frame).
+        dirs: f[R, 3], unit directions.
+        t_max: f[R], ray lengths (m).
+        stop_mask: bool[nx, ny, nz], voxels that stop a ray (the camera passes ``occupied``;
+            Algorithm 3.3 passes O).
+        max_steps: static, the most voxels recorded per ray.
+
+    Returns:
+        :class:`RayCast` ``(voxels int32[R, max_steps, 3], valid bool[R, max_steps], hit bool[R],
+        n int32[R])``.
+    """
+    if int(max_steps) < 1:
+        raise ValueError(f"max_steps must be an integer >= 1, got {max_steps!r}")
+    if np.shape(stop_mask) != tuple(m.shape):
+        raise ValueError(f"stop_mask must have the map's shape {m.shape}, got {np.shape(stop_mask)}")
+    origins = jnp.asarray(origins)
+    dirs = jnp.asarray(dirs)
+    if origins.ndim != 2 or origins.shape[-1] != 3 or dirs.shape != origins.shape:
+        raise ValueError(f"origins and dirs must be f[R, 3] of equal shape, got {origins.shape} and {dirs.shape}")
+    t_max = jnp.broadcast_to(jnp.asarray(t_max), origins.shape[:1])
+    voxel = jnp.asarray(m.voxel)
+    dtype = jnp.result_type(voxel.dtype, origins.dtype, jnp.float32)
+    voxel = voxel.astype(dtype)
+    shape = jnp.asarray(m.shape, dtype=jnp.int32)
+    stop = jnp.asarray(stop_mask, dtype=bool)
+    f = functools.partial(_cast_one, stop, jnp.asarray(m.origin, dtype), voxel, shape, max_steps=int(max_steps))
+    vox, valid, hit, n = jax.vmap(f)(origins.astype(dtype), dirs.astype(dtype), t_max.astype(dtype))
+    return RayCast(vox, valid, hit, n)
+
+
+def scatter_mask(shape, voxels, valid):
+    """bool[shape]: True at the valid entries of ``voxels`` int[..., 3] (e.g. a :class:`RayCast`).
+
+    Invalid entries are dropped (they never wrap around as negative indices would).
+    """
+    shape = tuple(int(s) for s in shape)
+    v = jnp.asarray(voxels).reshape(-1, 3)
+    ok = jnp.asarray(valid).reshape(-1)
+    v = jnp.where(ok[:, None], v, jnp.asarray(shape, dtype=v.dtype))  # out of range -> dropped
+    out = jnp.zeros(shape, dtype=bool)
+    return out.at[v[:, 0], v[:, 1], v[:, 2]].set(True, mode="drop")
