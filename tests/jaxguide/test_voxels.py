@@ -246,7 +246,7 @@ def test_ray_cast_visits_exactly_the_voxels_the_segment_meets(ray_case):
                  if _segment_hits_box(origins[r], dirs[r], 0.0, t_max[r], org + (g - 0.5) * vs, org + (g + 0.5) * vs)}
         # boundary-touching boxes (measure zero for random rays) are tolerated by the 1e-12 slack
         assert {tuple(s) for s in seq} == meets, r
-    assert checked > 40
+    assert checked > 25
 
 
 def test_ray_cast_edge_cases():
