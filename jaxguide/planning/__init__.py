@@ -1,1 +1,40 @@
-"""Graph path planning over voxels (Sect. 3.3.4-3.3.6)."""
+"""Graph path planning over voxels (Sect. 3.3.4-3.3.6).
+
+Tactical A*, LPA* and D* Lite over the clearance graph with the weighing function kappa (3.5),
+and the safety bias of Algorithm 3.3 (3.6).  All planners return a :class:`Path` and raise
+:class:`PlanningError` subclasses (ValueErrors) on bad start/goal or an unreachable goal.
+"""
+
+from jaxguide.planning._core import (
+    GoalInObstacleError,
+    GoalOffGraphError,
+    OutsideMapError,
+    Path,
+    PlanningError,
+    StartInObstacleError,
+    UnreachableGoalError,
+)
+from jaxguide.planning.astar import astar
+from jaxguide.planning.dstar_lite import DStarLite
+from jaxguide.planning.kappa import biased_length, edge_lengths, heuristic, kappa, kappa_jax, kappa_of
+from jaxguide.planning.lpastar import LPAStar, lpastar
+
+__all__ = [
+    "DStarLite",
+    "GoalInObstacleError",
+    "GoalOffGraphError",
+    "LPAStar",
+    "OutsideMapError",
+    "Path",
+    "PlanningError",
+    "StartInObstacleError",
+    "UnreachableGoalError",
+    "astar",
+    "biased_length",
+    "edge_lengths",
+    "heuristic",
+    "kappa",
+    "kappa_jax",
+    "kappa_of",
+    "lpastar",
+]

@@ -1,0 +1,407 @@
+"""Shared machinery of the planners: errors, the Path result, the flat padded grid, a numba heap.
+
+The graph is implicit.  The grid is padded by one voxel on every side and flattened in C order
+(``lin = ((x + 1) * (ny + 2) + (y + 1)) * (nz + 2) + (z + 1)``), so a neighbour is ``lin +
+offs[k]`` with no bounds test: padding voxels, like every voxel off the graph, carry weight
+``w = inf``.  The edge u -> v = u + offs[k] costs ``w[v] * L[k]`` (3.3), or ``w[v] * LD[k]`` when
+both u and v lie in Algorithm 3.3's danger set (the biased metric (3.6)).
+
+The priority queue is an indexed binary heap over flat numba arrays (``heap``: nodes in heap
+order, ``pos``: a node's slot or -1), ordered lexicographically by two per-node key arrays, with
+push, pop, remove and re-key in O(log n).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+
+from jaxguide.params import ParameterError, Params, clearance
+from jaxguide.planning.graph import neighbour_offsets
+from jaxguide.planning.kappa import BIAS_MODES, edge_lengths, kappa
+from jaxguide.status import Status
+
+INF = np.inf
+
+
+# ----------------------------------------------------------------------------------------------
+# errors and result
+
+
+class PlanningError(ValueError):
+    """Base class of the planners' errors (a ValueError)."""
+
+
+class OutsideMapError(PlanningError):
+    """The start or goal lies outside the map."""
+
+
+class StartInObstacleError(PlanningError):
+    """The start voxel belongs to O."""
+
+
+class GoalInObstacleError(PlanningError):
+    """The goal voxel belongs to O."""
+
+
+class GoalOffGraphError(PlanningError):
+    """The goal is free but within the planner clearance of O (no graph voxel there)."""
+
+
+class UnreachableGoalError(PlanningError):
+    """No path connects the start to the goal on the graph (``status`` has Status.UNREACHABLE)."""
+
+    def __init__(self, msg: str, status: int = int(Status.UNREACHABLE)):
+        super().__init__(msg)
+        self.status = status
+
+
+@dataclass(frozen=True)
+class Path:
+    """A planned path.
+
+    Attributes:
+        waypoints: float64[L, 3], voxel centres in world coordinates (m), start to goal, no two
+            equal consecutive points (Sect. 3.4.3); L = 1 when start and goal share a voxel.
+        indices: int64[L, 3], their voxel indices.
+        cost: optimal cost (3.3) of the path (m, kappa-weighted).
+        status: int, jaxguide.status bits (SOLVED, START_SNAPPED).
+        expanded: number of nodes the search expanded (or re-expanded, for the incremental ones).
+    """
+
+    waypoints: np.ndarray
+    indices: np.ndarray
+    cost: float
+    status: int
+    expanded: int = 0
+
+    def __len__(self) -> int:
+        return int(self.waypoints.shape[0])
+
+
+# ----------------------------------------------------------------------------------------------
+# grid preparation
+
+
+def _as_vec3(x, name: str) -> np.ndarray:
+    a = np.asarray(x, dtype=float)
+    if a.ndim == 0:
+        a = np.full(3, float(a))
+    if a.shape != (3,) or not np.all(np.isfinite(a)):
+        raise ValueError(f"{name} must be 3 finite numbers (m), got {np.asarray(x).tolist()!r}")
+    return a
+
+
+def world_inputs(world, voxel=None, origin=None):
+    """(d2 float64[nx, ny, nz], O bool[...], voxel f[3], origin f[3]) from a map or a distance field.
+
+    ``world`` is either a VoxelMap-like object (``occupied``, ``explored``, ``origin``, ``voxel``;
+    d2 from scipy's exact EDT with the voxel sampling) or a distance field d2 float[nx, ny, nz] (m,
+    0 on O, inf where O is empty) with ``voxel`` and ``origin`` given separately.
+    """
+    if hasattr(world, "occupied") and hasattr(world, "explored"):
+        from scipy import ndimage
+
+        O = np.asarray(world.occupied, bool) & np.asarray(world.explored, bool)
+        vox = _as_vec3(world.voxel if voxel is None else voxel, "voxel")
+        org = _as_vec3(world.origin if origin is None else origin, "origin")
+        d2 = ndimage.distance_transform_edt(~O, sampling=vox) if O.any() else np.full(O.shape, INF)
+        return np.asarray(d2, float), O, vox, org
+    d2 = np.asarray(world, dtype=float)
+    if d2.ndim != 3 or min(d2.shape) < 1:
+        raise ValueError(f"d2 must be a 3-D distance field [nx, ny, nz] (m), got shape {d2.shape}")
+    if np.isnan(d2).any() or (d2 < 0).any():
+        raise ValueError("d2 must be >= 0 (m, inf allowed) with no NaN")
+    vox = _as_vec3(0.2 if voxel is None else voxel, "voxel")
+    if not np.all(vox > 0):
+        raise ValueError(f"voxel must be > 0 on every axis (m), got {vox.tolist()}")
+    org = _as_vec3(0.0 if origin is None else origin, "origin")
+    return d2, d2 == 0.0, vox, org
+
+
+def check_params(params: Params):
+    """Validate the planner's parameters (mu6, mu7, mu8, M, M1) and return them as floats."""
+    if not isinstance(params, Params):
+        raise ParameterError(f"params must be jaxguide.Params, got {type(params).__name__}")
+    g = params.guidance
+    mu6, mu7, mu8 = float(g.mu6), float(g.mu7), float(g.mu8)
+    if not (0 < mu6 < mu7 and math.isfinite(mu7)):
+        raise ParameterError(f"parameters mu6 = {mu6}, mu7 = {mu7} must satisfy 0 < mu6 < mu7 (m)")
+    if not 0 <= mu8 < 1:
+        raise ParameterError(f"parameter mu8 = {mu8} is outside its range [0, 1)")
+    if not float(g.M) >= 1:
+        raise ParameterError(f"parameter M = {float(g.M)} is outside its range >= 1")
+    if not float(g.M1) > 1:
+        raise ParameterError(f"parameter M1 = {float(g.M1)} is outside its range > 1")
+    return mu6, mu7, mu8
+
+
+def check_connectivity(connectivity, params: Params) -> int:
+    c = int(params.guidance.connectivity if connectivity is None else connectivity)
+    if c not in (6, 18, 26):
+        raise ValueError(f"connectivity must be 6, 18 or 26, got {connectivity!r}")
+    return c
+
+
+@dataclass
+class Grid:
+    """The flat padded graph (see the module docstring). Built by :func:`build_grid`."""
+
+    shape: tuple  # unpadded (nx, ny, nz)
+    pshape: tuple  # padded
+    voxel: np.ndarray
+    origin: np.ndarray
+    clearance: float
+    mu: tuple  # (mu6, mu7, mu8)
+    offs: np.ndarray  # int64[K] linear offsets
+    ioffs: np.ndarray  # int64[K, 3]
+    L: np.ndarray  # float64[K] plain lengths
+    LD: np.ndarray  # float64[K] biased lengths (danger set)
+    w: np.ndarray  # float64[Np] kappa on the graph, inf off it
+    danger: np.ndarray  # bool[Np]
+    free: np.ndarray  # bool[Np] voxel not in O (inside the grid)
+
+    def lin(self, idx) -> int:
+        x, y, z = (int(i) + 1 for i in idx)
+        return (x * self.pshape[1] + y) * self.pshape[2] + z
+
+    def unlin(self, lin) -> np.ndarray:
+        lin = np.asarray(lin, dtype=np.int64)
+        nyz = self.pshape[1] * self.pshape[2]
+        x, r = np.divmod(lin, nyz)
+        y, z = np.divmod(r, self.pshape[2])
+        return np.stack([x - 1, y - 1, z - 1], axis=-1)
+
+    def to_world(self, idx) -> np.ndarray:
+        return self.origin + np.asarray(idx, float) * self.voxel
+
+    def to_index(self, x, name: str) -> tuple:
+        """Voxel index of world point x (round half up), raising OutsideMapError outside the map."""
+        p = np.asarray(x, dtype=float)
+        if p.shape != (3,) or not np.all(np.isfinite(p)):
+            raise ValueError(f"{name} must be 3 finite world coordinates (m), got {np.asarray(x).tolist()!r}")
+        idx = np.floor((p - self.origin) / self.voxel + 0.5).astype(np.int64)
+        n = np.asarray(self.shape)
+        if np.any(idx < 0) or np.any(idx >= n):
+            lo = self.origin - 0.5 * self.voxel
+            hi = self.origin + (n - 0.5) * self.voxel
+            raise OutsideMapError(
+                f"{name} {p.tolist()} m is outside the map: allowed [{lo.tolist()}, {hi.tolist()}) per axis"
+            )
+        return tuple(int(i) for i in idx)
+
+
+def pad(a, fill):
+    return np.pad(a, 1, mode="constant", constant_values=fill)
+
+
+def weights(d, clear, mu6, mu7, mu8):
+    """Node weights: kappa(d) where d > clearance (the graph), inf elsewhere (3.3), (3.5)."""
+    d = np.asarray(d, dtype=float)
+    w = np.where(d > clear, 1.0, INF)
+    band = (d >= mu6) & (d <= mu7) & (d > clear)  # kappa != 1 only there: evaluate cos on the band
+    w[band] = kappa(d[band], mu6, mu7, mu8)
+    return w
+
+
+def build_grid(d2, O, voxel, origin, params: Params, connectivity=None, danger=None, bias_mode="both"):
+    """The planner's graph for distance field d2 (m), obstacle mask O and the given parameters."""
+    mu6, mu7, mu8 = check_params(params)
+    conn = check_connectivity(connectivity, params)
+    if bias_mode not in BIAS_MODES:
+        raise ValueError(f"bias_mode must be one of {BIAS_MODES}, got {bias_mode!r}")
+    clear = float(clearance(params))
+    shape = tuple(int(s) for s in d2.shape)
+    pshape = tuple(s + 2 for s in shape)
+    ioffs = neighbour_offsets(conn).astype(np.int64)
+    offs = (ioffs[:, 0] * pshape[1] + ioffs[:, 1]) * pshape[2] + ioffs[:, 2]
+    g = params.guidance
+    M = float(g.M) if bias_mode == "both" else float(g.M1)
+    L = edge_lengths(ioffs, voxel)
+    LD = edge_lengths(ioffs, voxel, M, bias_mode, float(g.M1))
+    w = pad(weights(d2, clear, mu6, mu7, mu8), INF).ravel()
+    if danger is None:
+        dz = np.zeros(int(np.prod(pshape)), dtype=np.bool_)
+    else:
+        danger = np.asarray(danger, dtype=bool)
+        if danger.shape != shape:
+            raise ValueError(f"danger must be a bool mask of the map's shape {shape}, got {danger.shape}")
+        dz = pad(danger, False).ravel()
+    free = pad(~np.asarray(O, bool), False).ravel()
+    return Grid(shape, pshape, voxel, origin, clear, (mu6, mu7, mu8), offs, ioffs, L, LD, w, dz, free)
+
+
+def resolve_endpoints(grid: Grid, start, goal):
+    """Linear indices of start and goal, snapping the start onto the graph if needed.
+
+    Returns:
+        (s_lin, g_lin, status_bits).
+    Raises:
+        OutsideMapError, StartInObstacleError, GoalInObstacleError, GoalOffGraphError,
+        UnreachableGoalError (a start with no graph voxel reachable through free space).
+    """
+    si = grid.to_index(start, "start")
+    gi = grid.to_index(goal, "goal")
+    s, t = grid.lin(si), grid.lin(gi)
+    if not grid.free[s]:
+        raise StartInObstacleError(f"start {np.asarray(start).tolist()} m (voxel {si}) lies in an obstacle (O)")
+    if not grid.free[t]:
+        raise GoalInObstacleError(f"goal {np.asarray(goal).tolist()} m (voxel {gi}) lies in an obstacle (O)")
+    if not np.isfinite(grid.w[t]):
+        raise GoalOffGraphError(
+            f"goal {np.asarray(goal).tolist()} m (voxel {gi}) is within the planner clearance "
+            f"{grid.clearance:.3f} m of O; choose a goal farther than the clearance from obstacles"
+        )
+    status = 0
+    if not np.isfinite(grid.w[s]):
+        s2 = int(_snap(grid.free, grid.w, grid.offs, grid.L, s))
+        if s2 < 0:
+            raise UnreachableGoalError(
+                f"start {np.asarray(start).tolist()} m: no graph voxel is reachable through free space"
+            )
+        s, status = s2, int(Status.START_SNAPPED)
+    return s, t, status
+
+
+def make_path(grid: Grid, lins, cost: float, status: int, expanded: int) -> Path:
+    idx = grid.unlin(np.asarray(lins, dtype=np.int64))
+    wp = grid.to_world(idx)
+    return Path(wp, idx, float(cost), int(status) | int(Status.SOLVED), int(expanded))
+
+
+# ----------------------------------------------------------------------------------------------
+# numba: indexed binary heap keyed lexicographically by (k1[node], k2[node])
+
+
+@njit(cache=True, inline="always")
+def _less(a, b, k1, k2):
+    return k1[a] < k1[b] or (k1[a] == k1[b] and k2[a] < k2[b])
+
+
+@njit(cache=True)
+def heap_sift_up(heap, pos, k1, k2, i):
+    node = heap[i]
+    while i > 0:
+        p = (i - 1) >> 1
+        q = heap[p]
+        if _less(node, q, k1, k2):
+            heap[i] = q
+            pos[q] = i
+            i = p
+        else:
+            break
+    heap[i] = node
+    pos[node] = i
+
+
+@njit(cache=True)
+def heap_sift_down(heap, pos, k1, k2, i, n):
+    node = heap[i]
+    while True:
+        c = 2 * i + 1
+        if c >= n:
+            break
+        if c + 1 < n and _less(heap[c + 1], heap[c], k1, k2):
+            c += 1
+        q = heap[c]
+        if _less(q, node, k1, k2):
+            heap[i] = q
+            pos[q] = i
+            i = c
+        else:
+            break
+    heap[i] = node
+    pos[node] = i
+
+
+@njit(cache=True)
+def heap_push(heap, pos, k1, k2, hn, node):
+    n = hn[0]
+    heap[n] = node
+    pos[node] = n
+    hn[0] = n + 1
+    heap_sift_up(heap, pos, k1, k2, n)
+
+
+@njit(cache=True)
+def heap_pop(heap, pos, k1, k2, hn):
+    top = heap[0]
+    pos[top] = -1
+    n = hn[0] - 1
+    hn[0] = n
+    if n > 0:
+        last = heap[n]
+        heap[0] = last
+        pos[last] = 0
+        heap_sift_down(heap, pos, k1, k2, 0, n)
+    return top
+
+
+@njit(cache=True)
+def heap_remove(heap, pos, k1, k2, hn, node):
+    i = pos[node]
+    pos[node] = -1
+    n = hn[0] - 1
+    hn[0] = n
+    if i < n:
+        last = heap[n]
+        heap[i] = last
+        pos[last] = i
+        heap_sift_up(heap, pos, k1, k2, i)
+        heap_sift_down(heap, pos, k1, k2, pos[last], n)
+
+
+@njit(cache=True)
+def heap_rekey(heap, pos, k1, k2, hn, node):
+    """Restore heap order after node's keys changed (node must be in the heap)."""
+    heap_sift_up(heap, pos, k1, k2, pos[node])
+    heap_sift_down(heap, pos, k1, k2, pos[node], hn[0])
+
+
+@njit(cache=True, inline="always")
+def hdist(a, b, nyz, nz, vx, vy, vz):
+    """Euclidean distance (m) between padded linear indices a and b."""
+    ax = a // nyz
+    ar = a - ax * nyz
+    ay = ar // nz
+    az = ar - ay * nz
+    bx = b // nyz
+    br = b - bx * nyz
+    by = br // nz
+    bz = br - by * nz
+    dx = (ax - bx) * vx
+    dy = (ay - by) * vy
+    dz = (az - bz) * vz
+    return math.sqrt(dx * dx + dy * dy + dz * dz)
+
+
+@njit(cache=True)
+def _snap(free, w, offs, L, s):
+    """Nearest graph voxel (w < inf) to s by free-space path length (Dijkstra over free voxels)."""
+    N = w.size
+    dist = np.full(N, np.inf)
+    k2 = np.zeros(N)
+    heap = np.empty(N, np.int64)
+    pos = np.full(N, -1, np.int64)
+    hn = np.zeros(1, np.int64)
+    dist[s] = 0.0
+    heap_push(heap, pos, dist, k2, hn, s)
+    while hn[0] > 0:
+        u = heap_pop(heap, pos, dist, k2, hn)
+        if w[u] < np.inf:
+            return u
+        for k in range(offs.size):
+            v = u + offs[k]
+            if not free[v]:
+                continue
+            nd = dist[u] + L[k]
+            if nd < dist[v]:
+                dist[v] = nd
+                if pos[v] < 0:
+                    heap_push(heap, pos, dist, k2, hn, v)
+                else:
+                    heap_sift_up(heap, pos, dist, k2, pos[v])
+    return -1

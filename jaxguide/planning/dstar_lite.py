@@ -1,0 +1,270 @@
+"""D* Lite (Koenig & Likhachev 2002) over the tactical voxel graph: a moving start and a changing map.
+
+Same costs as :mod:`jaxguide.planning.astar` ((3.3)-(3.5)).  D* Lite searches backward from the
+goal: g(v) is the cost-to-go, rhs(v) = min_{s in succ(v)} c(v, s) + g(s), and the queue holds the
+inconsistent nodes keyed by [min(g, rhs) + h(start, v) + km, min(g, rhs)], h(a, b) = mu8 ||a - b||
+(consistent, (3.4)).  When the UAV moves, km grows by h(old start, new start) so the old keys
+stay lower bounds and nothing is re-keyed eagerly; when edge costs change, only the tails of the
+changed edges are re-examined.  Map updates use the exact local update of the capped distance
+field described in :mod:`jaxguide.planning.lpastar`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from jaxguide.params import Params
+from jaxguide.planning._core import (
+    Path,
+    StartInObstacleError,
+    UnreachableGoalError,
+    _snap,
+    hdist,
+    heap_push,
+    heap_rekey,
+    heap_remove,
+    make_path,
+    pad,
+)
+from jaxguide.planning.lpastar import _fmt, _IncrementalBase
+from jaxguide.status import Status
+
+__all__ = ["DStarLite"]
+
+
+@njit(cache=True)
+def _ds_queue(g, rhs, k1, k2, heap, pos, hn, u, s, km, nyz, nz, vx, vy, vz, mu8):
+    if g[u] != rhs[u]:
+        m = min(g[u], rhs[u])
+        k1[u] = m + mu8 * hdist(u, s, nyz, nz, vx, vy, vz) + km
+        k2[u] = m
+        if pos[u] < 0:
+            heap_push(heap, pos, k1, k2, hn, u)
+        else:
+            heap_rekey(heap, pos, k1, k2, hn, u)
+    elif pos[u] >= 0:
+        heap_remove(heap, pos, k1, k2, hn, u)
+
+
+@njit(cache=True)
+def _ds_rhs(w, danger, offs, L, LD, g, u):
+    """rhs(u) = min over successors v = u + offs[k] of c(u, v) + g(v)."""
+    best = np.inf
+    if w[u] == np.inf:
+        return best
+    for k in range(offs.size):
+        v = u + offs[k]
+        gv = g[v]
+        if gv == np.inf or w[v] == np.inf:
+            continue
+        c = w[v] * (LD[k] if (danger[u] and danger[v]) else L[k]) + gv
+        if c < best:
+            best = c
+    return best
+
+
+@njit(cache=True)
+def _ds_update_nodes(w, danger, offs, L, LD, g, rhs, k1, k2, heap, pos, hn, nodes, s, t, km, nyz, nz,
+                     vx, vy, vz, mu8):
+    for u in nodes:
+        if u != t:
+            rhs[u] = _ds_rhs(w, danger, offs, L, LD, g, u)
+        _ds_queue(g, rhs, k1, k2, heap, pos, hn, u, s, km, nyz, nz, vx, vy, vz, mu8)
+
+
+@njit(cache=True)
+def _ds_compute(w, danger, offs, L, LD, g, rhs, k1, k2, heap, pos, hn, s, t, km, nyz, nz, vx, vy, vz, mu8):
+    """ComputeShortestPath of the optimized D* Lite; returns the number of expansions."""
+    K = offs.size
+    expanded = 0
+    while hn[0] > 0:
+        u = heap[0]
+        ms = min(g[s], rhs[s])
+        ks1 = ms + km  # h(s, s) = 0
+        old1, old2 = k1[u], k2[u]
+        if not (old1 < ks1 or (old1 == ks1 and old2 < ms)) and rhs[s] == g[s]:
+            break
+        expanded += 1
+        m = min(g[u], rhs[u])
+        new1 = m + mu8 * hdist(u, s, nyz, nz, vx, vy, vz) + km
+        if old1 < new1 or (old1 == new1 and old2 < m):
+            k1[u] = new1
+            k2[u] = m
+            heap_rekey(heap, pos, k1, k2, hn, u)
+        elif g[u] > rhs[u]:
+            g[u] = rhs[u]
+            heap_remove(heap, pos, k1, k2, hn, u)
+            gu = g[u]
+            if w[u] == np.inf:
+                continue
+            for k in range(K):
+                p = u - offs[k]
+                if p == t or w[p] == np.inf:
+                    continue
+                c = w[u] * (LD[k] if (danger[u] and danger[p]) else L[k]) + gu
+                if c < rhs[p]:
+                    rhs[p] = c
+                    _ds_queue(g, rhs, k1, k2, heap, pos, hn, p, s, km, nyz, nz, vx, vy, vz, mu8)
+        else:
+            gold = g[u]
+            g[u] = np.inf
+            if u != t:
+                rhs[u] = _ds_rhs(w, danger, offs, L, LD, g, u)
+            _ds_queue(g, rhs, k1, k2, heap, pos, hn, u, s, km, nyz, nz, vx, vy, vz, mu8)
+            if w[u] == np.inf:
+                continue
+            for k in range(K):
+                p = u - offs[k]
+                if p == t or w[p] == np.inf:
+                    continue
+                c = w[u] * (LD[k] if (danger[u] and danger[p]) else L[k]) + gold
+                if rhs[p] == c:
+                    rhs[p] = _ds_rhs(w, danger, offs, L, LD, g, p)
+                    _ds_queue(g, rhs, k1, k2, heap, pos, hn, p, s, km, nyz, nz, vx, vy, vz, mu8)
+    return expanded
+
+
+@njit(cache=True)
+def _ds_extract(w, danger, offs, L, LD, g, s, t):
+    """Greedy descent from s along argmin_v c(u, v) + g(v) to t."""
+    out = np.empty(64, np.int64)
+    n = 0
+    u = s
+    out[n] = u
+    n += 1
+    N = w.size
+    while u != t and n <= N:
+        best, bv = np.inf, -1
+        for k in range(offs.size):
+            v = u + offs[k]
+            if g[v] == np.inf or w[v] == np.inf:
+                continue
+            c = w[v] * (LD[k] if (danger[u] and danger[v]) else L[k]) + g[v]
+            if c < best:
+                best, bv = c, v
+        if bv < 0:
+            return np.empty(0, np.int64)
+        u = bv
+        if n == out.size:
+            out = np.concatenate((out, np.empty(out.size, np.int64)))
+        out[n] = u
+        n += 1
+    return out[:n].copy()
+
+
+class DStarLite(_IncrementalBase):
+    """Incremental tactical planner with a moving start (D* Lite).
+
+    Args:
+        world: VoxelMap or distance field d2 float[nx, ny, nz] (m) (see :func:`astar`).
+        start, goal: float[3] world positions (m).
+        params: jaxguide.Params.
+        voxel, origin, connectivity, danger, bias_mode: as in :func:`jaxguide.planning.astar`.
+
+    :meth:`plan` runs the first search; :meth:`move_start` moves the UAV (a start within the
+    clearance snaps to the nearest graph voxel, Status.START_SNAPPED); :meth:`add_obstacles` /
+    :meth:`update` update the capped distance locally and repair.  Each returns the optimal
+    :class:`Path` from the current start.
+
+    Example:
+        >>> import numpy as np, jaxguide
+        >>> d2 = np.full((12, 6, 6), np.inf)
+        >>> ds = DStarLite(d2, (0.0, 0.6, 0.6), (2.2, 0.6, 0.6), jaxguide.TACTICAL, voxel=0.2)
+        >>> round(ds.plan().cost, 6), round(ds.move_start((1.0, 0.6, 0.6)).cost, 6)
+        (2.2, 1.2)
+    """
+
+    def __init__(self, world, start, goal, params: Params, **kw):
+        super().__init__(world, start, goal, params, **kw)
+        self.km = 0.0
+        self.last = self.start
+        self.rhs[self.goal] = 0.0
+        gr = self.grid
+        self._geo = (gr.pshape[1] * gr.pshape[2], gr.pshape[2], *(float(v) for v in gr.voxel), gr.mu[2])
+        _ds_queue(self.g, self.rhs, self.k1, self.k2, self.heap, self.pos, self.hn, self.goal, self.start,
+                  self.km, *self._geo)
+
+    def _compute(self) -> int:
+        gr = self.grid
+        e = _ds_compute(gr.w, gr.danger, gr.offs, gr.L, gr.LD, self.g, self.rhs, self.k1, self.k2, self.heap,
+                        self.pos, self.hn, self.start, self.goal, self.km, *self._geo)
+        self.expanded_total += int(e)
+        return int(e)
+
+    def _repair(self, changed, member) -> int:
+        if changed.size:
+            gr = self.grid
+            # a weight change at v alters the edges into v: re-examine v's predecessors; a
+            # membership change alters v's out-edges too: re-examine v itself
+            preds = (changed[:, None] - gr.offs[None, :]).ravel()
+            nodes = np.unique(np.concatenate([preds, changed[member]]))
+            _ds_update_nodes(gr.w, gr.danger, gr.offs, gr.L, gr.LD, self.g, self.rhs, self.k1, self.k2,
+                             self.heap, self.pos, self.hn, nodes, self.start, self.goal, self.km, *self._geo)
+        if not np.isfinite(self.grid.w[self.start]):
+            self._move_to(self._snap_start())
+        return self._compute()
+
+    def _move_to(self, s_new: int):
+        gr = self.grid
+        self.km += gr.mu[2] * float(np.linalg.norm((gr.unlin(self.last) - gr.unlin(s_new)) * gr.voxel))
+        self.last = self.start = int(s_new)
+
+    def path(self, expanded: int = 0) -> Path:
+        """The current optimal path from the current start.
+
+        Raises:
+            UnreachableGoalError: the goal cannot be reached on the current graph.
+        """
+        gr = self.grid
+        self._check_goal()
+        if not np.isfinite(self.rhs[self.start]) and not np.isfinite(self.g[self.start]):
+            raise UnreachableGoalError(
+                f"goal voxel {_fmt(gr.unlin(self.goal))} is unreachable from {_fmt(gr.unlin(self.start))}"
+            )
+        lins = _ds_extract(gr.w, gr.danger, gr.offs, gr.L, gr.LD, self.g, self.start, self.goal)
+        if lins.size == 0:
+            raise UnreachableGoalError("path extraction failed: the goal is unreachable on the current graph")
+        return make_path(gr, lins, min(self.g[self.start], self.rhs[self.start]), self.status, expanded)
+
+    def plan(self) -> Path:
+        """Run (or finish) the search and return the optimal path."""
+        return self.path(self._compute())
+
+    def move_start(self, new_start) -> Path:
+        """Move the UAV to world position new_start float[3] (m); return the path from there."""
+        gr = self.grid
+        si = gr.to_index(new_start, "new_start")
+        s = gr.lin(si)
+        if not gr.free[s]:
+            raise StartInObstacleError(f"new_start {np.asarray(new_start).tolist()} m (voxel {si}) lies in O")
+        self.status &= ~int(Status.START_SNAPPED)
+        if not np.isfinite(gr.w[s]):
+            s2 = int(_snap(gr.free, gr.w, gr.offs, gr.L, s))
+            if s2 < 0:
+                raise UnreachableGoalError(f"new_start {np.asarray(new_start).tolist()} m: no graph voxel reachable")
+            s = s2
+            self.status |= int(Status.START_SNAPPED)
+        self._move_to(s)
+        return self.path(self._compute())
+
+    def add_obstacles(self, idx) -> Path:
+        """Add O voxels int[K, 3] (indices), update the distance locally, repair; return the path."""
+        ch, mem = self._local_add(idx)
+        return self.path(self._repair(ch, mem))
+
+    def update(self, O_new) -> Path:
+        """Replace O by the mask O_new bool[nx, ny, nz] (additions and removals); repair; return the path."""
+        ch, mem = self._map_update(O_new)
+        return self.path(self._repair(ch, mem))
+
+    def set_danger(self, danger) -> Path:
+        """Replace Algorithm 3.3's danger set (bool[nx, ny, nz] or None); repair; return the path."""
+        gr = self.grid
+        new = np.zeros(gr.w.size, bool) if danger is None else pad(np.asarray(danger, bool), False).ravel()
+        if new.shape != gr.danger.shape:
+            raise ValueError(f"danger must be a bool mask of the map's shape {gr.shape}")
+        diff = np.flatnonzero(new != gr.danger).astype(np.int64)
+        gr.danger[:] = new
+        return self.path(self._repair(diff, np.ones(diff.size, bool)))
+

@@ -1,0 +1,471 @@
+"""Lifelong Planning A* (LPA*, Koenig, Likhachev & Furcy 2004) over the tactical voxel graph.
+
+Same problem as :mod:`jaxguide.planning.astar` ((3.2)-(3.5)): edge u -> v costs
+kappa(d2(v, O)) ||r_v - r_u||, heuristic mu8 ||r - goal||.  LPA* keeps g (cost-to-come) and the
+one-step look-ahead rhs(v) = min_{u in pred(v)} g(u) + c(u, v) for every node, and a queue of the
+locally inconsistent nodes (g != rhs) keyed by [min(g, rhs) + h, min(g, rhs)].  When edge costs
+change, only the nodes whose incoming edges changed are re-examined, and ComputeShortestPath
+repairs the search instead of restarting it.
+
+Incremental map updates.  The planner's edge costs and graph membership read only the capped
+distance min(d2, cap), cap = max(mu7, clearance) (kappa = 1 beyond mu7, membership is d2 >
+clearance), stored as d (d = inf where d2 >= cap).  A new obstacle voxel o changes d only at
+voxels within cap of o, where d_new = min(d, ||r - r_o||): this update is exact for the distance to
+a union of voxels, local (a box of +-ceil(cap / voxel) voxels) and gives the exact set of nodes
+whose weight or membership changed.  Removed obstacle voxels (rare: O only grows as the map is
+explored) are handled exactly by re-running scipy's EDT on a window around them that is wide
+enough to contain every obstacle within cap of the affected voxels.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from jaxguide.params import Params
+from jaxguide.planning._core import (
+    INF,
+    GoalInObstacleError,
+    GoalOffGraphError,
+    Path,
+    UnreachableGoalError,
+    build_grid,
+    hdist,
+    heap_pop,
+    heap_push,
+    heap_rekey,
+    heap_remove,
+    make_path,
+    pad,
+    resolve_endpoints,
+    weights,
+    world_inputs,
+)
+from jaxguide.status import Status
+
+__all__ = ["LPAStar", "lpastar"]
+
+
+# ----------------------------------------------------------------------------------------------
+# local distance update (shared with D* Lite)
+
+
+@njit(cache=True, inline="always")
+def _kappa1(a, mu6, mu7, mu8):
+    if a >= mu6 and a <= mu7:
+        return mu8 + 0.5 * (1.0 - mu8) * (1.0 + math.cos(2.0 * math.pi * (a - mu6) / (mu7 - mu6)))
+    return 1.0
+
+
+@njit(cache=True)
+def _add_obstacles_kernel(d, w, free, obst, shape, pshape, r, vox, cap, clear, mu6, mu7, mu8):
+    """Min-update the capped distance d around padded obstacle voxels obst[K] (in place).
+
+    Returns (changed int64[n], member_changed bool[n]): nodes whose weight w changed, and whether
+    their graph membership changed too.
+    """
+    nx, ny, nz = shape
+    nyz = pshape[1] * pshape[2]
+    pz = pshape[2]
+    out = np.empty(64, np.int64)
+    mem = np.empty(64, np.bool_)
+    n = 0
+    for o in obst:
+        free[o] = False
+        ox = o // nyz
+        orr = o - ox * nyz
+        oy = orr // pz
+        oz = orr - oy * pz
+        for x in range(max(1, ox - r[0]), min(nx, ox + r[0]) + 1):
+            dx = (x - ox) * vox[0]
+            for y in range(max(1, oy - r[1]), min(ny, oy + r[1]) + 1):
+                dy = (y - oy) * vox[1]
+                base = x * nyz + y * pz
+                for z in range(max(1, oz - r[2]), min(nz, oz + r[2]) + 1):
+                    dz = (z - oz) * vox[2]
+                    dist = math.sqrt(dx * dx + dy * dy + dz * dz)
+                    v = base + z
+                    if dist < cap and dist < d[v]:
+                        d[v] = dist
+                        nw = _kappa1(dist, mu6, mu7, mu8) if dist > clear else np.inf
+                        if nw != w[v]:
+                            if n == out.size:
+                                out = np.concatenate((out, np.empty(out.size, np.int64)))
+                                mem = np.concatenate((mem, np.empty(mem.size, np.bool_)))
+                            out[n] = v
+                            mem[n] = (nw == np.inf) != (w[v] == np.inf)
+                            n += 1
+                            w[v] = nw
+    return out[:n], mem[:n]
+
+
+class _IncrementalBase:
+    """Graph state shared by LPA* and D* Lite: the capped distance, O and the local updates."""
+
+    def __init__(self, world, start, goal, params: Params, *, voxel=None, origin=None, connectivity=None,
+                 danger=None, bias_mode="both"):
+        d2, O, vox, org = world_inputs(world, voxel, origin)
+        self.params = params
+        self.grid = build_grid(d2, O, vox, org, params, connectivity, danger, bias_mode)
+        gr = self.grid
+        self.cap = max(gr.mu[1], gr.clearance)
+        self._r = np.ceil(self.cap / gr.voxel - 1e-12).astype(np.int64)
+        self.d = pad(np.where(d2 < self.cap, d2, INF), 0.0).ravel()
+        self.O = np.array(O, dtype=bool)
+        self.status = 0
+        s, t, self.status = resolve_endpoints(gr, start, goal)
+        self.start, self.goal = int(s), int(t)
+        N = gr.w.size
+        self.g = np.full(N, INF)
+        self.rhs = np.full(N, INF)
+        self.k1 = np.zeros(N)
+        self.k2 = np.zeros(N)
+        self.heap = np.empty(N, np.int64)
+        self.pos = np.full(N, -1, np.int64)
+        self.hn = np.zeros(1, np.int64)
+        self.expanded_total = 0
+
+    # -- map changes -----------------------------------------------------------------------------
+
+    def _lin_many(self, idx) -> np.ndarray:
+        idx = np.asarray(idx, dtype=np.int64).reshape(-1, 3)
+        n = np.asarray(self.grid.shape)
+        if np.any(idx < 0) or np.any(idx >= n):
+            raise ValueError(f"obstacle voxel indices must lie in [0, {self.grid.shape}) per axis")
+        p = self.grid.pshape
+        return ((idx[:, 0] + 1) * p[1] + idx[:, 1] + 1) * p[2] + idx[:, 2] + 1
+
+    def _local_add(self, idx):
+        idx = np.asarray(idx, dtype=np.int64).reshape(-1, 3)
+        lin = self._lin_many(idx)
+        new = ~self.O[idx[:, 0], idx[:, 1], idx[:, 2]] if len(idx) else np.zeros(0, bool)
+        idx, lin = idx[new], lin[new]
+        if len(idx) == 0:
+            return np.zeros(0, np.int64), np.zeros(0, bool)
+        self.O[idx[:, 0], idx[:, 1], idx[:, 2]] = True
+        gr = self.grid
+        mu6, mu7, mu8 = gr.mu
+        return _add_obstacles_kernel(
+            self.d, gr.w, gr.free, lin, np.asarray(gr.shape, np.int64), np.asarray(gr.pshape, np.int64),
+            self._r, gr.voxel, self.cap, gr.clearance, mu6, mu7, mu8,
+        )
+
+    def _local_remove(self, O_new, removed):
+        """Exact update around removed O voxels: scipy EDT on a window 2 * cap wide around them."""
+        from scipy import ndimage
+
+        gr = self.grid
+        shape = np.asarray(gr.shape)
+        lo, hi = removed.min(0), removed.max(0) + 1
+        alo, ahi = np.maximum(lo - self._r, 0), np.minimum(hi + self._r, shape)  # affected voxels
+        wlo, whi = np.maximum(lo - 2 * self._r, 0), np.minimum(hi + 2 * self._r, shape)  # window
+        win = O_new[wlo[0]:whi[0], wlo[1]:whi[1], wlo[2]:whi[2]]
+        if win.any():
+            dw = ndimage.distance_transform_edt(~win, sampling=gr.voxel)
+        else:
+            dw = np.full(win.shape, INF)
+        a = dw[alo[0] - wlo[0]:ahi[0] - wlo[0], alo[1] - wlo[1]:ahi[1] - wlo[1], alo[2] - wlo[2]:ahi[2] - wlo[2]]
+        dnew = np.where(a < self.cap, a, INF)
+        ii = np.indices(dnew.shape).reshape(3, -1).T + alo
+        lin = self._lin_many(ii)
+        mu6, mu7, mu8 = gr.mu
+        wnew = weights(dnew.ravel(), gr.clearance, mu6, mu7, mu8)
+        wold = gr.w[lin]
+        ch = wnew != wold
+        self.d[lin] = dnew.ravel()
+        gr.w[lin] = wnew
+        gr.free[self._lin_many(removed)] = True
+        mem = np.isinf(wnew[ch]) != np.isinf(wold[ch])
+        return lin[ch], mem
+
+    def _map_update(self, O_new):
+        O_new = np.asarray(O_new, dtype=bool)
+        if O_new.shape != self.O.shape:
+            raise ValueError(f"O_new must be a bool mask of the map's shape {self.O.shape}, got {O_new.shape}")
+        removed = np.argwhere(self.O & ~O_new)
+        added = np.argwhere(O_new & ~self.O)
+        chs, mems = [], []
+        if len(removed):
+            self.O = O_new.copy()
+            self.O[tuple(added.T)] = False  # the additions below mark them
+            c, m = self._local_remove(O_new, removed)
+            chs.append(c)
+            mems.append(m)
+        if len(added):
+            c, m = self._local_add(added)
+            chs.append(c)
+            mems.append(m)
+        if not chs:
+            return np.zeros(0, np.int64), np.zeros(0, bool)
+        return np.concatenate(chs), np.concatenate(mems)
+
+    def _snap_start(self) -> int:
+        from jaxguide.planning._core import _snap
+
+        s2 = int(_snap(self.grid.free, self.grid.w, self.grid.offs, self.grid.L, self.start))
+        if s2 < 0:
+            raise UnreachableGoalError("the start lost its clearance and no graph voxel is reachable from it")
+        self.status |= int(Status.START_SNAPPED)
+        return s2
+
+    def _check_goal(self):
+        gr = self.grid
+        if not gr.free[self.goal]:
+            raise GoalInObstacleError(f"goal voxel {_fmt(gr.unlin(self.goal))} now lies in an obstacle (O)")
+        if not np.isfinite(gr.w[self.goal]):
+            raise GoalOffGraphError(
+                f"goal voxel {_fmt(gr.unlin(self.goal))} is now within the planner clearance {gr.clearance:.3f} m of O"
+            )
+
+
+def _fmt(idx):
+    return tuple(int(i) for i in idx)
+
+
+# ----------------------------------------------------------------------------------------------
+# LPA* kernels
+
+
+@njit(cache=True, inline="always")
+def _cost(w, danger, L, LD, u, v, k):
+    """c(u, v = u + offs[k])."""
+    if w[u] == np.inf or w[v] == np.inf:
+        return np.inf
+    return w[v] * (LD[k] if (danger[u] and danger[v]) else L[k])
+
+
+@njit(cache=True)
+def _lpa_queue(g, rhs, k1, k2, heap, pos, hn, u, t, nyz, nz, vx, vy, vz, mu8):
+    """Put u in the queue with its key iff it is inconsistent (the heap part of UpdateVertex)."""
+    if g[u] != rhs[u]:
+        m = min(g[u], rhs[u])
+        k1[u] = m + mu8 * hdist(u, t, nyz, nz, vx, vy, vz)
+        k2[u] = m
+        if pos[u] < 0:
+            heap_push(heap, pos, k1, k2, hn, u)
+        else:
+            heap_rekey(heap, pos, k1, k2, hn, u)
+    elif pos[u] >= 0:
+        heap_remove(heap, pos, k1, k2, hn, u)
+
+
+@njit(cache=True)
+def _lpa_rhs(w, danger, offs, L, LD, g, u):
+    """rhs(u) = min over predecessors p = u - offs[k] of g(p) + c(p, u)."""
+    best = np.inf
+    if w[u] == np.inf:
+        return best
+    for k in range(offs.size):
+        p = u - offs[k]
+        gp = g[p]
+        if gp == np.inf or w[p] == np.inf:
+            continue
+        c = gp + w[u] * (LD[k] if (danger[u] and danger[p]) else L[k])
+        if c < best:
+            best = c
+    return best
+
+
+@njit(cache=True)
+def _lpa_update_nodes(w, danger, offs, L, LD, g, rhs, k1, k2, heap, pos, hn, nodes, s, t, nyz, nz,
+                      vx, vy, vz, mu8):
+    for u in nodes:
+        if u != s:
+            rhs[u] = _lpa_rhs(w, danger, offs, L, LD, g, u)
+        _lpa_queue(g, rhs, k1, k2, heap, pos, hn, u, t, nyz, nz, vx, vy, vz, mu8)
+
+
+@njit(cache=True)
+def _lpa_compute(w, danger, offs, L, LD, g, rhs, k1, k2, heap, pos, hn, s, t, nyz, nz, vx, vy, vz, mu8):
+    """ComputeShortestPath (optimized LPA*); returns the number of expansions."""
+    K = offs.size
+    expanded = 0
+    while hn[0] > 0:
+        top = heap[0]
+        mt = min(g[t], rhs[t])
+        kt1 = mt  # h(goal) = 0
+        if not (k1[top] < kt1 or (k1[top] == kt1 and k2[top] < mt)) and rhs[t] == g[t]:
+            break
+        u = heap_pop(heap, pos, k1, k2, hn)
+        expanded += 1
+        if g[u] > rhs[u]:
+            g[u] = rhs[u]
+            gu = g[u]
+            for k in range(K):
+                v = u + offs[k]
+                if v == s:
+                    continue
+                c = _cost(w, danger, L, LD, u, v, k)
+                if gu + c < rhs[v]:
+                    rhs[v] = gu + c
+                    _lpa_queue(g, rhs, k1, k2, heap, pos, hn, v, t, nyz, nz, vx, vy, vz, mu8)
+        else:
+            gold = g[u]
+            g[u] = np.inf
+            if u != s:
+                rhs[u] = _lpa_rhs(w, danger, offs, L, LD, g, u)
+            _lpa_queue(g, rhs, k1, k2, heap, pos, hn, u, t, nyz, nz, vx, vy, vz, mu8)
+            for k in range(K):
+                v = u + offs[k]
+                if v == s:
+                    continue
+                # only successors whose rhs came through u need a recomputation (edges whose cost
+                # changed were recomputed by _lpa_update_nodes, so rhs matches the current costs)
+                c = _cost(w, danger, L, LD, u, v, k)
+                if c < np.inf and rhs[v] == gold + c:
+                    rhs[v] = _lpa_rhs(w, danger, offs, L, LD, g, v)
+                    _lpa_queue(g, rhs, k1, k2, heap, pos, hn, v, t, nyz, nz, vx, vy, vz, mu8)
+    return expanded
+
+
+@njit(cache=True)
+def _lpa_extract(w, danger, offs, L, LD, g, s, t):
+    """Backtrack from t along argmin_p g(p) + c(p, v); returns the padded path s..t."""
+    out = np.empty(64, np.int64)
+    n = 0
+    v = t
+    out[n] = v
+    n += 1
+    N = w.size
+    while v != s and n <= N:
+        best, bp = np.inf, -1
+        for k in range(offs.size):
+            p = v - offs[k]
+            if g[p] == np.inf or w[p] == np.inf:
+                continue
+            c = g[p] + w[v] * (LD[k] if (danger[v] and danger[p]) else L[k])
+            if c < best:
+                best, bp = c, p
+        if bp < 0:
+            return np.empty(0, np.int64)
+        v = bp
+        if n == out.size:
+            out = np.concatenate((out, np.empty(out.size, np.int64)))
+        out[n] = v
+        n += 1
+    return out[:n][::-1].copy()
+
+
+def _dedupe(changed, member, offs, include_succ_sign=+1):
+    """Nodes whose in-edges changed: the changed nodes, plus the neighbours of membership changes."""
+    nodes = [changed]
+    mc = changed[member]
+    if mc.size:
+        nodes.append((mc[:, None] + include_succ_sign * offs[None, :]).ravel())
+    return np.unique(np.concatenate(nodes))
+
+
+class LPAStar(_IncrementalBase):
+    """Incremental tactical planner (LPA*) with a fixed start and goal and a changing map.
+
+    Args:
+        world: VoxelMap or distance field d2 float[nx, ny, nz] (m) (see :func:`astar`).
+        start, goal: float[3] world positions (m).
+        params: jaxguide.Params.
+        voxel, origin, connectivity, danger, bias_mode: as in :func:`jaxguide.planning.astar`.
+
+    Use :meth:`plan` for the first search, then :meth:`add_obstacles` (voxel indices) or
+    :meth:`update` (a new O mask), which update the capped distance field locally and repair the
+    search, and return the new optimal :class:`Path`.  :meth:`set_danger` changes Algorithm 3.3's
+    danger set (the affected edges are repaired too).
+
+    Example:
+        >>> import numpy as np, jaxguide
+        >>> d2 = np.full((12, 6, 6), np.inf)
+        >>> lpa = LPAStar(d2, (0.0, 0.6, 0.6), (2.2, 0.6, 0.6), jaxguide.TACTICAL, voxel=0.2)
+        >>> round(lpa.plan().cost, 6)
+        2.2
+        >>> lpa.add_obstacles([[6, 3, 3]]).cost > 2.2
+        True
+    """
+
+    def __init__(self, world, start, goal, params: Params, **kw):
+        super().__init__(world, start, goal, params, **kw)
+        self.rhs[self.start] = 0.0
+        self._queue(self.start)
+        self._args()
+
+    def _args(self):
+        gr = self.grid
+        self._geo = (gr.pshape[1] * gr.pshape[2], gr.pshape[2], *(float(v) for v in gr.voxel), gr.mu[2])
+
+    def _queue(self, u):
+        gr = self.grid
+        _lpa_queue(self.g, self.rhs, self.k1, self.k2, self.heap, self.pos, self.hn, u, self.goal,
+                   gr.pshape[1] * gr.pshape[2], gr.pshape[2], *(float(v) for v in gr.voxel), gr.mu[2])
+
+    def _compute(self) -> int:
+        gr = self.grid
+        e = _lpa_compute(gr.w, gr.danger, gr.offs, gr.L, gr.LD, self.g, self.rhs, self.k1, self.k2, self.heap,
+                         self.pos, self.hn, self.start, self.goal, *self._geo)
+        self.expanded_total += int(e)
+        return int(e)
+
+    def _reset(self, start: int):
+        """Restart the search from a new start voxel (LPA*'s start is fixed)."""
+        self.start = int(start)
+        self.g[:] = INF
+        self.rhs[:] = INF
+        self.pos[:] = -1
+        self.hn[0] = 0
+        self.rhs[self.start] = 0.0
+        self._queue(self.start)
+
+    def _repair(self, changed, member) -> int:
+        if not np.isfinite(self.grid.w[self.start]):
+            # the start lost its clearance: snap it to the nearest graph voxel and restart
+            self._reset(self._snap_start())
+            return self._compute()
+        if changed.size:
+            gr = self.grid
+            nodes = _dedupe(changed, member, gr.offs, +1)
+            _lpa_update_nodes(gr.w, gr.danger, gr.offs, gr.L, gr.LD, self.g, self.rhs, self.k1, self.k2,
+                              self.heap, self.pos, self.hn, nodes, self.start, self.goal, *self._geo)
+        return self._compute()
+
+    def path(self, expanded: int = 0) -> Path:
+        """The current optimal path (after :meth:`plan` or a repair).
+
+        Raises:
+            UnreachableGoalError: the goal cannot be reached on the current graph.
+        """
+        gr = self.grid
+        self._check_goal()
+        if not np.isfinite(self.g[self.goal]):
+            raise UnreachableGoalError(f"goal voxel {_fmt(gr.unlin(self.goal))} is unreachable on the current graph")
+        lins = _lpa_extract(gr.w, gr.danger, gr.offs, gr.L, gr.LD, self.g, self.start, self.goal)
+        if lins.size == 0:
+            raise UnreachableGoalError("path extraction failed: the goal is unreachable on the current graph")
+        return make_path(gr, lins, self.g[self.goal], self.status, expanded)
+
+    def plan(self) -> Path:
+        """Run (or finish) the search and return the optimal path."""
+        return self.path(self._compute())
+
+    def add_obstacles(self, idx) -> Path:
+        """Add O voxels int[K, 3] (indices), update the distance locally, repair; return the path."""
+        ch, mem = self._local_add(idx)
+        return self.path(self._repair(ch, mem))
+
+    def update(self, O_new) -> Path:
+        """Replace O by the mask O_new bool[nx, ny, nz] (additions and removals); repair; return the path."""
+        ch, mem = self._map_update(O_new)
+        return self.path(self._repair(ch, mem))
+
+    def set_danger(self, danger) -> Path:
+        """Replace Algorithm 3.3's danger set (bool[nx, ny, nz] or None); repair; return the path."""
+        gr = self.grid
+        new = np.zeros(gr.w.size, bool) if danger is None else pad(np.asarray(danger, bool), False).ravel()
+        if new.shape != gr.danger.shape:
+            raise ValueError(f"danger must be a bool mask of the map's shape {gr.shape}")
+        diff = np.flatnonzero(new != gr.danger)
+        gr.danger[:] = new
+        # a flag change alters the node's in- and out-edges: treat it like a membership change
+        return self.path(self._repair(diff.astype(np.int64), np.ones(diff.size, bool)))
+
+
+def lpastar(world, start, goal, params: Params, **kw) -> Path:
+    """One LPA* search (equivalent to :func:`astar`); see :class:`LPAStar` for repairs."""
+    return LPAStar(world, start, goal, params, **kw).plan()
