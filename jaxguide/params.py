@@ -128,7 +128,7 @@ class Guidance:
     # Algorithm 3.3
     r_danger: Any = 1.5
     h_danger: Any = 2.0
-    cone_height: Any = 3.0
+    cone_height: Any = 5.0  # = cam_range: the blind cone reaches as far as the camera (Fig. 3.12: 3.2 m above)
     M: Any = 100.0
     M1: Any = 100.0
     n_rays: int = _static(16)
@@ -347,7 +347,7 @@ SPECS: tuple[Spec, ...] = (
     Spec("connectivity", G, "planner neighbourhood", "-", "6, 18 or 26", lambda x: int(x) in (6, 18, 26)),
     Spec("r_danger", G, "danger cylinder radius (Alg. 3.3)", "m", "> 0", _pos),
     Spec("h_danger", G, "danger cylinder semi-height (Alg. 3.3)", "m", "> 0", _pos),
-    Spec("cone_height", G, "blind cone height (Alg. 3.3)", "m", "> 0", _pos),
+    Spec("cone_height", G, "blind cone height (Alg. 3.3)", "m", "> 0", _pos, "choice 5.0 = camera range"),
     Spec("M", G, "vertical bias of (3.6)", "-", ">= 1", lambda x: x >= 1),
     Spec("M1", G, "one-sided vertical bias of (3.6)", "-", "> 1", lambda x: x > 1),
     Spec("n_rays", G, "rays cast from C_origins", "-", "integer >= 1", lambda x: int(x) >= 1),
