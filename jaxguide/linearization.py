@@ -99,6 +99,42 @@ def chi_autodiff(xa, vehicle: Vehicle):
     return jnp.concatenate([r0(xa), r1(xa), r2(xa), r3(xa), p0(xa), p1(xa)])
 
 
+def f_D_analytic(xa, vehicle: Vehicle):
+    """f[4] and D[4, 4] of (3.13) in closed form (hand-derived; equal to :func:`lie_f_D`, much cheaper).
+
+    With a x e3 = [a2, -a1, 0] and the drift angular acceleration om0' = -I^{-1} (om x I om):
+    r'''' = R [om x (om x e3) u1 + (om' x e3) u1 + 2 (om x e3) du1 + e3 eta1] / m and
+    psi'' = gamma3' om + gamma3 . om', gamma3 = [0, s(phi)/c(theta), c(phi)/c(theta)] the last row of
+    Gamma^{-1}.  Used by :func:`zeta` at every physics step of the rollouts.
+    """
+    phi, th, psi = xa[3], xa[4], xa[5]
+    om, u1, du1 = xa[9:12], xa[12], xa[13]
+    m = vehicle.m
+    I = jnp.asarray(vehicle.inertia, xa.dtype)
+    R = dynamics.rotation(phi, th, psi)
+    e3 = jnp.array(E3, xa.dtype)
+    om0 = -jnp.cross(om, I * om) / I
+
+    def cross_e3(a):
+        return jnp.stack([a[1], -a[0], jnp.zeros_like(a[0])])
+
+    f_r = R @ (jnp.cross(om, cross_e3(om)) * u1 + cross_e3(om0) * u1 + 2.0 * cross_e3(om) * du1) / m
+    cf, sf, ct, st = jnp.cos(phi), jnp.sin(phi), jnp.cos(th), jnp.sin(th)
+    zero = jnp.zeros_like(phi)
+    g3 = jnp.stack([zero, sf / ct, cf / ct])
+    rates = dynamics.gamma_inv(phi, th) @ om
+    dg3_dphi = jnp.stack([zero, cf / ct, -sf / ct])
+    dg3_dth = jnp.stack([zero, sf * st / ct**2, cf * st / ct**2])
+    f_psi = (dg3_dphi * rates[0] + dg3_dth * rates[1]) @ om + g3 @ om0
+    # columns: eta1 -> R e3 / m; torque tau -> R ((I^-1 tau) x e3) u1 / m and gamma3 . I^-1 tau
+    Iinv = 1.0 / I
+    zeros3 = jnp.zeros(3, xa.dtype)
+    Dr_tau = R @ jnp.stack([zeros3.at[1].set(Iinv[1]), zeros3.at[0].set(-Iinv[0]), zeros3]) * (u1 / m)
+    D_r = jnp.concatenate([(R @ e3 / m)[:, None], Dr_tau], axis=1)
+    D_psi = jnp.concatenate([jnp.zeros(1, xa.dtype), g3 * Iinv])[None, :]
+    return jnp.concatenate([f_r, f_psi[None]]), jnp.concatenate([D_r, D_psi], axis=0)
+
+
 def G_closed_form(xa, vehicle: Vehicle):
     """The chapter's (3.14), corrected (erratum 10): G = D^{-1}, float[4, 4].
 
@@ -112,7 +148,12 @@ def G_closed_form(xa, vehicle: Vehicle):
     return jnp.array(
         [
             [m * (sf * sp + cf * cp * st), m * (cf * sp * st - cp * sf), m * cf * ct, z],
-            [I1 * m * (cf * sp - cp * sf * st) / u1, -I1 * m * (cf * cp + sp * sf * st) / u1, -I1 * m * ct * sf / u1, z],
+            [
+                I1 * m * (cf * sp - cp * sf * st) / u1,
+                -I1 * m * (cf * cp + sp * sf * st) / u1,
+                -I1 * m * ct * sf / u1,
+                z,
+            ],
             [I2 * m * cp * ct / u1, I2 * m * ct * sp / u1, -I2 * m * st / u1, z],
             [
                 -I3 * m * cp * ct * sf / (u1 * cf),
@@ -219,7 +260,7 @@ def discretize(guidance: Guidance, dT=None):
     return E[:NX, :NX], E[:NX, NX:]
 
 
-def zeta(xa, lam, params: Params, r_ref=None, psi_ref=0.0, method="autodiff"):
+def zeta(xa, lam, params: Params, r_ref=None, psi_ref=0.0, method="analytic"):
     """Linearizing law (3.17)/(3.20): w = [eta1, u2, u3, u4] = G (-f + K chi_e + lambda).
 
     Args:
@@ -227,10 +268,12 @@ def zeta(xa, lam, params: Params, r_ref=None, psi_ref=0.0, method="autodiff"):
         lam: virtual input lambda[4] (from the MPC, in the error coordinates of (r_ref, psi_ref)).
         params: Params (vehicle for f, D; guidance for the Hurwitz gains K).
         r_ref, psi_ref: origin of the error coordinates (m, rad); default the world origin.
-        method: "autodiff" (solve with D from Lie derivatives) or "closed_form" (corrected (3.14)).
+        method: "analytic" (default: :func:`f_D_analytic`, tested equal to the Lie derivatives),
+            "autodiff" (f, D by Lie derivatives, :func:`lie_f_D`), or "closed_form" (f analytic, G from
+            the corrected (3.14)).
     """
     v = params.vehicle
-    f, D = lie_f_D(xa, v)
+    f, D = lie_f_D(xa, v) if method == "autodiff" else f_D_analytic(xa, v)
     chi = chi_of_state(xa, v)
     r_ref = jnp.zeros(3, xa.dtype) if r_ref is None else r_ref
     chi_e = to_error_coords(chi, r_ref, psi_ref)

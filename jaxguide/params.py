@@ -15,8 +15,9 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field, fields, replace
-from typing import Any, Callable
+from typing import Any
 
 import jax
 import numpy as np
@@ -172,7 +173,7 @@ class Params:
     vehicle: Vehicle = dataclasses.field(default_factory=Vehicle)
     guidance: Guidance = dataclasses.field(default_factory=Guidance)
 
-    def replace(self, **kw) -> "Params":
+    def replace(self, **kw) -> Params:
         """Return a copy with fields of ``vehicle`` or ``guidance`` replaced by name."""
         vkw = {k: v for k, v in kw.items() if k in _VEHICLE_NAMES}
         gkw = {k: v for k, v in kw.items() if k in _GUIDANCE_NAMES}
@@ -480,12 +481,19 @@ def table(p: Params) -> str:
     for s in SPECS:
         obj = p.vehicle if s.group == V else p.guidance
         x = np.asarray(getattr(obj, s.name))
-        val = np.array2string(x, precision=4, separator=",", max_line_width=60).replace("\n", "")
+        if x.ndim == 2 and x.shape[0] == x.shape[1] and np.allclose(x, np.diag(np.diag(x))):
+            val = "diag" + np.array2string(np.diag(x), precision=4, separator=",")
+        else:
+            val = np.array2string(x, precision=4, separator=",", max_line_width=200).replace("\n", "")
+        if len(val) > 36:
+            val = val[:33] + "..."
         rows.append((s.name, val, s.unit, s.range, s.meaning + (f" [{s.note}]" if s.note else "")))
     g = p.guidance
     rows.append(("mu9", f"{g.mu9:.4f}", "rad", "pi / n_az", "azimuth half-width of the pyramids"))
     rows.append(("mu10", f"{g.mu10:.4f}", "rad", "pi / (2 n_el)", "elevation half-width of the pyramids"))
-    rows.append(("clearance", f"{clearance(p):.4f}", "m", "derived", "planner clearance max(margin/cos(alpha_max), extra)"))
+    rows.append(
+        ("clearance", f"{clearance(p):.4f}", "m", "derived", "planner clearance max(margin/cos(alpha_max), extra)")
+    )
     w = [max(len(r[i]) for r in rows) for i in range(4)]
     lines = ["  ".join(r[i].ljust(w[i]) for i in range(4)) + "  " + r[4] for r in rows]
     lines.insert(1, "-" * (sum(w) + 8 + 20))

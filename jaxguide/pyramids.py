@@ -17,7 +17,7 @@ def _unit(az, el):
     return np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], axis=-1)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def pyramid_axes(n_az: int, n_el: int) -> np.ndarray:
     """Unit axes of the n_az x n_el pyramids, float64[n_az * n_el, 3], row q = (a - 1) n_el + (e - 1)."""
     mu9, mu10 = np.pi / n_az, np.pi / (2 * n_el)
@@ -29,7 +29,7 @@ def pyramid_axes(n_az: int, n_el: int) -> np.ndarray:
     return axes
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def alpha_max(n_az: int, n_el: int, samples: int = 257) -> float:
     """Largest angle (rad) between a pyramid's axis and any direction inside its cell.
 

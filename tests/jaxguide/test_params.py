@@ -1,0 +1,126 @@
+"""Parameters: presets, the table, validation errors, pytree structure."""
+
+import math
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxguide as jg
+from jaxguide.params import SPECS, ParameterError, max_mu17, table, validate
+
+
+def test_presets_validate_and_match_chapter():
+    t, r = validate(jg.TACTICAL).guidance, validate(jg.RECKLESS).guidance
+    assert (float(t.mu1), float(t.mu3), int(t.mu4), float(t.mu5)) == (0.90, 1.00, 16, 0.28)
+    assert (t.mu6, t.mu7, t.mu8) == (0.8, 1.6, 0.45)  # erratum 14: voxel counts (4, 8) at 0.2 m
+    assert (r.mu6, r.mu7, r.mu8) == (0.6, 1.4, 0.75)
+    assert r.mu13 == 1.0 and t.mu13 < 1.0
+    assert math.isclose(t.mu9, math.pi / t.n_az) and math.isclose(t.mu10, math.pi / (2 * t.n_el))
+
+
+def test_every_field_is_in_the_table():
+    names = {s.name for s in SPECS}
+    for obj in (jg.Vehicle(), jg.Guidance()):
+        for f in obj.__dataclass_fields__:
+            if f in ("hard_terminal", "barrier_weighting", "attitude_constraints", "erratum15_strict"):
+                continue  # mode switches
+            assert f in names, f
+
+
+def test_table_lists_values():
+    txt = table(jg.TACTICAL)
+    for name in ("mu1", "mu8", "mu17", "clearance", "R_l"):
+        assert name in txt
+
+
+@pytest.mark.parametrize(
+    "kw, fragment",
+    [
+        ({"mu8": 1.0}, "mu8"),
+        ({"mu1": 0.0}, "mu1"),
+        ({"mu7": 0.5}, "mu7"),
+        ({"mu13": 0.0}, "mu13"),
+        ({"mu4": 0}, "mu4"),
+        ({"mu3": 0.05}, "mu3"),
+        ({"mu16": 0.7}, "mu16"),
+        ({"nu_dis": 1.0}, "nu_dis"),
+        ({"hurwitz_r": np.array([-16.0, -32.0, -24.0, 8.0])}, "hurwitz_r"),
+        ({"R_rl": np.ones((3, 4))}, "erratum 15"),
+        ({"mu17": 50.0}, "mu17"),
+        ({"n_az": 9, "n_el": 8}, "64"),
+        ({"phi_max": 2.0}, "phi_max"),
+        ({"mu2": float("nan")}, "mu2"),
+    ],
+)
+def test_out_of_range_raises_named_error(kw, fragment):
+    with pytest.raises(ParameterError, match=fragment):
+        validate(jg.TACTICAL.replace(**kw))
+
+
+def test_unknown_parameter_and_preset():
+    with pytest.raises(ParameterError, match="unknown parameter"):
+        jg.TACTICAL.replace(mu99=1.0)
+    with pytest.raises(ParameterError, match="unknown preset"):
+        jg.preset("sneaky")
+
+
+def test_mu17_bound_is_tight():
+    m = max_mu17(jg.TACTICAL)
+    validate(jg.TACTICAL.replace(mu17=0.99 * m))
+    with pytest.raises(ParameterError, match="mu17"):
+        validate(jg.TACTICAL.replace(mu17=1.01 * m))
+
+
+def test_erratum15_strict_factor_two():
+    # R_rl with R_r - R_rl R_l^-1 R_rl^T > 0 but R_r - 2 (...) not
+    R_rl = np.zeros((3, 4))
+    R_rl[0, 0] = 0.08  # 0.08^2 / 0.01 = 0.64 -> 1 - 0.64 > 0, 1 - 1.28 < 0
+    p = jg.TACTICAL.replace(R_rl=R_rl)
+    validate(p)
+    with pytest.raises(ParameterError, match="erratum 15"):
+        validate(p.replace(erratum15_strict=True))
+
+
+def test_pytree_leaves_and_static_fields():
+    leaves, treedef = jax.tree_util.tree_flatten(jg.TACTICAL)
+    assert len(leaves) > 40
+    # static fields are in the treedef: changing them changes the structure
+    t2 = jax.tree_util.tree_structure(jg.TACTICAL.replace(nu_s=3))
+    assert t2 != treedef
+    # mu4 is an integer-valued array leaf
+    assert np.asarray(jg.TACTICAL.guidance.mu4).dtype.kind == "i"
+
+
+def test_vmap_and_grad_over_a_leaf():
+    def f(p):
+        return p.guidance.mu13 ** 2 * p.vehicle.m
+
+    # mu4 is an integer leaf: grad over the whole tree needs allow_int (its cotangent is float0)
+    grad = jax.grad(f, allow_int=True)(jg.TACTICAL)
+    assert math.isclose(float(grad.guidance.mu13), 2 * 0.6 * 1.3)
+    batch = jg.TACTICAL.replace(mu13=jnp.linspace(0.2, 1.0, 5))
+    axes = jax.tree_util.tree_map(lambda _: None, jg.TACTICAL).replace(mu13=0)
+    out = jax.vmap(f, in_axes=(axes,))(batch)
+    np.testing.assert_allclose(out, np.linspace(0.2, 1.0, 5) ** 2 * 1.3)
+
+
+def test_clearance_formula():
+    p = jg.TACTICAL
+    from jaxguide.pyramids import alpha_max
+
+    m = 0.3 + 0.1 * math.sqrt(3)
+    assert math.isclose(jg.clearance(p), m / math.cos(alpha_max(8, 4)))
+    assert jg.clearance(p.replace(extra_clearance=2.0)) == 2.0
+
+
+def test_cli_params():
+    out = subprocess.run([sys.executable, "-m", "jaxguide.cli", "params", "--preset", "reckless"],
+                         capture_output=True, text=True, check=True).stdout
+    assert "reckless" in out and "mu8" in out and "0.75" in out
+    bad = subprocess.run([sys.executable, "-m", "jaxguide.cli", "params", "--preset", "x"], capture_output=True,
+                         text=True)
+    assert bad.returncode != 0
