@@ -63,31 +63,58 @@ def _kappa1(a, mu6, mu7, mu8):
 def _add_obstacles_kernel(d, w, free, obst, shape, pshape, r, vox, cap, clear, mu6, mu7, mu8):
     """Min-update the capped distance d around padded obstacle voxels obst[K] (in place).
 
-    Returns (changed int64[n], member_changed bool[n]): nodes whose weight w changed, and whether
-    their graph membership changed too.
+    A new O voxel whose six face neighbours are all in O is never the unique nearest O voxel of
+    a free voxel (one step toward that voxel is strictly closer), so its ball is skipped; the
+    ball of the others is scanned row by row over the sphere of radius cap.
+
+    Returns (changed int64[n], member_changed bool[n]): nodes whose weight w changed (possibly
+    repeated), and whether their graph membership changed too.
     """
     nx, ny, nz = shape
     nyz = pshape[1] * pshape[2]
     pz = pshape[2]
-    out = np.empty(64, np.int64)
-    mem = np.empty(64, np.bool_)
+    out = np.empty(256, np.int64)
+    mem = np.empty(256, np.bool_)
     n = 0
     for o in obst:
         free[o] = False
+    cap2 = cap * cap
+    for o in obst:
         ox = o // nyz
         orr = o - ox * nyz
         oy = orr // pz
         oz = orr - oy * pz
+        interior = (1 < ox < nx and 1 < oy < ny and 1 < oz < nz and not free[o - 1] and not free[o + 1]
+                    and not free[o - pz] and not free[o + pz] and not free[o - nyz] and not free[o + nyz])
+        if interior:
+            if w[o] != np.inf:
+                if n == out.size:
+                    out = np.concatenate((out, np.empty(out.size, np.int64)))
+                    mem = np.concatenate((mem, np.empty(mem.size, np.bool_)))
+                out[n] = o
+                mem[n] = True
+                n += 1
+                w[o] = np.inf
+            d[o] = 0.0
+            continue
         for x in range(max(1, ox - r[0]), min(nx, ox + r[0]) + 1):
             dx = (x - ox) * vox[0]
             for y in range(max(1, oy - r[1]), min(ny, oy + r[1]) + 1):
                 dy = (y - oy) * vox[1]
+                rem = cap2 - dx * dx - dy * dy
+                if rem < 0.0:
+                    continue
+                hz = min(r[2], int(math.sqrt(rem) / vox[2]) + 1)
                 base = x * nyz + y * pz
-                for z in range(max(1, oz - r[2]), min(nz, oz + r[2]) + 1):
+                for z in range(max(1, oz - hz), min(nz, oz + hz) + 1):
                     dz = (z - oz) * vox[2]
-                    dist = math.sqrt(dx * dx + dy * dy + dz * dz)
+                    q = dx * dx + dy * dy + dz * dz
                     v = base + z
-                    if dist < cap and dist < d[v]:
+                    dv = d[v]
+                    if q < cap2 and q < dv * dv:
+                        dist = math.sqrt(q)
+                        if dist >= dv:
+                            continue
                         d[v] = dist
                         nw = _kappa1(dist, mu6, mu7, mu8) if dist > clear else np.inf
                         if nw != w[v]:
@@ -126,6 +153,12 @@ class _IncrementalBase:
         self.pos = np.full(N, -1, np.int64)
         self.hn = np.zeros(1, np.int64)
         self.expanded_total = 0
+
+    def copy(self):
+        """An independent copy of the planner's whole state (e.g. to branch several repairs)."""
+        import copy
+
+        return copy.deepcopy(self)
 
     # -- map changes -----------------------------------------------------------------------------
 

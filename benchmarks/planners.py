@@ -1,0 +1,287 @@
+"""Benchmark: tactical A* from scratch vs LPA* / D* Lite repairs (Sect. 3.3.5), and the peers.
+
+Protocol (Sect. 3.3.5, Figs. 3.6-3.9): on a fully explored map, plan start -> goal once; then, for
+n = 0 .. 12, in each of R runs introduce n obstacles along the planned path (3 x 3 x 3-voxel cubes,
+0.6 m ~ one UAV length, centred on path voxels at least one UAV length apart and at least 1.2 m
+from the start and the goal), and time
+
+* ours: ``astar`` from scratch on the new distance field (full call: weights + search), and the
+  search alone on prepared weights (``astar_search``, what the peers are given);
+* ``LPAStar.add_obstacles`` / ``DStarLite.add_obstacles`` on a copy of the planner that solved
+  the original map: the exact local update of the capped distance field plus the repair and the
+  path extraction;
+* peers on the same graph: dijkstra3d with field = kappa * v_min (inf off the graph), anisotropy =
+  voxel / v_min (its edge weight is field[destination] * the neighbour distance in anisotropy
+  units, so this is exactly (3.3)), in A* (``compass=True``) and plain Dijkstra mode, its
+  bidirectional mode (which ignores anisotropy; labelled), and scipy's csgraph Dijkstra on our
+  exact sparse graph (a subset of runs; matrix assembly not timed).
+
+Every peer's path is re-costed with (3.3) and compared with our optimal cost.  One JSON line per
+(map, preset, n); the full run writes ``benchmarks/results/planners.jsonl`` and box plots
+``planners_<map>_<preset>.png`` like Figs. 3.6-3.9.  ``--quick`` runs small maps in < 60 s.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path as FsPath
+
+import dijkstra3d
+import numba
+import numpy as np
+from scipy import ndimage
+from scipy.sparse.csgraph import dijkstra as cs_dijkstra
+
+import jaxguide
+from jaxguide.planning import DStarLite, LPAStar, PlanningError, astar
+from jaxguide.planning import _reference as ref
+from jaxguide.planning._core import build_grid, resolve_endpoints
+from jaxguide.planning.astar import astar_grid
+from jaxguide.planning.kappa import kappa
+from sims import scenarios
+
+RESULTS = FsPath(__file__).resolve().parent / "results"
+PRESETS = {"tactical": jaxguide.TACTICAL, "reckless": jaxguide.RECKLESS}
+
+
+def machine() -> str:
+    try:
+        from importlib.metadata import version
+
+        d3 = version("dijkstra3d")
+    except Exception:  # noqa: BLE001
+        d3 = "?"
+    return (f"{os.cpu_count()}-core {platform.machine()}, python {platform.python_version()}, "
+            f"numba {numba.__version__}, dijkstra3d {d3}, cpu")
+
+
+def timed(f, *a, **k):
+    t0 = time.perf_counter()
+    out = f(*a, **k)
+    return out, (time.perf_counter() - t0) * 1e3
+
+
+def edt(O, vox):
+    return ndimage.distance_transform_edt(~O, sampling=vox) if O.any() else np.full(O.shape, np.inf)
+
+
+def obstacle_cubes(rng, path_idx, n, vox, shape, start_idx, goal_idx, uav_len, ahead=False):
+    """n cube obstacles (3^3 voxels) centred on path voxels >= uav_len apart, >= 1.2 m from the ends.
+
+    ``ahead``: only path voxels 1.2-3 m from the start (what the camera finds in front of the UAV).
+    """
+    ds = np.linalg.norm((path_idx - start_idx) * vox, axis=1)
+    far = (ds >= 1.2) & (np.linalg.norm((path_idx - goal_idx) * vox, axis=1) >= 1.2)
+    if ahead:
+        far &= ds <= 3.0
+    cand = path_idx[far]
+    chosen = []
+    if n == 0:
+        return np.zeros((0, 3), np.int64), 0
+    for i in rng.permutation(len(cand)):
+        c = cand[i]
+        if all(np.linalg.norm((c - q) * vox) >= uav_len for q in chosen):
+            chosen.append(c)
+            if len(chosen) == n:
+                break
+    cube = np.stack(np.meshgrid(*[np.arange(-1, 2)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    if not chosen:
+        return np.zeros((0, 3), np.int64), 0
+    vox_idx = (np.array(chosen)[:, None, :] + cube[None]).reshape(-1, 3)
+    vox_idx = vox_idx[np.all((vox_idx >= 0) & (vox_idx < np.array(shape)), axis=1)]
+    return np.unique(vox_idx, axis=0), len(chosen)
+
+
+def d3d_cost(path, d2, vox, p, clear):
+    """Cost (3.3) of a dijkstra3d path (uint32 indices -> int64 first)."""
+    path = np.asarray(path, np.int64)
+    if len(path) == 0:
+        return np.inf
+    mu6, mu7, mu8 = (float(getattr(p.guidance, k)) for k in ("mu6", "mu7", "mu8"))
+    steps = np.linalg.norm(np.diff(path, axis=0) * vox, axis=1)
+    dd = d2[tuple(path[1:].T)]
+    k = np.where(dd > clear, kappa(dd, mu6, mu7, mu8), np.inf)
+    return float(np.sum(k * steps))
+
+
+def stats(x):
+    x = np.asarray([v for v in x if np.isfinite(v)], float)
+    if len(x) == 0:
+        return dict(median=None, mean=None, std=None)
+    return dict(median=float(np.median(x)), mean=float(np.mean(x)), std=float(np.std(x)))
+
+
+def warmup():
+    """Load / compile the numba kernels on a tiny problem; returns seconds."""
+    t0 = time.perf_counter()
+    d2 = np.full((12, 8, 8), np.inf)
+    d2[6, 4, 4] = 0.0
+    d2 = edt(d2 == 0.0, np.full(3, 0.2))
+    a, b = (0.2, 0.8, 0.8), (2.0, 0.8, 0.8)
+    astar(d2, a, b, jaxguide.TACTICAL)
+    for cls in (LPAStar, DStarLite):
+        pl = cls(d2, a, b, jaxguide.TACTICAL)
+        pl.plan()
+        pl.add_obstacles([[6, 2, 2]])
+    return time.perf_counter() - t0
+
+
+def run_map(name, m, start, goal, ns, runs, scipy_runs, d3_dijkstra_runs, seed, out_lines, times_by):
+    vox = np.asarray(m.voxel, float)
+    O0 = np.asarray(m.occupied, bool) & np.asarray(m.explored, bool)
+    d20 = edt(O0, vox)
+    vmin = float(vox.min())
+    aniso = tuple(float(v) for v in vox / vmin)
+    for pname, p in PRESETS.items():
+        clear = jaxguide.clearance(p)
+        mus = tuple(float(getattr(p.guidance, q)) for q in ("mu6", "mu7", "mu8"))
+        uav_len = 2.0 * float(p.vehicle.radius)
+        lpa0, t_lpa_init = timed(lambda: LPAStar(d20, start, goal, p))  # noqa: B023
+        base, t_lpa_plan = timed(lpa0.plan)
+        ds0 = DStarLite(d20, start, goal, p)
+        _, t_ds_plan = timed(ds0.plan)
+        si, ti = base.indices[0], base.indices[-1]
+        rng = np.random.default_rng(seed)
+        for n in list(ns) + ["ahead1"]:
+            ahead = n == "ahead1"
+            nn = 1 if ahead else n
+            T = {k: [] for k in ("astar", "astar_search", "lpastar_repair", "dstar_lite_repair", "d3d_astar",
+                                 "d3d_dijkstra", "d3d_bidirectional", "scipy_dijkstra")}
+            diff = {k: [] for k in ("d3d_astar", "d3d_dijkstra", "d3d_bidirectional", "scipy_dijkstra",
+                                    "lpastar", "dstar_lite")}
+            expanded = {k: [] for k in ("astar", "lpastar", "dstar_lite")}
+            placed = []
+            for r in range(runs):
+                cubes, k = obstacle_cubes(rng, base.indices, nn, vox, m.shape, si, ti, uav_len, ahead)
+                placed.append(k)
+                O = O0.copy()
+                if len(cubes):
+                    O[tuple(cubes.T)] = True
+                d2 = edt(O, vox)  # the full d2 is maintained elsewhere (voxels); not timed
+                try:
+                    pa, t = timed(astar, d2, start, goal, p)
+                except PlanningError:
+                    continue
+                T["astar"].append(t)
+                expanded["astar"].append(pa.expanded)
+                grid = build_grid(d2, O, vox, np.asarray(m.origin, float), p)
+                s, tt, st = resolve_endpoints(grid, start, goal)
+                _, t = timed(astar_grid, grid, s, tt, st)
+                T["astar_search"].append(t)
+                lpa, ds = lpa0.copy(), ds0.copy()
+                pl, t = timed(lpa.add_obstacles, cubes)
+                T["lpastar_repair"].append(t)
+                expanded["lpastar"].append(pl.expanded)
+                diff["lpastar"].append(abs(pl.cost - pa.cost) / pa.cost)
+                pd, t = timed(ds.add_obstacles, cubes)
+                T["dstar_lite_repair"].append(t)
+                expanded["dstar_lite"].append(pd.expanded)
+                diff["dstar_lite"].append(abs(pd.cost - pa.cost) / pa.cost)
+                kap = np.where(d2 > clear, kappa(d2, *mus), np.inf)
+                field = kap * vmin
+                s3, t3 = tuple(int(i) for i in pa.indices[0]), tuple(int(i) for i in pa.indices[-1])
+                path3, t = timed(dijkstra3d.dijkstra, field, s3, t3, connectivity=26, compass=True, anisotropy=aniso)
+                T["d3d_astar"].append(t)
+                diff["d3d_astar"].append((d3d_cost(path3, d2, vox, p, clear) - pa.cost) / pa.cost)
+                if r < d3_dijkstra_runs:
+                    path3, t = timed(dijkstra3d.dijkstra, field, s3, t3, connectivity=26, anisotropy=aniso)
+                    T["d3d_dijkstra"].append(t)
+                    diff["d3d_dijkstra"].append((d3d_cost(path3, d2, vox, p, clear) - pa.cost) / pa.cost)
+                    path3, t = timed(dijkstra3d.dijkstra, field, s3, t3, connectivity=26, bidirectional=True)
+                    T["d3d_bidirectional"].append(t)
+                    diff["d3d_bidirectional"].append((d3d_cost(path3, d2, vox, p, clear) - pa.cost) / pa.cost)
+                if r < scipy_runs:
+                    A = ref.csgraph_matrix(d2, vox, clear, *mus)
+                    src = int(np.ravel_multi_index(s3, m.shape))
+                    D, t = timed(cs_dijkstra, A, indices=src)
+                    T["scipy_dijkstra"].append(t)
+                    diff["scipy_dijkstra"].append((D[np.ravel_multi_index(t3, m.shape)] - pa.cost) / pa.cost)
+            S = {k: stats(v) for k, v in T.items()}
+            med = {k: v["median"] for k, v in S.items()}
+            peers = {k: med[k] for k in ("d3d_astar", "d3d_dijkstra", "d3d_bidirectional", "scipy_dijkstra")}
+            ours = med["astar"]
+            ratio = {k: (v / ours if (v and ours) else None) for k, v in peers.items()}
+            ratio["d3d_astar_over_astar_search"] = (med["d3d_astar"] / med["astar_search"]
+                                                    if med["d3d_astar"] and med["astar_search"] else None)
+            for rep in ("lpastar_repair", "dstar_lite_repair"):
+                ratio[f"{rep}_over_d3d_astar"] = (med[rep] / med["d3d_astar"] if med[rep] and med["d3d_astar"]
+                                                  else None)
+            line = {
+                "bench": "planners",
+                "case": {"map": name, "shape": list(m.shape), "preset": pname, "n_obstacles": nn,
+                         "placement": "1.2-3 m ahead of the start" if ahead else "anywhere on the path",
+                         "runs": len(T["astar"]),
+                         "placed_mean": float(np.mean(placed)) if placed else 0.0},
+                "ours_ms": ours,
+                "ours": {k: S[k] for k in ("astar", "astar_search", "lpastar_repair", "dstar_lite_repair")},
+                "peers_ms": peers,
+                "peers": {k: S[k] for k in peers},
+                "ratio": ratio,
+                "cost_rel_diff_max": {k: (float(np.max(np.abs(v))) if v else None) for k, v in diff.items()},
+                "expanded_median": {k: (float(np.median(v)) if v else None) for k, v in expanded.items()},
+                "init_ms": {"lpastar_init": t_lpa_init, "lpastar_plan": t_lpa_plan, "dstar_lite_plan": t_ds_plan},
+                "machine": machine(),
+            }
+            print(json.dumps(line), flush=True)
+            out_lines.append(line)
+            times_by[(name, pname, n)] = {k: T[k] for k in ("astar", "lpastar_repair", "dstar_lite_repair")}
+
+
+def plot(times_by, name, pname, ns, path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4), sharey=False)
+    for ax, key, title in zip(axes, ("astar", "lpastar_repair", "dstar_lite_repair"),
+                              ("A* from scratch", "LPA* repair", "D* Lite repair"), strict=True):
+        data = [times_by[(name, pname, n)][key] for n in ns]
+        ax.boxplot(data, positions=list(ns), widths=0.6, medianprops=dict(color="tab:blue"),
+                   flierprops=dict(marker=".", markerfacecolor="red", markeredgecolor="red"))
+        ax.plot(list(ns), [np.mean(d) if len(d) else np.nan for d in data], "r-", label="mean")
+        ax.set_xlabel("obstacles introduced along the path")
+        ax.set_ylabel("time (ms)")
+        ax.set_title(f"{title} ({name}, {pname})")
+        ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="small maps, few runs (< 60 s, no files)")
+    ap.add_argument("--runs", type=int, default=50)
+    args = ap.parse_args(argv)
+    t_compile = warmup()
+    print(json.dumps({"bench": "planners", "case": {"what": "numba kernel load/compile (cache=True)"},
+                      "compile_s": t_compile, "machine": machine()}), flush=True)
+    if args.quick:
+        maps = [("office_small", scenarios.office(small=True)), ("random_small", scenarios.random_cubes(0, small=True))]
+        ns, runs, scipy_runs, d3r = (0, 1, 4), 3, 1, 2
+    else:
+        maps = [("office", scenarios.office()), ("random300k", scenarios.random_cubes(0))]
+        ns, runs, scipy_runs, d3r = tuple(range(13)), args.runs, 3, 10
+    lines, times_by = [], {}
+    for name, sc in maps:
+        m = sc.map.replace(explored=np.ones(sc.map.shape, bool))  # the fully mapped world
+        run_map(name, m, sc.start, sc.goal, ns, runs, scipy_runs, d3r, 0, lines, times_by)
+    if not args.quick:
+        RESULTS.mkdir(parents=True, exist_ok=True)
+        with open(RESULTS / "planners.jsonl", "w") as f:
+            for line in lines:
+                f.write(json.dumps(line) + "\n")
+        for name, _ in maps:
+            for pname in PRESETS:
+                plot(times_by, name, pname, ns, RESULTS / f"planners_{name}_{pname}.png")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
