@@ -1,0 +1,403 @@
+r"""Bubble Bath collision-avoidance polytopes (Sect. 3.4.4, (3.24)-(3.33), errata 5-7 and 16).
+
+At the UAV position r with velocity v (world frame):
+
+1. **H** (erratum 16): the points p of O within rho = max(min(|v|, v_cap), v_bar) n_t nu_s dT
+   with (p - r) . v >= 0, plus every point of O within the safety radius
+   (``safety_radius_factor`` x margin) whatever its direction; truncated to the ``K_H`` nearest,
+   ranked by (integer squared offset from r's voxel, linear voxel index), with
+   ``Status.H_TRUNCATED`` when truncated.  Points are read from a static window of voxels around
+   r (sorted once, at trace time, in that rank order, so truncation is a prefix: no sort per pose).
+2. **Parent ellipsoid** (erratum 7): with Q = -P / (-c), minimize trace(Q) subject to
+   h^T Q h >= 1 (h in H, relative to r), lambda_max(Q) <= 1 / R_uav^2 and Q >= I / rho_s^2.
+   *Decision:* Q is kept diagonal in the velocity frame U (e1 along v, e2 horizontal), Q = U
+   diag(q) U^T, which turns the SDP into a 3-unknown LP: min c^T q, sum_i q_i (U^T h)_i^2 >= 1,
+   1/rho_s^2 <= q_i <= 1/R_uav^2.  The cost is trace(Q) with weights (1 + 2 delta, 1 + delta, 1),
+   delta = 1e-3, so the optimum is unique (the LP is degenerate for symmetric voxel layouts) and
+   ties favour a longer axis along v.  Solved by a fixed-iteration interior-point method on the
+   rows of smallest margin (:func:`jaxguide.corridors.lp.lp_cutting`), exact when it converges
+   (``Status.MAX_ITERATIONS`` otherwise).  P = -Q / lambda_min(Q), c = -1 / lambda_min(Q), so
+   P + I <= 0 by construction.  If a point of H lies within R_uav of r no ellipsoid contains the
+   UAV: the bound is relaxed to 1 / min |h|^2 and ``Status.PRIMAL_INFEASIBLE`` is set (a concrete
+   call with ``throw=True`` raises instead).
+3. **Children** (3.32): centres r_l = r + (Q^{-1} / mu11)^{1/2} d_l on the boundary of the
+   parent shrunk by mu11, d_l = [cos g cos e, sin g cos e, sin e] for the user directions
+   (gamma_l, eta_l) (world frame, as printed); each solves the same LP about r_l without the UAV's
+   bound (an upper bound 4 / min |h - r_l|^2 that never binds keeps the LP compact).
+4. **O_c** (3.33): points of H whose scaled radius sqrt((h - centre)^T Q (h - centre)) in the
+   unshrunk parent or any child is <= 1 + mu12.
+5. **Polytope** (3.24)-(3.26), errata 5-6: normals F_q = the pyramid axes; f_q = F_q . r +
+   min {F_q . (p - r) : p in O_c in S_q} - margin, or F_q . r + rho_s where S_q holds no point of
+   O_c.  ``rule="chapter"`` takes the printed (3.26)-(3.27) instead: the minimum also runs over
+   the other pyramids' closest points p_s (then minus the margin).
+
+Margin and clearance use the map's voxel: margin = R_uav + |voxel| / 2 (= ``params.margin`` for
+cubic voxels), clearance = margin / cos(alpha_max).  Status bits: BELOW_CLEARANCE when
+min |p - r| over O_c < clearance (advisory); START_OUTSIDE_POLYTOPE when max_q (F_q . r - f_q) >
+tol; NONFINITE_INPUT for a non-finite r or v (then computed at 0).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxguide.corridors._common import (
+    CELL_TOL,
+    Ellipsoid,
+    ObstaclePoints,
+    Polytope,
+    _register,
+    axes,
+    first_k,
+    gather_window,
+    map_clearance,
+    map_margin,
+    pad_obstacles,
+    pyramid_cell_soa,
+    velocity_frame,
+    window_halfwidth,
+)
+from jaxguide.corridors.lp import lp_active
+from jaxguide.status import Status
+
+__all__ = ["bubble_bath", "bubble_bath_path", "bubble_window", "BubbleInfo", "DEFAULT_CHILDREN", "TRACE_WEIGHTS"]
+
+#: (gamma_l, eta_l) of the children (3.32), world frame: +-x, +-y, +-z
+DEFAULT_CHILDREN: tuple[tuple[float, float], ...] = (
+    (0.0, 0.0),
+    (math.pi / 2, 0.0),
+    (math.pi, 0.0),
+    (3 * math.pi / 2, 0.0),
+    (0.0, math.pi / 2),
+    (0.0, -math.pi / 2),
+)
+#: weights of trace(Q) in the velocity frame (unique optimum, ties toward a long axis along v)
+TRACE_WEIGHTS = (1.0 + 2e-3, 1.0 + 1e-3, 1.0)
+RULES = ("pyramid", "chapter")
+
+
+@_register(["parent", "children", "points", "offsets", "h_mask", "oc_mask", "n_H", "frame"])
+@dataclass(frozen=True)
+class BubbleInfo:
+    """What Bubble Bath computed on the way (for tests, plots and diagnostics).
+
+    Attributes:
+        parent: :class:`Ellipsoid`, the unshrunk parent (centre r); the shrunk one is Q * mu11.
+        children: :class:`Ellipsoid` with a leading axis L.
+        points: f[K_H, 3] world positions of H's points (rows past n_H are padding).
+        offsets: f[K_H, 3] the same relative to r (m).
+        h_mask: bool[K_H] rows of H; oc_mask: bool[K_H] rows of O_c (subset of h_mask).
+        n_H: int32, |H| before truncation.
+        frame: f[3, 3] the velocity frame U (columns) in which every Q is diagonal.
+    """
+
+    parent: Any
+    children: Any
+    points: Any
+    offsets: Any
+    h_mask: Any
+    oc_mask: Any
+    n_H: Any
+    frame: Any
+
+
+def _horizon(g):
+    return g.n_t * g.nu_s * g.dT
+
+
+def bubble_window(params, voxel=None, full_set: bool = False) -> tuple[int, int, int]:
+    """Static half-widths (voxels) of the gather window for concrete ``params``.
+
+    Radius: max(v_cap n_t nu_s dT, safety radius) (or the sensing radius with ``full_set``).
+    Compute it outside jit and pass it as ``window=`` when ``params`` are traced.
+    """
+    g, veh = params.guidance, params.vehicle
+    vox = np.broadcast_to(np.asarray(g.voxel if voxel is None else voxel, dtype=float), (3,))
+    if full_set:
+        R = float(g.sensing_radius)
+    else:
+        mg = float(veh.radius) + 0.5 * float(np.linalg.norm(vox))
+        R = max(float(g.v_cap) * float(_horizon(g)), float(g.safety_radius_factor) * mg)
+    return window_halfwidth(R, vox)
+
+
+def _is_map(src):
+    return hasattr(src, "occupied") and hasattr(src, "explored")
+
+
+def _in_H(dp, v, rho, srad, occ):
+    d2 = dp[0] * dp[0] + dp[1] * dp[1] + dp[2] * dp[2]
+    ahead = dp[0] * v[0] + dp[1] * v[1] + dp[2] * v[2] >= 0.0
+    return occ & (((d2 <= rho * rho * (1 + CELL_TOL)) & ahead) | (d2 <= srad * srad * (1 + CELL_TOL)))
+
+
+def _select_map(src, Oflat, pshape, W, r, v, rho, srad, K):
+    """H from the voxel window: (dp f[3, K], world f[3, K], valid bool[K], n_H)."""
+    occ, dp, o, idx = gather_window(src, Oflat, pshape, W, r)
+    inH = _in_H(dp, v, rho, srad, occ)
+    N = occ.shape[0]
+    Kk = min(K, N)
+    pos, valid, n_H = first_k(inH, Kk)
+    dpk = dp[:, pos]
+    vox = jnp.asarray(src.voxel, dp.dtype)
+    wk = jnp.asarray(src.origin, dp.dtype)[:, None] + (idx[:, None] + o[:, pos]) * vox[:, None]
+    if Kk < K:
+        pad = K - Kk
+        dpk = jnp.concatenate([dpk, jnp.zeros((3, pad), dpk.dtype)], 1)
+        wk = jnp.concatenate([wk, jnp.zeros((3, pad), wk.dtype)], 1)
+        valid = jnp.concatenate([valid, jnp.zeros(pad, bool)])
+    return dpk, wk, valid, n_H
+
+
+def _select_points(src, r, v, rho, srad, K):
+    """H from a padded point list, nearest first (ties by row index)."""
+    pts = jnp.asarray(src.points, r.dtype)
+    mask = jnp.asarray(src.mask, bool)
+    M = pts.shape[0]
+    if M < K:
+        pts = jnp.concatenate([pts, jnp.zeros((K - M, 3), pts.dtype)])
+        mask = jnp.concatenate([mask, jnp.zeros(K - M, bool)])
+    dp = (pts - r).T
+    inH = _in_H(dp, v, rho, srad, mask)
+    n_H = jnp.sum(inH.astype(jnp.int32))
+    d2 = jnp.sum(dp * dp, axis=0)
+    # top_k puts equal keys in index order: ties by (distance, row index)
+    _, sel = jax.lax.top_k(jnp.where(inH, -d2, -jnp.inf), K)
+    return dp[:, sel], pts[sel].T, inH[sel], n_H
+
+
+def _ellipsoid(centre, U, q):
+    Q = (U * q) @ U.T
+    lmin = jnp.min(q)
+    return Ellipsoid(centre, Q, -Q / lmin, -1.0 / lmin)
+
+
+def _quad(q, X):
+    """sum_i q_i X_i^2 over the rows of X f[3, K]."""
+    return q[0] * X[0] * X[0] + q[1] * X[1] * X[1] + q[2] * X[2] * X[2]
+
+
+def _core(src, Oflat, pshape, W, r, v, params, full_set, rule, children, tol, voxel):
+    g, veh = params.guidance, params.vehicle
+    n_az, n_el, K = g.n_az, g.n_el, g.K_H
+    dtype = jnp.result_type(jnp.asarray(r).dtype, jnp.float32)
+    r = jnp.asarray(r, dtype)
+    v = jnp.asarray(v, dtype)
+    finite = jnp.all(jnp.isfinite(r)) & jnp.all(jnp.isfinite(v))
+    r = jnp.where(finite, r, 0.0)
+    v = jnp.where(finite, v, 0.0)
+    R_uav = jnp.asarray(veh.radius, dtype)
+    rs = jnp.asarray(g.sensing_radius, dtype)
+    mg = map_margin(R_uav, voxel).astype(dtype)
+    clear = map_clearance(R_uav, voxel, n_az, n_el).astype(dtype)
+    speed = jnp.sqrt(jnp.sum(v * v))
+    if full_set:
+        rho, srad = rs, rs
+    else:
+        rho = jnp.maximum(jnp.minimum(speed, g.v_cap), g.v_bar) * _horizon(g)
+        srad = g.safety_radius_factor * mg
+    if Oflat is not None:
+        dp, world, hmask, n_H = _select_map(src, Oflat, pshape, W, r, v, rho, srad, K)
+    else:
+        dp, world, hmask, n_H = _select_points(src, r, v, rho, srad, K)
+    dp = dp.astype(dtype)  # [3, K]
+
+    # parent ellipsoid: an LP in the velocity frame
+    U = velocity_frame(v).astype(dtype)
+    hl = U.T @ dp  # [3, K] frame coordinates
+    Wp = hl * hl
+    d2h = Wp[0] + Wp[1] + Wp[2]
+    dmin2 = jnp.min(jnp.where(hmask, d2h, jnp.inf))
+    cvec = jnp.asarray(TRACE_WEIGHTS, dtype)
+    lo = jnp.full(3, 1.0 / (rs * rs), dtype)
+    touching = dmin2 < R_uav * R_uav * (1 - CELL_TOL)
+    hi_p = jnp.maximum(1.0 / (R_uav * R_uav), jnp.where(jnp.isfinite(dmin2), 1.0 / dmin2, 0.0))
+    q, conv_p = lp_active(cvec, Wp, hmask, lo, jnp.full(3, hi_p, dtype))
+    parent = _ellipsoid(r, U, q)
+    thresh = (1.0 + g.mu12) ** 2 * (1 + CELL_TOL)
+    oc = hmask & (_quad(q, hl) <= thresh)
+
+    # children (3.32): centres on the boundary of the parent shrunk by mu11
+    if children:
+        ang = jnp.asarray(children, dtype)
+        dirs = jnp.stack(
+            [jnp.cos(ang[:, 0]) * jnp.cos(ang[:, 1]), jnp.sin(ang[:, 0]) * jnp.cos(ang[:, 1]), jnp.sin(ang[:, 1])], -1
+        )
+        cl = (dirs @ U) / jnp.sqrt(q) / jnp.sqrt(g.mu11)  # [L, 3] frame coordinates
+
+        def child(c_l):
+            X = hl - c_l[:, None]
+            Wc = X * X
+            dm = jnp.min(jnp.where(hmask, Wc[0] + Wc[1] + Wc[2], jnp.inf))
+            hi = jnp.maximum(2.0 * lo[0], jnp.where(jnp.isfinite(dm), 4.0 / dm, 0.0))
+            qc, conv = lp_active(cvec, Wc, hmask, lo, jnp.full(3, hi, dtype))
+            return qc, conv, hmask & (_quad(qc, X) <= thresh)
+
+        qcs, conv_c, occ_c = jax.vmap(child)(cl)
+        oc = oc | jnp.any(occ_c, axis=0)
+        centres = r + cl @ U.T
+        kids = jax.vmap(lambda c, qq: _ellipsoid(c, U, qq))(centres, qcs)
+        converged = conv_p & jnp.all(conv_c)
+    else:
+        kids = None
+        converged = conv_p
+    if full_set:
+        oc = hmask
+
+    # offsets per pyramid (3.26), erratum 6
+    F = axes(n_az, n_el, dtype)
+    n_p = n_az * n_el
+    cell = pyramid_cell_soa(dp[0], dp[1], dp[2], n_az, n_el)
+    onehot = (jnp.arange(n_p)[:, None] == cell[None, :]) & oc[None, :]  # [n_p, K]
+    proj = jnp.sum(F.T[:, cell] * dp, axis=0)
+    pmat = jnp.where(onehot, proj[None, :], jnp.inf)
+    mn = jnp.min(pmat, axis=1)
+    if rule == "chapter":
+        arg = jnp.argmin(pmat, axis=1)  # p_s of (3.27)
+        nonempty = jnp.isfinite(mn)
+        cross = F @ dp[:, arg]  # [q, s] = F_q . (p_s - r)
+        cross = jnp.where(nonempty[None, :] & ~jnp.eye(n_p, dtype=bool), cross, jnp.inf)
+        mn = jnp.minimum(mn, jnp.min(cross, axis=1))
+    Fr = F @ r
+    f = Fr + jnp.where(jnp.isfinite(mn), mn - mg, rs)
+
+    dist_oc = jnp.sqrt(jnp.min(jnp.where(oc, d2h, jnp.inf)))
+    status = jnp.int32(0)
+    status |= jnp.where(n_H > K, jnp.int32(Status.H_TRUNCATED), 0)
+    status |= jnp.where(dist_oc < clear, jnp.int32(Status.BELOW_CLEARANCE), 0)
+    status |= jnp.where(jnp.max(Fr - f) > tol, jnp.int32(Status.START_OUTSIDE_POLYTOPE), 0)
+    status |= jnp.where(touching, jnp.int32(Status.PRIMAL_INFEASIBLE), 0)
+    status |= jnp.where(converged, 0, jnp.int32(Status.MAX_ITERATIONS))
+    status |= jnp.where(finite, 0, jnp.int32(Status.NONFINITE_INPUT))
+    info = BubbleInfo(parent, kids, world.T.astype(dtype), dp.T, hmask, oc, n_H.astype(jnp.int32), U)
+    return Polytope(F, f, jnp.ones(n_p, bool), status, info)
+
+
+_core_jit = jax.jit(_core, static_argnames=("pshape", "W", "full_set", "rule", "children", "tol"))
+
+
+def _check(src, r, v, params, rule, children):
+    if rule not in RULES:
+        raise ValueError(f"rule must be one of {RULES}, got {rule!r}")
+    for name, x in (("r", r), ("v", v)):
+        if np.shape(x)[-1:] != (3,):
+            raise ValueError(f"{name} must have shape (3,) (world frame, m or m/s), got {np.shape(x)}")
+    for c in children:
+        if len(c) != 2:
+            raise ValueError(f"children must be (gamma_l, eta_l) pairs (rad), got {c!r}")
+    g = params.guidance
+    conc = [x for x in (g.mu11, g.mu12, g.sensing_radius, params.vehicle.radius) if not isinstance(x, jax.core.Tracer)]
+    if len(conc) == 4:
+        if not float(g.mu11) > 1:
+            raise ValueError(f"parameter mu11 = {g.mu11} must be > 1 (parent-ellipsoid shrink)")
+        if not float(g.mu12) > 0:
+            raise ValueError(f"parameter mu12 = {g.mu12} must be > 0 (O_c inflation)")
+        if not float(g.sensing_radius) > float(params.vehicle.radius):
+            raise ValueError(
+                f"sensing_radius = {g.sensing_radius} m must exceed the UAV radius {params.vehicle.radius} m"
+            )
+    if not isinstance(src, ObstaclePoints) and not _is_map(src):
+        raise ValueError("map_or_points must be a VoxelMap (occupied, explored, origin, voxel) or ObstaclePoints")
+
+
+def _concrete(*xs):
+    return not any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(xs))
+
+
+def bubble_bath(
+    map_or_points,
+    r,
+    v,
+    params,
+    *,
+    full_set: bool = False,
+    rule: str = "pyramid",
+    children=DEFAULT_CHILDREN,
+    window=None,
+    tol: float = 1e-9,
+    throw: bool = True,
+) -> Polytope:
+    """Bubble Bath polytope F x <= f around the UAV at r (3.24)-(3.33); see the module docstring.
+
+    Pure and jit/vmap-able (``jax.vmap(bubble_bath, (None, 0, 0, None))`` over the poses of a
+    path; or :func:`bubble_bath_path`, which pads the map once).
+
+    Args:
+        map_or_points: a ``jaxguide.voxels.VoxelMap`` (O = occupied & explored) or an
+            :class:`ObstaclePoints` padded list.
+        r: f[3] UAV position (m, world frame).  v: f[3] velocity (m/s).
+        params: :class:`jaxguide.Params` (guidance n_az, n_el, K_H static; mu11, mu12, v_bar,
+            v_cap, sensing_radius, safety_radius_factor, n_t, nu_s, dT; vehicle radius).
+        full_set: O_c = all of O within the sensing radius (no ellipsoids needed; K_H nearest).
+        rule: "pyramid" (erratum 6, default) or "chapter" ((3.26)-(3.27) as printed).
+        children: static tuple of (gamma_l, eta_l) (rad) of the children (3.32).
+        window: static half-widths (voxels) of the gather window; default
+            :func:`bubble_window` (needs concrete params and map voxel; pass it under jit).
+        tol: START_OUTSIDE_POLYTOPE threshold on max_q (F_q . r - f_q) (m).
+        throw: with concrete inputs, raise ``ValueError`` when the UAV touches an obstacle
+            (a point of H within the UAV radius) or the input is not finite.
+
+    Returns:
+        :class:`Polytope` with n_p = n_az n_el planes (plane_mask all True), status bits and a
+        :class:`BubbleInfo`.
+
+    Raises:
+        ValueError: bad shapes, options or parameter ranges; touching obstacle (``throw``).
+    """
+    _check(map_or_points, r, v, params, rule, children)
+    children = tuple(tuple(float(a) for a in c) for c in children)
+    if _is_map(map_or_points):
+        voxel = jnp.asarray(map_or_points.voxel)
+        if window is None:
+            if not _concrete(map_or_points.voxel, params):
+                raise ValueError("window= is required when params or the map's voxel are traced: "
+                                 "pass window=bubble_window(params, voxel, full_set) computed outside jit")
+            window = bubble_window(params, np.asarray(map_or_points.voxel), full_set)
+        W = tuple(int(w) for w in window)
+        Oflat, pshape = pad_obstacles(map_or_points, W)
+    else:
+        voxel = jnp.broadcast_to(jnp.asarray(params.guidance.voxel), (3,))
+        W, Oflat, pshape = None, None, None
+    out = _core_jit(map_or_points, Oflat, pshape, W, r, v, params, full_set, rule, children, float(tol), voxel)
+    if throw and _concrete(map_or_points, r, v, params):
+        st = int(out.status)
+        if st & int(Status.NONFINITE_INPUT):
+            raise ValueError(f"r and v must be finite, got r={np.asarray(r)}, v={np.asarray(v)}")
+        if st & int(Status.PRIMAL_INFEASIBLE):
+            raise ValueError(
+                f"the UAV at r={np.asarray(r)} touches an obstacle: a point of O lies within the UAV radius "
+                f"{params.vehicle.radius} m (allowed: every obstacle point farther than the radius)"
+            )
+    return out
+
+
+def bubble_bath_path(map_or_points, rs, vs, params, *, window=None, **kw) -> Polytope:
+    """Bubble Bath at every pose of a path: rs, vs f[L, 3] -> Polytope with a leading axis L.
+
+    The map is padded once and the per-pose work is vmapped; jit it with ``params`` and the
+    options closed over or static.  Accepts the keyword options of :func:`bubble_bath`.
+    """
+    kw.setdefault("throw", False)
+    if _is_map(map_or_points) and window is None:
+        window = bubble_window(params, np.asarray(map_or_points.voxel), kw.get("full_set", False))
+    rule = kw.get("rule", "pyramid")
+    children = tuple(tuple(float(a) for a in c) for c in kw.get("children", DEFAULT_CHILDREN))
+    _check(map_or_points, rs[0], vs[0], params, rule, children)
+    if _is_map(map_or_points):
+        W = tuple(int(w) for w in window)
+        Oflat, pshape = pad_obstacles(map_or_points, W)
+        voxel = jnp.asarray(map_or_points.voxel)
+    else:
+        W, Oflat, pshape = None, None, None
+        voxel = jnp.broadcast_to(jnp.asarray(params.guidance.voxel), (3,))
+    full_set = kw.get("full_set", False)
+    tol = kw.get("tol", 1e-9)
+    return jax.vmap(
+        lambda r, v: _core(map_or_points, Oflat, pshape, W, r, v, params, full_set, rule, children, tol, voxel)
+    )(rs, vs)

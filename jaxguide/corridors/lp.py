@@ -1,0 +1,167 @@
+"""A fixed-iteration primal-dual interior-point method for tiny LPs (3 unknowns), in JAX.
+
+Problem (one instance; ``vmap`` batches)::
+
+    minimize    c^T x            x in R^n (n = 3 here)
+    subject to  G x >= h         (m rows; masked rows are dropped)
+
+Mehrotra predictor-corrector on the slack form G x - s = h, s >= 0, with dual z >= 0.  Each Newton
+system reduces to the 3 x 3 normal matrix G^T diag(z / s) G, so one iteration costs O(m).
+The loop has a fixed length (``lax.fori_loop``): a batch needs no freezing to agree with single
+instances, and the function is jit- and vmap-friendly.  The caller guarantees a non-empty, bounded
+feasible set (Bubble Bath always passes box bounds that contain a feasible point).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+__all__ = ["lp_ipm", "lp_active"]
+
+
+def _max_step(v, dv):
+    """Largest a in (0, 1] with v + a dv >= 0 (v > 0)."""
+    ratio = jnp.where(dv < 0, -v / jnp.where(dv < 0, dv, -1.0), jnp.inf)
+    return jnp.minimum(1.0, jnp.min(ratio))
+
+
+def _solve3(M, b):
+    """Closed-form symmetric 3x3 solve (adjugate) from the 6 entries M = (m00, m01, m02, m11, m12, m22)."""
+    a, b_, c, d, e, f = M
+    A00 = d * f - e * e
+    A01 = c * e - b_ * f
+    A02 = b_ * e - c * d
+    A11 = a * f - c * c
+    A12 = b_ * c - a * e
+    A22 = a * d - b_ * b_
+    det = a * A00 + b_ * A01 + c * A02
+    return (
+        (A00 * b[0] + A01 * b[1] + A02 * b[2]) / det,
+        (A01 * b[0] + A11 * b[1] + A12 * b[2]) / det,
+        (A02 * b[0] + A12 * b[1] + A22 * b[2]) / det,
+    )
+
+
+def lp_ipm(c, Gt, h, mask, iters: int = 14):
+    """Solve min c^T x s.t. G x >= h (x in R^3) on the rows where ``mask`` holds.
+
+    Args:
+        c: f[3], cost.
+        Gt: f[3, m], the constraint rows as columns (structure of arrays: every operation runs
+            along m, which vectorizes under ``vmap``).
+        h: f[m], right-hand sides.
+        mask: bool[m], rows that exist (False rows are replaced by 0 >= -1, which never binds).
+        iters: static iteration count (14 reaches ~1e-15 relative error on Bubble Bath's LPs of
+            ~16 rows; checked against HiGHS in the tests).
+
+    Returns:
+        (x f[3], gap f[]) where gap = s^T z / m is the final complementarity (~0 at the optimum).
+    """
+    dtype = jnp.result_type(c, Gt, h)
+    Gt = jnp.where(mask[None, :], Gt, 0.0).astype(dtype)
+    h = jnp.where(mask, h, -1.0).astype(dtype)
+    # scale rows to unit norm so slacks and duals are comparable across rows
+    nrm = jnp.sqrt(Gt[0] ** 2 + Gt[1] ** 2 + Gt[2] ** 2)
+    sc = jnp.where(nrm > 0, 1.0 / jnp.where(nrm > 0, nrm, 1.0), 1.0)
+    g0, g1, g2 = Gt[0] * sc, Gt[1] * sc, Gt[2] * sc
+    h = h * sc
+    w = mask.astype(dtype)
+    nm = jnp.maximum(jnp.sum(w), 1.0)
+    m = h.shape[0]
+    x = (jnp.zeros((), dtype),) * 3
+    s = jnp.maximum(-h, 1.0)
+    z = jnp.ones(m, dtype)
+
+    def Gx(x):
+        return g0 * x[0] + g1 * x[1] + g2 * x[2]
+
+    def GTy(y):
+        return (jnp.sum(g0 * y), jnp.sum(g1 * y), jnp.sum(g2 * y))
+
+    def body(_, st):
+        x0, x1, x2, s, z = st
+        x = (x0, x1, x2)
+        gz = GTy(z)
+        rd = (c[0] - gz[0], c[1] - gz[1], c[2] - gz[2])
+        rp = Gx(x) - s - h
+        mu = jnp.sum(w * s * z) / nm
+        d = z / s
+        dg0, dg1, dg2 = d * g0, d * g1, d * g2
+        tr = jnp.sum(dg0 * g0) + jnp.sum(dg1 * g1) + jnp.sum(dg2 * g2)
+        reg = 1e-14 * tr
+        M = (jnp.sum(dg0 * g0) + reg, jnp.sum(dg0 * g1), jnp.sum(dg0 * g2),
+             jnp.sum(dg1 * g1) + reg, jnp.sum(dg1 * g2), jnp.sum(dg2 * g2) + reg)
+
+        def direction(rc):
+            # Z ds + S dz = rc, ds = G dx + rp, G^T dz = rd  ->  M dx = G^T (rc / s - d rp) - rd
+            t = GTy(rc / s - d * rp)
+            dx = _solve3(M, (t[0] - rd[0], t[1] - rd[1], t[2] - rd[2]))
+            ds = Gx(dx) + rp
+            dz = (rc - z * ds) / s
+            return dx, ds, dz
+
+        _, dsa, dza = direction(-s * z)
+        ap, ad = _max_step(s, dsa), _max_step(z, dza)
+        mu_aff = jnp.sum(w * (s + ap * dsa) * (z + ad * dza)) / nm
+        sigma = jnp.clip((mu_aff / jnp.maximum(mu, 1e-300)) ** 3, 0.0, 1.0)
+        dx, ds, dz = direction(-s * z - dsa * dza + sigma * mu)
+        ap = 0.99 * _max_step(s, ds)
+        ad = 0.99 * _max_step(z, dz)
+        s_new = jnp.maximum(s + ap * ds, 1e-300)
+        z_new = jnp.maximum(z + ad * dz, 1e-300)
+        return x0 + ap * dx[0], x1 + ap * dx[1], x2 + ap * dx[2], s_new, z_new
+
+    x0, x1, x2, s, z = jax.lax.fori_loop(0, iters, body, (*x, s, z))
+    gap = jnp.sum(w * s * z) / nm
+    return jnp.stack([x0, x1, x2]), gap
+
+
+def lp_active(c, Wt, wmask, lo, hi, init: int = 4, rounds: int = 6, iters: int = 14):
+    """min c^T q s.t. Wt^T q >= 1 (columns where ``wmask``), lo <= q <= hi: an active-set LP.
+
+    A 3-unknown LP has at most 3 binding rows.  The working set starts with the first ``init``
+    valid rows (the caller orders rows nearest first) and each round adds the most violated row
+    under the current optimum, then re-solves the restricted LP with :func:`lp_ipm`.  The
+    restricted optimum is the full optimum as soon as it violates no row; ``converged`` says
+    whether that held after the last (static) round.  Rows are columns of ``Wt`` f[3, K]
+    (structure of arrays: the margin pass over K vectorizes).
+
+    Returns:
+        (q f[3], converged bool): converged iff min over valid rows of Wt^T q - 1 >= -1e-9.
+    """
+    K = Wt.shape[1]
+    S = min(init, K)
+    dtype = Wt.dtype
+    eye = jnp.eye(3, dtype=dtype)
+    Gb = jnp.concatenate([eye, -eye])
+    hb = jnp.concatenate([lo, -hi]).astype(dtype)
+    n_rows = S + rounds
+
+    def margins(q):
+        m = q[0] * Wt[0] + q[1] * Wt[1] + q[2] * Wt[2] - 1.0
+        return jnp.where(wmask, m, jnp.inf)
+
+    def solve(rows, rmask):
+        G = jnp.concatenate([Wt[:, rows], Gb.T], axis=1)
+        h = jnp.concatenate([jnp.ones(n_rows, dtype), hb])
+        m = jnp.concatenate([rmask, jnp.ones(6, bool)])
+        return lp_ipm(c, G, h, m, iters)[0]
+
+    rows = jnp.zeros(n_rows, jnp.int32).at[:S].set(jnp.arange(S, dtype=jnp.int32))
+    rmask = jnp.zeros(n_rows, bool).at[:S].set(wmask[:S])
+    q = solve(rows, rmask)
+
+    def one_round(carry, t):
+        q, rows, rmask = carry
+        m = margins(q)
+        j = jnp.argmin(m).astype(jnp.int32)
+        add = m[j] < -1e-12
+        rows = rows.at[S + t].set(j)
+        rmask = rmask.at[S + t].set(add)
+        q = jnp.where(add, solve(rows, rmask), q)
+        return (q, rows, rmask), None
+
+    (q, _, _), _ = jax.lax.scan(one_round, (q, rows, rmask), jnp.arange(rounds))
+    converged = jnp.min(margins(q)) >= -1e-9
+    return q, converged

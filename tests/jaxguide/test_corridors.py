@@ -1,0 +1,336 @@
+"""Tests of jaxguide.corridors: Bubble Bath against the NumPy reference, geometric guarantees,
+status bits, the LP solver, box_polytope and the MDCA / SFC baselines."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from scipy.optimize import linprog
+
+from jaxguide import TACTICAL, Status
+from jaxguide.corridors import (
+    ObstaclePoints,
+    box_polytope,
+    bubble_bath,
+    bubble_bath_path,
+    bubble_window,
+    pyramid_cell,
+)
+from jaxguide.corridors.lp import lp_active
+from jaxguide.pyramids import alpha_max, pyramid_axes
+from jaxguide.reference.corridors_numpy import bubble_bath_np, cell_np
+from jaxguide.voxels import VoxelMap
+
+SHAPE = (12, 12, 10)
+ORIGIN = np.array([0.1, -0.3, 0.0])
+VOX = 0.2
+# small horizon radius so the gather window (and the compile) stays small
+P = TACTICAL.replace(v_cap=0.5, K_H=128)
+W = bubble_window(P, (VOX,) * 3)
+R_UAV = float(P.vehicle.radius)
+MARGIN = R_UAV + 0.5 * math.sqrt(3) * VOX
+HYP = settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+
+
+def _map(occ, exp):
+    return VoxelMap(jnp.asarray(occ), jnp.asarray(exp), jnp.asarray(ORIGIN), jnp.full(3, VOX))
+
+
+@pytest.fixture(scope="session")
+def bb():
+    """Jitted Bubble Bath on the fixed test shape: (occ, exp, r, v) -> Polytope."""
+    return jax.jit(lambda occ, exp, r, v: bubble_bath(_map(occ, exp), r, v, P, window=W, throw=False))
+
+
+def _world(seed, density=0.06):
+    rng = np.random.default_rng(seed)
+    occ = rng.random(SHAPE) < density
+    exp = rng.random(SHAPE) < 0.9
+    return rng, occ, exp
+
+
+def _pose(rng, occ, exp, centred, min_d=0.35):
+    """A random pose at least min_d from every O voxel centre (centred or off-grid), and v."""
+    pts = np.argwhere(occ & exp) * VOX + ORIGIN
+    for _ in range(200):
+        i = rng.integers(1, np.array(SHAPE) - 1)
+        r = ORIGIN + i * VOX + (0.0 if centred else rng.uniform(-0.1, 0.1, 3))
+        if len(pts) == 0 or np.min(np.linalg.norm(pts - r, axis=1)) > min_d:
+            break
+    v = rng.normal(size=3) * 0.4 if rng.random() < 0.7 else np.array([0.4, 0.0, 0.0])
+    return r, v
+
+
+def _frame_diag(e, U):
+    return np.diag(np.asarray(U).T @ np.asarray(e.Q) @ np.asarray(U))
+
+
+# ----------------------------------------------------------------------------------------------
+# box polytope
+
+
+def test_box_polytope():
+    lo, hi = np.array([-1.0, 0.0, 0.5]), np.array([2.0, 3.0, 1.5])
+    box = box_polytope(lo, hi, 32)
+    assert box.F.shape == (32, 3) and box.f.shape == (32,)
+    assert int(box.plane_mask.sum()) == 6 and not bool(box.plane_mask[6:].any())
+    rng = np.random.default_rng(1)
+    x = rng.uniform(-2, 4, (2000, 3))
+    inside = np.all((x >= lo) & (x <= hi), axis=1)
+    np.testing.assert_array_equal(np.asarray(box.contains(x)), inside)
+    # padding rows read 0 <= 1 even without the mask
+    assert np.all(np.asarray(box.F[6:]) == 0) and np.all(np.asarray(box.f[6:]) > 0)
+    with pytest.raises(ValueError, match="n_p"):
+        box_polytope(lo, hi, 5)
+    with pytest.raises(ValueError, match="lo < hi"):
+        box_polytope(hi, lo, 32)
+    # jit: static n_p, traced bounds
+    b2 = jax.jit(box_polytope, static_argnums=2)(lo, hi, 32)
+    np.testing.assert_array_equal(np.asarray(b2.f), np.asarray(box.f))
+
+
+# ----------------------------------------------------------------------------------------------
+# Bubble Bath vs the NumPy reference
+
+
+@HYP
+@given(seed=st.integers(0, 10_000), centred=st.booleans())
+def test_matches_reference(bb, seed, centred):
+    rng, occ, exp = _world(seed)
+    r, v = _pose(rng, occ, exp, centred)
+    out = bb(occ, exp, r, v)
+    ref = bubble_bath_np(_map(occ, exp), r, v, P, window=W)
+    assert int(out.info.n_H) == ref.n_H
+    n = min(ref.n_H, P.guidance.K_H)
+    np.testing.assert_allclose(np.asarray(out.info.points)[:n], ref.H, atol=1e-12)
+    np.testing.assert_allclose(_frame_diag(out.info.parent, out.info.frame), ref.q, rtol=1e-7)
+    # O_c agrees except for points within 1e-6 of the (1 + mu12) threshold
+    np.testing.assert_array_equal(np.asarray(out.info.oc_mask)[:n], ref.oc)
+    np.testing.assert_allclose(np.asarray(out.f), ref.f, atol=1e-9)
+    assert int(out.status) == ref.status
+
+
+@settings(max_examples=6, deadline=None)
+@given(seed=st.integers(0, 10_000))
+def test_chapter_rule_matches_reference(seed):
+    rng, occ, exp = _world(seed)
+    r, v = _pose(rng, occ, exp, True)
+    m = _map(occ, exp)
+    out = bubble_bath(m, r, v, P, window=W, rule="chapter", throw=False)
+    ref = bubble_bath_np(m, r, v, P, window=W, rule="chapter")
+    np.testing.assert_allclose(np.asarray(out.f), ref.f, atol=1e-9)
+    assert int(out.status) == ref.status
+
+
+# ----------------------------------------------------------------------------------------------
+# geometric guarantees
+
+
+@HYP
+@given(seed=st.integers(0, 10_000), centred=st.booleans())
+def test_excludes_O_c_body_clear_and_contains_centre(bb, seed, centred):
+    rng, occ, exp = _world(seed, density=0.04)
+    r, v = _pose(rng, occ, exp, centred, min_d=0.3)
+    out = bb(occ, exp, r, v)
+    F, f = np.asarray(out.F), np.asarray(out.f)
+    oc = np.asarray(out.info.oc_mask)
+    pts = np.asarray(out.info.points)[oc]
+    # every point of O_c lies beyond some plane (its pyramid's) by at least the margin
+    if len(pts):
+        assert np.all(np.max(pts @ F.T - f, axis=1) >= MARGIN - 1e-9)
+    # the UAV body at every allowed centre stays clear of every O_c voxel box (sampling)
+    x = r + rng.uniform(-1.5, 1.5, (4000, 3))
+    x = x[np.all(x @ F.T <= f, axis=1)]
+    assert len(x) > 0 or int(out.status) & Status.BELOW_CLEARANCE  # may be empty only that close
+    for p in pts if len(x) else []:
+        dbox = np.linalg.norm(np.maximum(np.abs(x - p) - VOX / 2, 0.0), axis=1)
+        assert dbox.min() >= R_UAV - 1e-9
+    # containment vs clearance
+    clear = MARGIN / math.cos(alpha_max(8, 4))
+    d_oc = np.min(np.linalg.norm(pts - r, axis=1)) if len(pts) else np.inf
+    st_ = int(out.status)
+    if d_oc > clear:
+        assert np.all(F @ r < f)
+        assert not st_ & Status.BELOW_CLEARANCE and not st_ & Status.START_OUTSIDE_POLYTOPE
+    else:
+        assert st_ & Status.BELOW_CLEARANCE
+    assert bool(st_ & Status.START_OUTSIDE_POLYTOPE) == bool(np.max(F @ r - f) > 1e-9)
+
+
+@settings(max_examples=8, deadline=None)
+@given(seed=st.integers(0, 10_000))
+def test_full_set_excludes_every_point_within_sensing_radius(seed):
+    p = P.replace(sensing_radius=1.5)
+    w = bubble_window(p, (VOX,) * 3, full_set=True)
+    rng, occ, exp = _world(seed, density=0.02)
+    r, v = _pose(rng, occ, exp, bool(seed % 2))
+    out = bubble_bath(_map(occ, exp), r, v, p, window=w, full_set=True, throw=False)
+    assert not int(out.status) & Status.H_TRUNCATED
+    pts = np.argwhere(occ & exp) * VOX + ORIGIN
+    near = pts[np.linalg.norm(pts - r, axis=1) <= 1.5]
+    assert int(out.info.n_H) == len(near)
+    F, f = np.asarray(out.F), np.asarray(out.f)
+    assert np.all(np.max(near @ F.T - f, axis=1) >= MARGIN - 1e-9)
+
+
+@HYP
+@given(seed=st.integers(0, 10_000), centred=st.booleans())
+def test_parent_and_children_ellipsoids(bb, seed, centred):
+    rng, occ, exp = _world(seed)
+    r, v = _pose(rng, occ, exp, centred)
+    out = bb(occ, exp, r, v)
+    info = out.info
+    Q, Pm, c = np.asarray(info.parent.Q), np.asarray(info.parent.P), float(info.parent.c)
+    ev = np.linalg.eigvalsh(Q)
+    rs = float(P.guidance.sensing_radius)
+    assert ev.max() <= 1 / R_UAV**2 * (1 + 1e-9)  # contains the UAV's ball
+    assert ev.min() >= 1 / rs**2 * (1 - 1e-9)
+    assert np.linalg.eigvalsh(Pm + np.eye(3)).max() <= 1e-9 and c < 0
+    np.testing.assert_allclose(Pm / c, Q, rtol=1e-12, atol=1e-14)
+    h = np.asarray(info.offsets)[np.asarray(info.h_mask)]
+    if len(h):
+        assert np.einsum("ij,jk,ik->i", h, Q, h).min() >= 1 - 1e-9  # excludes H
+    mu11 = float(P.guidance.mu11)
+    for cen, Qc in zip(np.asarray(info.children.centre), np.asarray(info.children.Q), strict=True):
+        d = cen - r
+        np.testing.assert_allclose(d @ Q @ d, 1 / mu11, rtol=1e-9)  # on the shrunk boundary
+        hw = np.asarray(info.points)[np.asarray(info.h_mask)] - cen
+        if len(hw):
+            assert np.einsum("ij,jk,ik->i", hw, Qc, hw).min() >= 1 - 1e-9
+        assert np.linalg.eigvalsh(Qc).min() >= 1 / rs**2 * (1 - 1e-9)
+
+
+def test_empty_world_offsets_are_sensing_radius(bb):
+    occ = np.zeros(SHAPE, bool)
+    r = ORIGIN + np.array([5, 5, 5]) * VOX + 0.03
+    out = bb(occ, occ, r, np.array([0.3, 0.1, 0.0]))
+    F = pyramid_axes(8, 4)
+    np.testing.assert_allclose(np.asarray(out.f), F @ r + P.guidance.sensing_radius, atol=1e-12)
+    assert int(out.status) == 0 and int(out.info.n_H) == 0
+    # unexplored occupied voxels are free (Remark 3.1)
+    out2 = bb(np.ones(SHAPE, bool), occ, r, np.array([0.3, 0.1, 0.0]))
+    np.testing.assert_allclose(np.asarray(out2.f), np.asarray(out.f), atol=0)
+
+
+def test_touching_obstacle_raises_or_sets_status(bb):
+    occ = np.zeros(SHAPE, bool)
+    occ[6, 6, 5] = True
+    exp = np.ones(SHAPE, bool)
+    r = ORIGIN + np.array([6, 6, 5]) * VOX + np.array([0.15, 0.0, 0.0])
+    with pytest.raises(ValueError, match="touches an obstacle"):
+        bubble_bath(_map(occ, exp), r, np.zeros(3), P, window=W)
+    out = bb(occ, exp, r, np.zeros(3))
+    st_ = int(out.status)
+    assert st_ & Status.PRIMAL_INFEASIBLE and st_ & Status.BELOW_CLEARANCE and st_ & Status.START_OUTSIDE_POLYTOPE
+
+
+def test_nonfinite_input_sets_status(bb):
+    occ = np.zeros(SHAPE, bool)
+    out = bb(occ, occ, np.array([np.nan, 0.0, 0.0]), np.zeros(3))
+    assert int(out.status) & Status.NONFINITE_INPUT
+    assert np.all(np.isfinite(np.asarray(out.f)))
+    with pytest.raises(ValueError, match="finite"):
+        bubble_bath(_map(occ, occ), np.array([np.nan, 0.0, 0.0]), np.zeros(3), P, window=W)
+
+
+def test_truncation_keeps_the_nearest_by_rank():
+    p = P.replace(K_H=16)
+    rng, occ, exp = _world(3, density=0.2)
+    r, v = _pose(rng, occ, exp, True, min_d=0.3)
+    m = _map(occ, exp)
+    out = bubble_bath(m, r, v, p, window=W, throw=False)
+    ref = bubble_bath_np(m, r, v, p, window=W)
+    assert ref.n_H > 16 and int(out.status) & Status.H_TRUNCATED
+    np.testing.assert_allclose(np.asarray(out.info.points), ref.H, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(out.f), ref.f, atol=1e-9)
+    assert int(out.status) == ref.status
+
+
+def test_path_vmap_equals_single_calls_and_points_input(bb):
+    rng, occ, exp = _world(11)
+    poses = [_pose(rng, occ, exp, i % 2 == 0) for i in range(6)]
+    rs = np.array([p_[0] for p_ in poses])
+    vs = np.array([p_[1] for p_ in poses])
+    m = _map(occ, exp)
+    path = jax.jit(lambda m, rs, vs: bubble_bath_path(m, rs, vs, P, window=W))(m, rs, vs)
+    pts = np.argwhere(occ & exp) * VOX + ORIGIN
+    op = ObstaclePoints(jnp.asarray(pts), jnp.ones(len(pts), bool))
+    for k in range(len(rs)):
+        one = bb(occ, exp, rs[k], vs[k])
+        np.testing.assert_allclose(np.asarray(path.f[k]), np.asarray(one.f), atol=1e-12)
+        assert int(path.status[k]) == int(one.status)
+        if not int(one.status) & Status.H_TRUNCATED:
+            viap = bubble_bath(op, rs[k], vs[k], P, throw=False)
+            np.testing.assert_allclose(np.asarray(viap.f), np.asarray(one.f), atol=1e-9)
+
+
+def test_no_recompile_on_second_call(bb):
+    rng, occ, exp = _world(5)
+    r, v = _pose(rng, occ, exp, True)
+    bb(occ, exp, r, v)
+    n = bb._cache_size()
+    rng, occ, exp = _world(6)
+    r, v = _pose(rng, occ, exp, False)
+    bb(occ, exp, r, v)
+    assert bb._cache_size() == n
+
+
+def test_float32_runs():
+    rng, occ, exp = _world(8)
+    r, v = _pose(rng, occ, exp, False)
+    m = VoxelMap(jnp.asarray(occ), jnp.asarray(exp), jnp.asarray(ORIGIN, jnp.float32), jnp.full(3, VOX, jnp.float32))
+    out = bubble_bath(m, jnp.asarray(r, jnp.float32), jnp.asarray(v, jnp.float32), P, window=W, throw=False)
+    ref = bubble_bath(_map(occ, exp), r, v, P, window=W, throw=False)
+    assert out.f.dtype == jnp.float32
+    np.testing.assert_allclose(np.asarray(out.f), np.asarray(ref.f), atol=2e-4)
+
+
+def test_bad_inputs():
+    occ = np.zeros(SHAPE, bool)
+    m = _map(occ, occ)
+    with pytest.raises(ValueError, match="rule"):
+        bubble_bath(m, np.zeros(3), np.zeros(3), P, window=W, rule="nope")
+    with pytest.raises(ValueError, match="shape"):
+        bubble_bath(m, np.zeros(2), np.zeros(3), P, window=W)
+    with pytest.raises(ValueError, match="mu11"):
+        bubble_bath(m, np.zeros(3), np.zeros(3), P.replace(mu11=1.0), window=W)
+    with pytest.raises(ValueError, match="window"):
+        jax.jit(lambda p: bubble_bath(m, np.zeros(3), np.zeros(3), p))(P)
+
+
+# ----------------------------------------------------------------------------------------------
+# pieces
+
+
+def test_pyramid_cells_on_edges_agree_and_axes_map_to_own_cell():
+    o = np.stack(np.meshgrid(*[np.arange(-6, 7)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    o = o[np.any(o != 0, axis=1)].astype(float) * VOX
+    for n_az, n_el in ((8, 4), (6, 3), (4, 2)):
+        np.testing.assert_array_equal(np.asarray(pyramid_cell(jnp.asarray(o), n_az, n_el)), cell_np(o, n_az, n_el))
+        ax = pyramid_axes(n_az, n_el)
+        np.testing.assert_array_equal(np.asarray(pyramid_cell(jnp.asarray(ax), n_az, n_el)), np.arange(len(ax)))
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 10_000), n=st.integers(0, 40))
+def test_lp_active_matches_highs(seed, n):
+    rng = np.random.default_rng(seed)
+    K = 48
+    pts = rng.normal(size=(K, 3))
+    pts *= rng.uniform(0.35, 3.0, (K, 1)) / np.linalg.norm(pts, axis=1, keepdims=True)
+    pts = pts[np.argsort(np.linalg.norm(pts, axis=1))]
+    Wt = (pts**2).T
+    mask = np.arange(K) < n
+    lo, hi = np.full(3, 1 / 25), np.full(3, 1 / 0.09)
+    c = np.array([1.002, 1.001, 1.0])
+    q, conv = jax.jit(lp_active)(c, Wt, mask, lo, hi)
+    res = linprog(c, A_ub=-Wt.T[mask] if n else None, b_ub=-np.ones(n) if n else None,
+                  bounds=list(zip(lo, hi, strict=True)), method="highs")
+    if bool(conv):
+        np.testing.assert_allclose(np.asarray(q), res.x, rtol=1e-7)
+    else:  # not converged: must be flagged with a violated row, never silently wrong
+        assert np.min(Wt.T[mask] @ np.asarray(q)) < 1 - 1e-9
