@@ -61,6 +61,7 @@ __all__ = [
     "select_goal",
     "greedy_reachable",
     "check_mus",
+    "flat",
 ]
 
 _TIE = 1e-9  # distances equal within this (m) are ties
@@ -133,8 +134,10 @@ def node_boxes(shape, depth: int):
     return out
 
 
-def _offsets(depth):
-    return [sum(8**l for l in range(L)) for L in range(depth + 2)]
+def flat(levels):
+    """Concatenate per-level node arrays [..., 2^L, 2^L, 2^L] into the flat table order [..., N]."""
+    xs = [jnp.asarray(a) for a in levels]
+    return jnp.concatenate([a.reshape(a.shape[:-3] + (-1,)) for a in xs], axis=-1)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -145,10 +148,14 @@ def _offsets(depth):
                    meta_fields=["shape", "depth"])
 @dataclass(frozen=True)
 class CountTable:
-    """Counts of every octree node of levels 0..depth (flat, level-major, C order per level).
+    """Counts of every octree node of levels 0..depth.
+
+    Per-level tuples (no concatenation in the hot path: XLA:CPU's fused concatenate was the
+    slowest step); :func:`flat` gives the flat node-table order (level-major, C order per level).
 
     Attributes:
-        n, n_explored, n_O: int32[N] voxels, explored voxels and O voxels per node.
+        n, n_explored, n_O: tuples over L of int32[2^L, 2^L, 2^L]: voxels, explored voxels and O
+            voxels per node.
         voxel: f[3] voxel edges (m).
         shape: static grid shape; depth: static D.
     """
@@ -169,25 +176,30 @@ def _sat_on_cuts(A, cuts):
     on the much smaller cut grid.
     """
     S = A
+    shape = A.shape
     for a in range(3):
-        # associative_scan: several times faster than jnp.cumsum on XLA:CPU
+        # the narrowest integer type that holds the partial sums (int16 scans vectorize twice as
+        # wide); associative_scan is several times faster than jnp.cumsum on XLA:CPU
+        bound = int(np.prod(shape[: a + 1]))
+        S = S.astype(jnp.int16 if bound < 2**15 else jnp.int32)
         S = jax.lax.associative_scan(jnp.add, S, axis=a)
         pad = [(0, 0)] * 3
         pad[a] = (1, 0)
         S = jnp.pad(S, pad)
         S = jnp.take(S, jnp.asarray(cuts[a], jnp.int32), axis=a)
-    return S
+    return S.astype(jnp.int32)
 
 
 def _level_counts(S, depth):
+    """Per-level node counts (tuple of int32[2^L, 2^L, 2^L]) from a cut-grid SAT."""
     out = []
     for L in range(depth + 1):
         s = 1 << (depth - L)
         T = S[::s, ::s, ::s]
         c = (T[1:, 1:, 1:] - T[:-1, 1:, 1:] - T[1:, :-1, 1:] - T[1:, 1:, :-1]
              + T[:-1, :-1, 1:] + T[:-1, 1:, :-1] + T[1:, :-1, :-1] - T[:-1, :-1, :-1])
-        out.append(c.reshape(-1))
-    return jnp.concatenate(out)
+        out.append(c)
+    return tuple(out)
 
 
 def _lengths(shape, depth, L):
@@ -204,15 +216,15 @@ def counts_table(m: VoxelMap, depth: int) -> CountTable:
     """
     shape = tuple(int(s) for s in m.occupied.shape)
     cuts = [_cuts(n, depth)[depth] for n in shape]
-    E = jnp.asarray(m.explored).astype(jnp.int32)
-    O = jnp.logical_and(m.occupied, m.explored).astype(jnp.int32)
+    E = jnp.asarray(m.explored)
+    O = jnp.logical_and(m.occupied, m.explored)
     ne = _level_counts(_sat_on_cuts(E, cuts), depth)
     no = _level_counts(_sat_on_cuts(O, cuts), depth)
-    ns = []
+    n = []
     for L in range(depth + 1):
         lx, ly, lz = _lengths(shape, depth, L)
-        ns.append((lx[:, None, None] * ly[None, :, None] * lz[None, None, :]).reshape(-1))
-    n = jnp.asarray(np.concatenate(ns).astype(np.int32))
+        n.append(jnp.asarray(lx[:, None, None] * ly[None, :, None] * lz[None, None, :]))
+    n = tuple(n)
     voxel = jnp.asarray(m.voxel)
     return CountTable(n, ne, no, voxel, shape, depth)
 
@@ -225,7 +237,8 @@ class Partition(NamedTuple):
     """Result of the octree partition.
 
     Attributes:
-        leaf: bool[N], node is a partition (see :func:`node_boxes` for the boxes).
+        leaf: tuple over L of bool[2^L, 2^L, 2^L], node is a partition (:func:`flat` gives bool[N]
+            in the order of :func:`node_boxes`).
         n_partitions: int32.
         truncated: bool, a live node at the static depth would still have divided.
         counts: the :class:`CountTable` it was computed from (None from
@@ -257,23 +270,20 @@ def leaves_from_counts(table: CountTable, mu1, mu3, mu4, mu5) -> Partition:
         :class:`Partition` with ``counts=None``.
     """
     D = table.depth
-    off = _offsets(D)
     ft = jnp.result_type(jnp.asarray(mu1).dtype, jnp.float32)
     t = jnp.ceil(2.0 * jnp.asarray(mu3, ft) / jnp.asarray(table.voxel, ft) - 1e-9)
     live = jnp.ones((1, 1, 1), bool)
     leaves = []
     truncated = jnp.bool_(False)
     for L in range(D + 1):
-        k = 1 << L
-        sl = slice(off[L], off[L + 1])
-        n = table.n[sl].reshape(k, k, k).astype(ft)
-        ne = table.n_explored[sl].reshape(k, k, k).astype(ft)
-        no = table.n_O[sl].reshape(k, k, k).astype(ft)
-        exist = n > 0
-        ratio = ne < mu1 * n
+        exist = table.n[L] > 0
         if L == D and D >= depth_for(table.shape):
-            leaves.append((live & exist).reshape(-1))  # no node of this level can divide
+            leaves.append(live & exist)  # no node of this level can divide
             break
+        n = table.n[L].astype(ft)
+        ne = table.n_explored[L].astype(ft)
+        no = table.n_O[L].astype(ft)
+        ratio = ne < mu1 * n
         if L == 0:
             div = exist & ratio
         else:
@@ -286,9 +296,9 @@ def leaves_from_counts(table: CountTable, mu1, mu3, mu4, mu5) -> Partition:
         else:
             leaf = live & exist & ~div
             live = _upsample(live & div)
-        leaves.append(leaf.reshape(-1))
-    leaf = jnp.concatenate(leaves)
-    return Partition(leaf, jnp.sum(leaf, dtype=jnp.int32), truncated, None)
+        leaves.append(leaf)
+    n_parts = sum(jnp.sum(lf, dtype=jnp.int32) for lf in leaves)
+    return Partition(tuple(leaves), n_parts, truncated, None)
 
 
 def check_mus(mu1=None, mu3=None, mu4=None, mu5=None, voxel=None, mu2=None):
@@ -360,10 +370,11 @@ def partition_boxes(p: Partition, shape=None, depth=None):
     shape = t.shape if shape is None else shape
     depth = t.depth if depth is None else depth
     lo, hi, lev = node_boxes(tuple(shape), depth)
-    idx = np.flatnonzero(np.asarray(p.leaf))
+    idx = np.flatnonzero(np.asarray(flat(p.leaf)))
     out = dict(index=idx, lo=lo[idx], hi=hi[idx], level=lev[idx])
     if t is not None:
-        out.update(n=np.asarray(t.n)[idx], n_explored=np.asarray(t.n_explored)[idx], n_O=np.asarray(t.n_O)[idx])
+        out.update(n=np.asarray(flat(t.n))[idx], n_explored=np.asarray(flat(t.n_explored))[idx],
+                   n_O=np.asarray(flat(t.n_O))[idx])
     return out
 
 
@@ -404,8 +415,10 @@ def rank_goals(table: CountTable, leaf, origin, r, v, mu1, mu2, v_min: float = 0
     hi = jnp.asarray(hi)
     voxel = jnp.asarray(table.voxel)
     ft = voxel.dtype
-    n = table.n.astype(ft)
-    ne = table.n_explored.astype(ft)
+    leaf = flat(leaf)
+    n_i, ne_i = flat(table.n), flat(table.n_explored)
+    n = n_i.astype(ft)
+    ne = ne_i.astype(ft)
     qual = leaf & (ne < mu1 * n)
     mapped = ~jnp.any(qual)
     bary = origin + (lo + hi - 1).astype(ft) / 2.0 * voxel
@@ -417,7 +430,7 @@ def rank_goals(table: CountTable, leaf, origin, r, v, mu1, mu2, v_min: float = 0
     pool = qual & ahead
     pool = jnp.where(jnp.any(pool), pool, qual)
     prox = jnp.argmin(jnp.where(pool, _tie(dr), jnp.inf)).astype(jnp.int32)
-    unexp = (table.n - table.n_explored).astype(jnp.int32)
+    unexp = (n_i - ne_i).astype(jnp.int32)
     mx = jnp.argmax(jnp.where(qual, unexp, -1)).astype(jnp.int32)
     blend = mu2 * bary[prox] + (1.0 - mu2) * bary[mx]
     lo_w = origin + (lo.astype(ft) - 0.5) * voxel

@@ -118,11 +118,12 @@ def test_vmap_over_mus_and_maps_shares_one_table():
         table, jnp.asarray(mus[:, 0]), jnp.asarray(mus[:, 1]), jnp.asarray(mus[:, 2]), jnp.asarray(mus[:, 3]))
     for b in range(16):
         single = G.partition(m0, float(mus[b, 0]), float(mus[b, 1]), int(mus[b, 2]), float(mus[b, 3]))
-        np.testing.assert_array_equal(np.asarray(batched.leaf[b]), np.asarray(single.leaf))
+        np.testing.assert_array_equal(np.asarray(G.flat(batched.leaf)[b]), np.asarray(G.flat(single.leaf)))
     maps = jax.tree_util.tree_map(lambda *a: np.stack(a), *[c[0] for c in cases])
     pm = jax.vmap(lambda m: G.partition(m, 0.8, 0.4, 5, 0.1))(maps)
     for b, (m, _) in enumerate(cases):
-        np.testing.assert_array_equal(np.asarray(pm.leaf[b]), np.asarray(G.partition(m, 0.8, 0.4, 5, 0.1).leaf))
+        single = G.partition(m, 0.8, 0.4, 5, 0.1)
+        np.testing.assert_array_equal(np.asarray(G.flat(pm.leaf)[b]), np.asarray(G.flat(single.leaf)))
 
 
 def test_float32_partition():
