@@ -7,8 +7,8 @@ offs[k]`` with no bounds test: padding voxels, like every voxel off the graph, c
 both u and v lie in Algorithm 3.3's danger set (the biased metric (3.6)).
 
 The priority queue is an indexed binary heap over flat numba arrays (``heap``: nodes in heap
-order, ``pos``: a node's slot or -1), ordered lexicographically by two per-node key arrays, with
-push, pop, remove and re-key in O(log n).
+order, ``k1``, ``k2``: their keys in the same order, ``pos``: a node's slot or -1), ordered
+lexicographically by (k1, k2), with push, pop, remove and re-key in O(log n).
 """
 
 from __future__ import annotations
@@ -273,54 +273,48 @@ def make_path(grid: Grid, lins, cost: float, status: int, expanded: int) -> Path
 
 
 # ----------------------------------------------------------------------------------------------
-# numba: indexed binary heap keyed lexicographically by (k1[node], k2[node])
-
-
-@njit(cache=True, inline="always")
-def _less(a, b, k1, k2):
-    return k1[a] < k1[b] or (k1[a] == k1[b] and k2[a] < k2[b])
+# numba: indexed binary heap, keys (k1, k2) compared lexicographically and stored in heap order
+# (k1[i], k2[i] belong to heap[i]; pos[node] is its slot or -1), so sifts touch contiguous memory
 
 
 @njit(cache=True)
 def heap_sift_up(heap, pos, k1, k2, i):
-    node = heap[i]
+    a, b, node = k1[i], k2[i], heap[i]
     while i > 0:
         p = (i - 1) >> 1
-        q = heap[p]
-        if _less(node, q, k1, k2):
-            heap[i] = q
-            pos[q] = i
+        if a < k1[p] or (a == k1[p] and b < k2[p]):
+            k1[i], k2[i], heap[i] = k1[p], k2[p], heap[p]
+            pos[heap[i]] = i
             i = p
         else:
             break
-    heap[i] = node
+    k1[i], k2[i], heap[i] = a, b, node
     pos[node] = i
 
 
 @njit(cache=True)
 def heap_sift_down(heap, pos, k1, k2, i, n):
-    node = heap[i]
+    a, b, node = k1[i], k2[i], heap[i]
     while True:
         c = 2 * i + 1
         if c >= n:
             break
-        if c + 1 < n and _less(heap[c + 1], heap[c], k1, k2):
+        if c + 1 < n and (k1[c + 1] < k1[c] or (k1[c + 1] == k1[c] and k2[c + 1] < k2[c])):
             c += 1
-        q = heap[c]
-        if _less(q, node, k1, k2):
-            heap[i] = q
-            pos[q] = i
+        if k1[c] < a or (k1[c] == a and k2[c] < b):
+            k1[i], k2[i], heap[i] = k1[c], k2[c], heap[c]
+            pos[heap[i]] = i
             i = c
         else:
             break
-    heap[i] = node
+    k1[i], k2[i], heap[i] = a, b, node
     pos[node] = i
 
 
 @njit(cache=True)
-def heap_push(heap, pos, k1, k2, hn, node):
+def heap_push(heap, pos, k1, k2, hn, node, a, b):
     n = hn[0]
-    heap[n] = node
+    k1[n], k2[n], heap[n] = a, b, node
     pos[node] = n
     hn[0] = n + 1
     heap_sift_up(heap, pos, k1, k2, n)
@@ -333,9 +327,8 @@ def heap_pop(heap, pos, k1, k2, hn):
     n = hn[0] - 1
     hn[0] = n
     if n > 0:
-        last = heap[n]
-        heap[0] = last
-        pos[last] = 0
+        k1[0], k2[0], heap[0] = k1[n], k2[n], heap[n]
+        pos[heap[0]] = 0
         heap_sift_down(heap, pos, k1, k2, 0, n)
     return top
 
@@ -347,17 +340,22 @@ def heap_remove(heap, pos, k1, k2, hn, node):
     n = hn[0] - 1
     hn[0] = n
     if i < n:
-        last = heap[n]
-        heap[i] = last
-        pos[last] = i
+        k1[i], k2[i], heap[i] = k1[n], k2[n], heap[n]
+        moved = heap[i]
+        pos[moved] = i
         heap_sift_up(heap, pos, k1, k2, i)
-        heap_sift_down(heap, pos, k1, k2, pos[last], n)
+        heap_sift_down(heap, pos, k1, k2, pos[moved], n)
 
 
 @njit(cache=True)
-def heap_rekey(heap, pos, k1, k2, hn, node):
-    """Restore heap order after node's keys changed (node must be in the heap)."""
-    heap_sift_up(heap, pos, k1, k2, pos[node])
+def heap_set(heap, pos, k1, k2, hn, node, a, b):
+    """Push node with keys (a, b), or change its keys if it is in the heap."""
+    i = pos[node]
+    if i < 0:
+        heap_push(heap, pos, k1, k2, hn, node, a, b)
+        return
+    k1[i], k2[i] = a, b
+    heap_sift_up(heap, pos, k1, k2, i)
     heap_sift_down(heap, pos, k1, k2, pos[node], hn[0])
 
 
@@ -383,14 +381,15 @@ def _snap(free, w, offs, L, s):
     """Nearest graph voxel (w < inf) to s by free-space path length (Dijkstra over free voxels)."""
     N = w.size
     dist = np.full(N, np.inf)
+    k1 = np.empty(N)
     k2 = np.zeros(N)
     heap = np.empty(N, np.int64)
     pos = np.full(N, -1, np.int64)
     hn = np.zeros(1, np.int64)
     dist[s] = 0.0
-    heap_push(heap, pos, dist, k2, hn, s)
+    heap_push(heap, pos, k1, k2, hn, s, 0.0, 0.0)
     while hn[0] > 0:
-        u = heap_pop(heap, pos, dist, k2, hn)
+        u = heap_pop(heap, pos, k1, k2, hn)
         if w[u] < np.inf:
             return u
         for k in range(offs.size):
@@ -400,8 +399,5 @@ def _snap(free, w, offs, L, s):
             nd = dist[u] + L[k]
             if nd < dist[v]:
                 dist[v] = nd
-                if pos[v] < 0:
-                    heap_push(heap, pos, dist, k2, hn, v)
-                else:
-                    heap_sift_up(heap, pos, dist, k2, pos[v])
+                heap_set(heap, pos, k1, k2, hn, v, nd, 0.0)
     return -1

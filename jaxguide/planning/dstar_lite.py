@@ -21,9 +21,8 @@ from jaxguide.planning._core import (
     UnreachableGoalError,
     _snap,
     hdist,
-    heap_push,
-    heap_rekey,
     heap_remove,
+    heap_set,
     make_path,
     pad,
 )
@@ -37,12 +36,7 @@ __all__ = ["DStarLite"]
 def _ds_queue(g, rhs, k1, k2, heap, pos, hn, u, s, km, nyz, nz, vx, vy, vz, mu8):
     if g[u] != rhs[u]:
         m = min(g[u], rhs[u])
-        k1[u] = m + mu8 * hdist(u, s, nyz, nz, vx, vy, vz) + km
-        k2[u] = m
-        if pos[u] < 0:
-            heap_push(heap, pos, k1, k2, hn, u)
-        else:
-            heap_rekey(heap, pos, k1, k2, hn, u)
+        heap_set(heap, pos, k1, k2, hn, u, m + mu8 * hdist(u, s, nyz, nz, vx, vy, vz) + km, m)
     elif pos[u] >= 0:
         heap_remove(heap, pos, k1, k2, hn, u)
 
@@ -82,16 +76,14 @@ def _ds_compute(w, danger, offs, L, LD, g, rhs, k1, k2, heap, pos, hn, s, t, km,
         u = heap[0]
         ms = min(g[s], rhs[s])
         ks1 = ms + km  # h(s, s) = 0
-        old1, old2 = k1[u], k2[u]
+        old1, old2 = k1[0], k2[0]
         if not (old1 < ks1 or (old1 == ks1 and old2 < ms)) and rhs[s] == g[s]:
             break
         expanded += 1
         m = min(g[u], rhs[u])
         new1 = m + mu8 * hdist(u, s, nyz, nz, vx, vy, vz) + km
         if old1 < new1 or (old1 == new1 and old2 < m):
-            k1[u] = new1
-            k2[u] = m
-            heap_rekey(heap, pos, k1, k2, hn, u)
+            heap_set(heap, pos, k1, k2, hn, u, new1, m)
         elif g[u] > rhs[u]:
             g[u] = rhs[u]
             heap_remove(heap, pos, k1, k2, hn, u)

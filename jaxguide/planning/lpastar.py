@@ -34,9 +34,8 @@ from jaxguide.planning._core import (
     build_grid,
     hdist,
     heap_pop,
-    heap_push,
-    heap_rekey,
     heap_remove,
+    heap_set,
     make_path,
     pad,
     resolve_endpoints,
@@ -274,12 +273,7 @@ def _lpa_queue(g, rhs, k1, k2, heap, pos, hn, u, t, nyz, nz, vx, vy, vz, mu8):
     """Put u in the queue with its key iff it is inconsistent (the heap part of UpdateVertex)."""
     if g[u] != rhs[u]:
         m = min(g[u], rhs[u])
-        k1[u] = m + mu8 * hdist(u, t, nyz, nz, vx, vy, vz)
-        k2[u] = m
-        if pos[u] < 0:
-            heap_push(heap, pos, k1, k2, hn, u)
-        else:
-            heap_rekey(heap, pos, k1, k2, hn, u)
+        heap_set(heap, pos, k1, k2, hn, u, m + mu8 * hdist(u, t, nyz, nz, vx, vy, vz), m)
     elif pos[u] >= 0:
         heap_remove(heap, pos, k1, k2, hn, u)
 
@@ -316,10 +310,9 @@ def _lpa_compute(w, danger, offs, L, LD, g, rhs, k1, k2, heap, pos, hn, s, t, ny
     K = offs.size
     expanded = 0
     while hn[0] > 0:
-        top = heap[0]
         mt = min(g[t], rhs[t])
         kt1 = mt  # h(goal) = 0
-        if not (k1[top] < kt1 or (k1[top] == kt1 and k2[top] < mt)) and rhs[t] == g[t]:
+        if not (k1[0] < kt1 or (k1[0] == kt1 and k2[0] < mt)) and rhs[t] == g[t]:
             break
         u = heap_pop(heap, pos, k1, k2, hn)
         expanded += 1
