@@ -118,7 +118,9 @@ def tilt_rows(params: Params):
     Cp = jnp.stack([jnp.cos(ang), jnp.sin(ang), -k * jnp.ones(n)], axis=1)
     dp = k * v.g * jnp.ones(n)
     Ct = jnp.array([[0.0, 0.0, -1.0], [0.0, 0.0, 1.0]]) * v.m
-    dt = jnp.stack([v.m * v.g - (4 * v.T_min + g.thrust_reserve), (4 * v.T_max - g.thrust_reserve) * jnp.cos(beta) - v.m * v.g])
+    lo = v.m * v.g - (4 * v.T_min + g.thrust_reserve)
+    hi = (4 * v.T_max - g.thrust_reserve) * jnp.cos(beta) - v.m * v.g
+    dt = jnp.stack([lo, hi])
     return jnp.concatenate([Cp, Ct]), jnp.concatenate([dp, dt])
 
 

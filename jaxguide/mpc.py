@@ -88,8 +88,8 @@ def pad_window(waypoints, waypoint_mask):
 
 def build_qp(chi0, i, waypoints, waypoint_mask, F, f, plane_mask, r_O, r_O_mask, d_term, psi_f, prev, params):
     """Assemble the LQ problem of one MPC step. Returns (LQProblem, aux dict). See :func:`mpc_step`."""
-    g, v = params.guidance, params.vehicle
-    N, nu_s, n_t = g.horizon, g.nu_s, g.n_t
+    g = params.guidance
+    N, nu_s = g.horizon, g.nu_s
     dt = chi0.dtype
     wp, n_valid = pad_window(waypoints, waypoint_mask)
     hold = n_valid <= nu_s + 1  # the path's last waypoint is in the window: hold there
