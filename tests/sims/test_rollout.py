@@ -1,0 +1,324 @@
+"""Closed-loop rollouts: MPC-argument construction, hover, tracking, thrust limits, batching, divergence,
+gradients.  The built-in linear controller is used until jaxguide.mpc lands.
+
+Compile budget: one MJX chunk (L_MAX waypoints, CHUNK MPC steps) shared by every MJX test, one
+rigid-body chunk, one batched rigid-body chunk and one gradient; the runs loop over chunks in Python.
+"""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxguide.params import TACTICAL, ParameterError
+from jaxguide.status import Status
+from jaxguide.voxels import distance_transform_np, make_map
+from sims import quadcopter as quad
+from sims import rollout as ro
+
+P = TACTICAL
+V = P.vehicle
+L_MAX = 8
+CHUNK = 20  # MPC steps per chunk (1 s at dT = 0.05 s)
+
+
+def _pad(path):
+    path = np.asarray(path, float)
+    out = np.zeros((L_MAX, 3))
+    out[: len(path)] = path
+    out[len(path):] = path[-1]
+    return jnp.asarray(out), len(path)
+
+
+@pytest.fixture(scope="session")
+def mjx_plant():
+    return quad.mjx_plant(V)
+
+
+@pytest.fixture(scope="session")
+def rigid_plant():
+    return quad.rigid_plant(V)
+
+
+def _run(plant, params, path, x0, n_chunks, goal_hold=math.inf, controller=ro.LINEAR):
+    """Run n_chunks chunks of CHUNK MPC steps (one compile per plant kind); records concatenated."""
+    pp, L = _pad(path)
+    problem = ro.make_problem(params, pp, L, goal_hold=goal_hold)
+    carry = ro.init_carry(problem, jnp.asarray(x0), plant, controller)
+    chunk = ro.make_chunk(plant, problem, controller)
+    recs = []
+    for _ in range(n_chunks):
+        carry, rec = chunk(carry, CHUNK)
+        recs.append(rec)
+    rec = jax.tree_util.tree_map(lambda *a: jnp.concatenate(a), *recs)
+    return carry, rec
+
+
+# ----------------------------------------------------------------------------------------------
+# MPC arguments against a NumPy reference
+
+
+def _ref_arguments(path, L, s, psi_prev, nu_s, n_t):
+    hold = s >= n_t * max(L - 1, 0)
+    k = max(min(s // n_t, L - 2), 0)
+    i = 0 if hold else s % n_t
+    idx = k + np.arange(nu_s + 2)
+    mask = idx < L
+    win = np.where(mask[:, None], path[np.minimum(idx, L - 1)], path[L - 1])
+    psi = psi_prev
+    if not hold and mask.sum() >= 2:
+        j = min(nu_s, mask.sum() - 1)
+        d = win[j] - win[j - 1]
+        if np.hypot(d[0], d[1]) > 1e-9:
+            psi = math.atan2(d[1], d[0])
+    return k, i, hold, win, mask, psi
+
+
+def test_mpc_arguments_match_reference():
+    g = P.guidance
+    path = np.array([[0, 0, 1.0], [0.2, 0, 1], [0.4, 0.2, 1], [0.4, 0.2, 1.2], [0.4, 0.2, 1.4], [0.2, 0.4, 1.4]])
+    pp, L = _pad(path)
+    problem = ro.make_problem(P, pp, L)
+    fn = jax.jit(lambda s, psi: ro.mpc_arguments(problem, jnp.zeros(14), s, psi))
+    psi_j = psi_r = 0.3
+    for s in range(g.n_t * (L - 1) + 12):
+        inp, k, hold = fn(jnp.int32(s), psi_j)
+        kr, ir, hr, wr, mr, psi_r = _ref_arguments(np.asarray(pp), L, s, psi_r, g.nu_s, g.n_t)
+        assert (int(k), int(inp.i), bool(hold)) == (kr, ir, hr), s
+        np.testing.assert_array_equal(np.asarray(inp.waypoint_mask), mr)
+        np.testing.assert_allclose(np.asarray(inp.waypoints), wr, atol=0)
+        np.testing.assert_allclose(float(inp.psi_f), psi_r, atol=1e-12)
+        psi_j = inp.psi_f
+        assert not bool(jnp.any(inp.r_O_mask)) and float(inp.d_term) == ro.NO_WORLD_DISTANCE
+        assert inp.F.shape == (g.n_az * g.n_el, 3) and int(jnp.sum(inp.plane_mask)) == 6
+        # the box contains the whole path with the margin
+        assert bool(jnp.all(jnp.where(inp.plane_mask, pp @ inp.F.T - inp.f <= -1.0 + 1e-12, True)))
+    # the one-waypoint path is hold at that point
+    pp1, _ = _pad(path[:1])
+    inp, k, hold = ro.mpc_arguments(ro.make_problem(P, pp1, 1), jnp.zeros(14), jnp.int32(3), 0.7)
+    assert bool(hold) and int(k) == 0 and int(inp.i) == 0 and float(inp.psi_f) == 0.7
+    np.testing.assert_array_equal(np.asarray(inp.waypoint_mask), [True] + [False] * (g.nu_s + 1))
+
+
+def test_mpc_arguments_world_lookup(rng):
+    g = P.guidance
+    occ = np.zeros((30, 20, 15), bool)
+    occ[20:23, 5:9, 0:10] = True
+    occ[3, 15, 7] = True
+    vmap = make_map(occ, np.ones_like(occ), origin=(-1.0, -1.0, 0.0), voxel=0.2)
+    world = ro.world_of_map(vmap)
+    path = np.array([[0, 0, 1.0], [0.4, 0, 1], [0.8, 0.2, 1], [1.2, 0.4, 1.2], [1.6, 0.4, 1.4], [2.0, 0.6, 1.4]])
+    pp, L = _pad(path)
+    problem = ro.make_problem(P, pp, L, world=world)
+    O = np.argwhere(occ) * 0.2 + np.array([-1.0, -1.0, 0.0])
+    for s in (0, 13, 41, 80):
+        inp, _, _ = ro.mpc_arguments(problem, jnp.zeros(14), jnp.int32(s), 0.0)
+        win, mask = np.asarray(inp.waypoints), np.asarray(inp.waypoint_mask)
+        for l in range(g.nu_s):
+            d = np.linalg.norm(O - win[l], axis=1)
+            np.testing.assert_allclose(np.linalg.norm(np.asarray(inp.r_O[l]) - win[l]), d.min(), atol=1e-12)
+            assert bool(inp.r_O_mask[l]) == (bool(mask[l]) and d.min() <= float(g.sensing_radius))
+        j = min(g.nu_s, int(mask.sum()) - 1)
+        np.testing.assert_allclose(float(inp.d_term), np.linalg.norm(O - win[j], axis=1).min(), atol=1e-12)
+    # the NumPy distance transform agrees with the one the rollout read
+    np.testing.assert_allclose(np.asarray(world.d2), distance_transform_np(vmap).d2, atol=1e-12)
+
+
+def test_bad_inputs_raise(mjx_plant):
+    pp, L = _pad([[0, 0, 1.0], [1, 0, 1]])
+    with pytest.raises(ParameterError, match="path must have shape"):
+        ro.make_problem(P, np.zeros((4, 2)), 2)
+    with pytest.raises(ParameterError, match="path_len"):
+        ro.make_problem(P, pp, 0)
+    with pytest.raises(ParameterError, match="path_len"):
+        ro.make_problem(P, pp, L_MAX + 1)
+    bad = np.asarray(pp).copy()
+    bad[1, 0] = np.nan
+    with pytest.raises(ParameterError, match="NaN"):
+        ro.make_problem(P, bad, L)
+    with pytest.raises(ParameterError, match="x0"):
+        ro.rollout(P, np.full(12, np.nan), pp, L, 1, plant=mjx_plant)
+    with pytest.raises(ParameterError, match="x0"):
+        ro.rollout(P, np.zeros(11), pp, L, 1, plant=mjx_plant)
+    with pytest.raises(ParameterError, match="multiple of the physics step"):
+        ro.substeps(P.replace(dT=0.051), mjx_plant)
+
+
+# ----------------------------------------------------------------------------------------------
+# closed loop on MJX
+
+
+def test_initial_state_yaw_is_first_psi_f():
+    pp, L = _pad([[0, 0, 1.0], [0.2, 0.2, 1], [0.4, 0.4, 1], [0.6, 0.6, 1], [0.8, 0.8, 1]])
+    x0 = ro.initial_state(P, pp, L)
+    np.testing.assert_allclose(np.asarray(x0), [0, 0, 1, 0, 0, math.pi / 4, 0, 0, 0, 0, 0, 0], atol=1e-15)
+
+
+def test_hover_holds_position(mjx_plant):
+    """Hover at a one-waypoint path: position within 1 cm for 5 s (MJX, linear controller)."""
+    r = [0.3, -0.2, 1.5]
+    x0 = np.array([*r, 0, 0, 0.2, 0, 0, 0, 0, 0, 0])
+    carry, rec = _run(mjx_plant, P, [r], x0, 5)
+    assert rec.x.shape == (5 * CHUNK, 12)
+    err = np.linalg.norm(np.asarray(rec.x)[:, 0:3] - r, axis=1)
+    assert err.max() <= 0.01
+    assert int(Status.GOAL_REACHED) & int(carry.status) and not int(carry.done)
+    assert int(carry.n_phys) == 5 * CHUNK * 25
+
+
+GENTLE = [[0, 0, 1.0], [0.2, 0, 1.0], [0.4, 0.0, 1.0], [0.6, 0.2, 1.1], [0.6, 0.4, 1.2], [0.4, 0.6, 1.2],
+          [0.2, 0.6, 1.2]]
+
+
+@pytest.fixture(scope="session")
+def tracked(mjx_plant):
+    pp, L = _pad(GENTLE)
+    x0 = ro.initial_state(P, pp, L)
+    return _run(mjx_plant, P, GENTLE, x0, 7)
+
+
+def test_waypoints_tracked(tracked):
+    """A waypoint sequence is tracked: final error <= 5 cm, roll and pitch within their limits."""
+    carry, rec = tracked
+    x = np.asarray(rec.x)
+    err = np.linalg.norm(x[-1, 0:3] - GENTLE[-1])
+    assert err <= 0.05, err
+    assert float(rec.max_tilt.max()) <= min(float(V.phi_max), float(V.theta_max))
+    assert np.abs(x[:, 3:5]).max() <= min(float(V.phi_max), float(V.theta_max))
+    assert int(carry.status) & int(Status.GOAL_REACHED) and not int(carry.status) & int(Status.DIVERGED)
+    # the path was followed: every waypoint passed within 0.25 m (the linear law cuts corners)
+    for w in GENTLE:
+        assert np.linalg.norm(x[:, 0:3] - w, axis=1).min() <= 0.25, w
+    # the segment index ran through the path and into hold
+    np.testing.assert_array_equal(np.asarray(rec.k)[:: P.guidance.n_t][:6], np.arange(6))
+
+
+def test_gentle_sequence_within_thrust_limits(tracked):
+    """On the gentle sequence every rotor command stays in [T_min, T_max] and nothing is clamped."""
+    carry, rec = tracked
+    assert float(rec.thrust_min.min()) >= float(V.T_min)
+    assert float(rec.thrust_max.max()) <= float(V.T_max)
+    assert int(carry.n_clamped) == 0 and not int(carry.status) & int(Status.CLAMPED)
+    # the commands were not constant (the check can fail)
+    assert float(rec.thrust_max.max() - rec.thrust_min.min()) > 0.05
+
+
+def test_aggressive_step_is_clamped_and_counted(mjx_plant):
+    """A 3 m step with fast poles saturates the rotors: clamping is counted (same compiled chunk)."""
+    fast = P.replace(hurwitz_r=np.array([-1296.0, -864.0, -216.0, -24.0]))  # poles at -6 (x4)
+    carry, rec = _run(mjx_plant, fast, [[0, 0, 1.0], [3.0, 0, 1.0]], np.array([0, 0, 1.0] + [0.0] * 9), 1)
+    assert int(carry.n_clamped) > 0 and int(carry.status) & int(Status.CLAMPED)
+    assert int(np.asarray(rec.n_clamped).sum()) == int(carry.n_clamped)
+    assert bool(jnp.all(jnp.isfinite(rec.x)))
+
+
+# ----------------------------------------------------------------------------------------------
+# batching and divergence (rigid-body plant: MJX-exact, tested in test_quadcopter.py)
+
+
+@pytest.fixture(scope="session")
+def batch_setup(rigid_plant):
+    path = GENTLE[:4]
+    pp, L = _pad(path)
+    x0 = np.asarray(ro.initial_state(P, pp, L))
+    X0 = np.stack([x0, x0 + np.r_[0.05, -0.03, 0.02, 0.0, 0.0, 0.1, np.zeros(6)], x0.copy()])
+    X0[2, 9] = 60.0  # a 60 rad/s roll rate: member 2 leaves the attitude domain
+    scales = np.array([1.0, 1.1, 1.0])
+    masses = np.array([1.3, 1.25, 1.3])  # member 1's controller model has the wrong mass
+    params = jax.tree_util.tree_map(lambda a: jnp.stack([jnp.asarray(a)] * 3), P)
+    params = params.replace(m=jnp.asarray(masses), hurwitz_r=jnp.asarray(P.guidance.hurwitz_r)[None] * scales[:, None])
+    carry, rec = ro.batched_rollout(params, X0, pp, L, 2 * CHUNK, plant=rigid_plant, goal_hold=math.inf)
+    return params, X0, pp, L, carry, rec
+
+
+def test_batched_equals_single(batch_setup, rigid_plant):
+    params, X0, pp, L, carry, rec = batch_setup
+    for b in range(3):
+        pb = jax.tree_util.tree_map(lambda a, b=b: a[b], params)
+        problem = ro.make_problem(pb, pp, L, goal_hold=math.inf)
+        c1 = ro.init_carry(problem, jnp.asarray(X0[b]), rigid_plant)
+        chunk = ro.make_chunk(rigid_plant, problem)
+        c1, r1 = chunk(c1, CHUNK)
+        c1, r2 = chunk(c1, CHUNK)
+        single = np.concatenate([np.asarray(r1.x), np.asarray(r2.x)])
+        np.testing.assert_allclose(np.asarray(rec.x[b]), single, atol=1e-10, rtol=0)
+        np.testing.assert_allclose(np.asarray(rec.thrust[b]), np.concatenate([r1.thrust, r2.thrust]), atol=1e-10)
+        assert int(rec.status[b, -1]) == int(r2.status[-1])
+    # the members really differ
+    assert np.abs(np.asarray(rec.x[0] - rec.x[1])).max() > 1e-3
+
+
+def test_diverging_member_flagged_and_isolated(batch_setup):
+    params, X0, pp, L, carry, rec = batch_setup
+    st = np.asarray(carry.status)
+    assert st[2] & int(Status.DIVERGED) and st[2] & int(Status.DONE) and bool(carry.done[2])
+    assert not st[0] & int(Status.DIVERGED) and not st[1] & int(Status.DIVERGED)
+    assert not bool(carry.done[0]) and not bool(carry.done[1])
+    # nothing non-finite anywhere in the batch, and the diverged member is frozen
+    for leaf in jax.tree_util.tree_leaves(rec):
+        if jnp.issubdtype(leaf.dtype, jnp.floating):
+            assert bool(jnp.all(jnp.isfinite(leaf)))
+    x2 = np.asarray(rec.x[2])
+    first = int(np.argmax(np.asarray(rec.done[2])))
+    assert first < 5  # it diverged within the first steps
+    np.testing.assert_array_equal(x2[first + 1:], np.broadcast_to(x2[first + 1], x2[first + 1:].shape))
+    assert np.abs(x2[:, 3:5]).max() < math.pi / 2 - float(P.guidance.eps_att)
+
+
+def _infeasible_init(params):
+    return jnp.zeros((), jnp.int32)
+
+
+def _infeasible_step(state, inp):
+    lam, r_ref, psi, _, _ = ro._linear_step(state, inp)
+    return lam, r_ref, psi, jnp.int32(int(Status.PRIMAL_INFEASIBLE)), state + 1
+
+
+INFEASIBLE = ro.Controller(_infeasible_init, _infeasible_step, "always-infeasible")
+
+
+def test_consecutive_infeasibility_ends_member(rigid_plant):
+    pp, L = _pad(GENTLE[:3])
+    x0 = ro.initial_state(P, pp, L)
+    problem = ro.make_problem(P, pp, L, goal_hold=math.inf)
+    carry = ro.init_carry(problem, x0, rigid_plant, INFEASIBLE)
+    carry, rec = ro.make_chunk(rigid_plant, problem, INFEASIBLE)(carry, 10)
+    n = P.guidance.n_infeas
+    done = np.asarray(rec.done)
+    assert not done[: n - 1].any() and done[n - 1:].all()
+    assert int(carry.ctrl) == n and int(carry.n_infeas) == n  # the controller was not called once done
+    assert int(carry.status) & int(Status.DONE) and not int(carry.status) & int(Status.DIVERGED)
+
+
+# ----------------------------------------------------------------------------------------------
+# gradients
+
+
+@pytest.mark.parametrize("kind", ["rigid", pytest.param("mjx", marks=pytest.mark.slow)])
+def test_smoke_gradient_matches_fd(kind, request):
+    """d loss / d (controller mass) through 10 MPC steps (250 physics steps) vs central differences.
+
+    The default run differentiates through the rigid-body plant (MJX-exact); the MJX variant (autodiff
+    through mjx.step, ~2 min of compile on a loaded 2-core machine) is marked slow.
+    """
+    plant = request.getfixturevalue(f"{kind}_plant")
+    pp, L = _pad(GENTLE[:3])
+    x0 = ro.initial_state(P, pp, L)
+    target = jnp.asarray(GENTLE[2])
+
+    def loss(m):
+        params = P.replace(m=m)
+        problem = ro.make_problem(params, pp, L, goal_hold=math.inf)
+        carry = ro.init_carry(problem, x0, plant, delta0=jnp.stack([jnp.asarray(V.m * V.g), 0.0]))
+        _, rec = ro.run_chunk(plant, problem, carry, 10, n_sub=25)
+        return jnp.sum((rec.x[:, 0:3] - target) ** 2) + jnp.sum(rec.x[:, 6:9] ** 2)
+
+    vg = jax.jit(jax.value_and_grad(loss))
+    m0 = float(V.m)
+    val, g = vg(m0)
+    eps = 1e-5
+    g_fd = (vg(m0 + eps)[0] - vg(m0 - eps)[0]) / (2 * eps)
+    assert np.isfinite(float(g)) and abs(float(g_fd)) > 1e-6
+    assert abs(float(g) - float(g_fd)) <= 1e-3 * abs(float(g_fd)) + 1e-6, (float(g), float(g_fd))
