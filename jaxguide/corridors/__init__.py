@@ -5,6 +5,7 @@ planes with ``plane_mask``, exactly what the MPC step takes.
 """
 
 from jaxguide.corridors._common import Ellipsoid, ObstaclePoints, Polytope, box_polytope, pyramid_cell, velocity_frame
+from jaxguide.corridors.baselines import iris, is_bounded, mdca, mdca_path, polytope_volume, sfc, sfc_path
 from jaxguide.corridors.bubble_bath import (
     DEFAULT_CHILDREN,
     BubbleInfo,
@@ -20,6 +21,13 @@ __all__ = [
     "ObstaclePoints",
     "Polytope",
     "box_polytope",
+    "iris",
+    "is_bounded",
+    "mdca",
+    "mdca_path",
+    "polytope_volume",
+    "sfc",
+    "sfc_path",
     "bubble_bath",
     "bubble_bath_path",
     "bubble_window",

@@ -18,7 +18,12 @@ from jaxguide.corridors import (
     bubble_bath,
     bubble_bath_path,
     bubble_window,
+    iris,
+    is_bounded,
+    mdca,
+    polytope_volume,
     pyramid_cell,
+    sfc,
 )
 from jaxguide.corridors.lp import lp_active
 from jaxguide.pyramids import alpha_max, pyramid_axes
@@ -334,3 +339,76 @@ def test_lp_active_matches_highs(seed, n):
         np.testing.assert_allclose(np.asarray(q), res.x, rtol=1e-7)
     else:  # not converged: must be flagged with a violated row, never silently wrong
         assert np.min(Wt.T[mask] @ np.asarray(q)) < 1 - 1e-9
+
+
+# ----------------------------------------------------------------------------------------------
+# baselines and volumes
+
+P_SMALL = P.replace(sensing_radius=1.5)  # small windows for the baselines' tests
+
+
+@settings(max_examples=8, deadline=None)
+@given(seed=st.integers(0, 10_000), centred=st.booleans())
+def test_mdca_planes_at_nearest_points(seed, centred):
+    rng, occ, exp = _world(seed, density=0.03)
+    r, _ = _pose(rng, occ, exp, centred)
+    out = mdca(_map(occ, exp), r, P_SMALL)
+    pts = np.argwhere(occ & exp) * VOX + ORIGIN
+    pts = pts[np.linalg.norm(pts - r, axis=1) <= 1.5]
+    assert not int(out.status) & Status.H_TRUNCATED
+    F, f = np.asarray(out.F), np.asarray(out.f)
+    cells = cell_np(pts - r, 8, 4) if len(pts) else np.zeros(0, int)
+    ax = pyramid_axes(8, 4)
+    for q in range(32):
+        inq = pts[cells == q]
+        if len(inq) == 0:
+            np.testing.assert_allclose(F[q], ax[q], atol=1e-12)
+            np.testing.assert_allclose(f[q], ax[q] @ r + 1.5, atol=1e-12)
+            continue
+        p = inq[np.argmin(np.linalg.norm(inq - r, axis=1))]
+        n = (p - r) / np.linalg.norm(p - r)
+        np.testing.assert_allclose(F[q], n, atol=1e-9)
+        np.testing.assert_allclose(f[q], n @ p - MARGIN, atol=1e-9)
+
+
+@settings(max_examples=8, deadline=None)
+@given(seed=st.integers(0, 10_000))
+def test_sfc_excludes_all_points_and_follows_segment(seed):
+    rng, occ, exp = _world(seed, density=0.03)
+    a, _ = _pose(rng, occ, exp, True, min_d=0.6)
+    b = a + rng.normal(size=3) * 0.3
+    out = sfc(_map(occ, exp), a, b, P_SMALL)
+    mid = 0.5 * (a + b)
+    pts = np.argwhere(occ & exp) * VOX + ORIGIN
+    pts = pts[np.linalg.norm(pts - mid, axis=1) <= 1.5]
+    F, f, mk = np.asarray(out.F), np.asarray(out.f), np.asarray(out.plane_mask)
+    assert not int(out.status) & Status.H_TRUNCATED
+    assert np.allclose(np.linalg.norm(F[mk], axis=1), 1.0)
+    if len(pts):
+        assert np.all(np.max(pts @ F[mk].T - f[mk], axis=1) >= MARGIN - 1e-9)
+    assert bool(int(out.status) & Status.START_OUTSIDE_POLYTOPE) == bool(np.max(F[mk] @ a - f[mk]) > 1e-9)
+    # with a bounding box the set is bounded and its first 6 rows are the box
+    boxed = sfc(_map(occ, exp), a, b, P_SMALL, bbox=1.0)
+    assert is_bounded(np.asarray(boxed.F), np.asarray(boxed.f), np.asarray(boxed.plane_mask))
+
+
+def test_polytope_volume():
+    box = box_polytope(np.zeros(3), np.array([1.0, 2.0, 3.0]), 32)
+    assert polytope_volume(box.F, box.f, box.plane_mask) == pytest.approx(6.0, rel=1e-12)
+    half = np.array([[1.0, 0, 0]])
+    assert polytope_volume(half, np.array([1.0])) == math.inf
+    assert polytope_volume(box.F, box.f - 10.0, box.plane_mask) == 0.0
+    # a Bubble Bath set in an empty world: the polytope of the pyramid axes at the sensing radius
+    occ = np.zeros(SHAPE, bool)
+    out = bubble_bath(_map(occ, occ), ORIGIN + 1.0, np.zeros(3), P, window=W, throw=False)
+    vol = polytope_volume(out.F, out.f)
+    assert 4 / 3 * math.pi * 5.0**3 < vol < (10.0**3)
+
+
+def test_iris_optional():
+    pytest.importorskip("pydrake")
+    occ = np.zeros(SHAPE, bool)
+    occ[8, :, :] = True
+    r = ORIGIN + np.array([4, 5, 5]) * VOX
+    F, f = iris(_map(occ, np.ones(SHAPE, bool)), r, P_SMALL)
+    assert np.all(F @ r <= f)
