@@ -109,7 +109,7 @@ def study(rows, n_maps, n_sets, s1, s2, quick):
     per_s2 = times.transpose(3, 0, 1, 2).reshape(len(s2), -1)
     cnt_s1 = counts.transpose(2, 0, 1, 3).reshape(len(s1), -1)
     cnt_s2 = counts.transpose(3, 0, 1, 2).reshape(len(s2), -1)
-    for i, (p1, row, crow) in enumerate(zip(s1, per_s1, cnt_s1, strict=True)):
+    for p1, row, crow in zip(s1, per_s1, cnt_s1, strict=True):
         tau = S1.index(p1) + 1
         emit(rows, bench="partition", case=dict(map="random", voxels=int(np.prod(m0.shape)), mu1=round(p1[0], 3),
                                                  mu3=round(p1[1], 3), over="S2", n=int(row.size)),
@@ -117,7 +117,7 @@ def study(rows, n_maps, n_sets, s1, s2, quick):
              ours_iqr_ms=float(np.subtract(*np.percentile(row, [75, 25]))),
              partitions_mean=float(crow.mean()), partitions_max=int(crow.max()),
              chapter_ms=float(np.polyval(CHAPTER_P, tau)), chapter_note="p(tau) fit, C++ i7-11800H")
-    for j, (p2, row, crow) in enumerate(zip(s2, per_s2, cnt_s2, strict=True)):
+    for p2, row, crow in zip(s2, per_s2, cnt_s2, strict=True):
         emit(rows, bench="partition", case=dict(map="random", voxels=int(np.prod(m0.shape)), mu4=int(p2[0]),
                                                  mu5=round(p2[1], 4), over="S1", n=int(row.size)),
              ours_ms=float(np.median(row)), ours_mean_ms=float(row.mean()),
