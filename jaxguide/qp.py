@@ -1,0 +1,728 @@
+r"""Structure-exploiting, batched, differentiable interior-point solver for the LQ-MPC QP.
+
+The problem (one instance; shapes are static, ``vmap`` adds a leading batch axis)::
+
+    minimize    sum_{j<N} [ 1/2 x_j' Q_j x_j + x_j' S_j u_j + 1/2 u_j' R_j u_j + q_j' x_j + r_j' u_j ]
+                + 1/2 x_N' Q_N x_N + q_N' x_N + sum_rows w_i t_i
+    subject to  x_0 = x0,   x_{j+1} = A_j x_j + B_j u_j + c_j                  (j = 0 .. N-1)
+                C_j x_j - t_j <= d_j,   t_j >= 0                               (j = 0 .. N, m rows)
+                CT x_N  - tT  <= dT,    tT  >= 0                               (terminal, mT rows)
+
+over x_0 .. x_N (nx each), u_0 .. u_{N-1} (nu each) and one elastic slack t >= 0 per unmasked
+inequality row (an exact L1 penalty w > 0; masked rows are absent: no constraint, no slack).
+With the Lagrangian ``J + y_0'(x0 - x_0) + sum_j y_{j+1}'(A_j x_j + B_j u_j + c_j - x_{j+1})
++ z'(C x - t - d) - v't`` the KKT conditions solved here are, with s = d + t - C x >= 0,
+
+    Q_j x_j + S_j u_j + q_j + C_j' z_j + A_j' y_{j+1} - y_j = 0,   S_j' x_j + R_j u_j + r_j + B_j' y_{j+1} = 0,
+    w - z - v = 0,   s o z = 0,   t o v = 0,   (s, z, t, v) >= 0,
+
+so ``y_j`` is the gradient of the optimal cost-to-go at stage j (``-y_0`` is d J / d x0) and
+``0 <= z <= w`` are the inequality multipliers (``z = w`` on rows whose slack is in use).
+
+Method: Mehrotra predictor-corrector primal-dual interior point.  Each row's slack pair (s, t)
+and duals (z, v) are eliminated analytically: the Newton system reduces to an equality-
+constrained LQ problem whose state weight is ``Q_j + C_j' diag(D_j) C_j`` with the per-row
+diagonal ``D = z v / (t z + s v)`` (the series combination of the two complementarity pairs).
+That LQ problem is solved by a Riccati recursion in ``lax.scan`` (one factorization per
+iteration, reused by predictor and corrector): work linear in N, no dense KKT matrix.
+Iterations run in ``lax.while_loop`` with a fixed maximum; under ``vmap`` converged members are
+frozen (the batching rule of ``while_loop`` selects on the per-member predicate), so batched
+and unbatched answers agree.
+
+Gradients (``adjoint="implicit"``, the default) come from a ``jax.custom_vjp`` that
+differentiates the KKT conditions at the solution (OptNet style): the transposed KKT system has
+the same structure, so the same row elimination and one Riccati solve give the adjoint, and a
+``jax.vjp`` of the KKT residual w.r.t. the problem data maps it to every problem array.
+``adjoint="unrolled"`` differentiates through a fixed number of frozen iterations instead
+(``lax.scan``), for tests.
+
+Status (``jaxguide.status.Status``): SOLVED or MAX_ITERATIONS; PRIMAL_INFEASIBLE when a hard
+row's slack exceeds ``infeas_tol``; TERMINAL_SOFTENED when a soft row's slack exceeds
+``soft_tol``; NONFINITE_INPUT when an input holds NaN/inf (then every output is zero).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from functools import partial
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+from jaxguide.status import Status
+
+__all__ = ["LQProblem", "QPSolution", "solve", "kkt_residual"]
+
+
+def _register(cls):
+    names = [f.name for f in dataclasses.fields(cls)]
+    return jax.tree_util.register_dataclass(cls, data_fields=names, meta_fields=[])
+
+
+@_register
+@dataclasses.dataclass(frozen=True)
+class LQProblem:
+    """One LQ-MPC QP instance (see the module docstring); every field is an array leaf.
+
+    Attributes:
+        A: ``[N, nx, nx]`` dynamics matrices.
+        B: ``[N, nx, nu]`` input matrices.
+        c: ``[N, nx]`` dynamics offsets.
+        Q: ``[N+1, nx, nx]`` state weights (PSD; ``Q[N]`` is the terminal weight).
+        S: ``[N, nx, nu]`` state-input cross weights.
+        R: ``[N, nu, nu]`` input weights (PD).
+        q: ``[N+1, nx]`` linear state costs.
+        r: ``[N, nu]`` linear input costs.
+        x0: ``[nx]`` the fixed initial state.
+        C: ``[N+1, m, nx]`` stage inequality rows ``C_j x_j - t_j <= d_j``.
+        d: ``[N+1, m]`` their offsets.
+        w: ``[N+1, m]`` L1 penalties (> 0) of their elastic slacks.
+        row_mask: ``[N+1, m]`` bool, False = the row is absent.
+        CT: ``[mT, nx]`` terminal rows ``CT x_N - tT <= dT``.
+        dT: ``[mT]`` their offsets.
+        wT: ``[mT]`` their penalties (> 0).
+        maskT: ``[mT]`` bool.
+        hard: ``[N+1, m]`` bool, True = a slack above ``infeas_tol`` means primal infeasibility;
+            False = a soft row (its slack above ``soft_tol`` sets TERMINAL_SOFTENED).
+        hardT: ``[mT]`` bool, the same for the terminal rows.
+    """
+
+    A: Any
+    B: Any
+    c: Any
+    Q: Any
+    S: Any
+    R: Any
+    q: Any
+    r: Any
+    x0: Any
+    C: Any
+    d: Any
+    w: Any
+    row_mask: Any
+    CT: Any
+    dT: Any
+    wT: Any
+    maskT: Any
+    hard: Any
+    hardT: Any
+
+
+@_register
+@dataclasses.dataclass(frozen=True)
+class QPSolution:
+    """Solution of :func:`solve` (one instance; ``vmap`` adds a leading axis).
+
+    Attributes:
+        x: ``[N+1, nx]`` states.  u: ``[N, nu]`` inputs.
+        t: ``[N+1, m]`` elastic slacks of the stage rows (0 on masked rows).  tT: ``[mT]``.
+        y: ``[N+1, nx]`` dynamics multipliers (``y_0`` belongs to ``x_0 = x0``).
+        z: ``[N+1, m]`` inequality multipliers in ``[0, w]`` (0 on masked rows).  zT: ``[mT]``.
+        objective: the QP objective above (slack penalties included).
+        status: int32 :class:`~jaxguide.status.Status` bits.
+        iterations: int32 interior-point iterations (two Riccati solves, one factorization each).
+        primal_residual: max abs violation of dynamics and ``s + C x - t - d = 0``.
+        dual_residual: max abs residual of the stationarity conditions.
+        complementarity: mean of ``s z`` and ``t v`` over the unmasked rows.
+    """
+
+    x: Any
+    u: Any
+    t: Any
+    tT: Any
+    y: Any
+    z: Any
+    zT: Any
+    objective: Any
+    status: Any
+    iterations: Any
+    primal_residual: Any
+    dual_residual: Any
+    complementarity: Any
+
+
+class _Rows(NamedTuple):
+    """Interior-point row variables of one block (stage rows ``[N+1, m]`` or terminal ``[mT]``)."""
+
+    t: Any  # elastic slack
+    s: Any  # s = d + t - C x
+    z: Any  # multiplier of C x - t <= d
+    v: Any  # multiplier of t >= 0
+
+
+class _Iterate(NamedTuple):
+    x: Any
+    u: Any
+    y: Any
+    rs: _Rows  # stage rows
+    rT: _Rows  # terminal rows
+
+
+# --------------------------------------------------------------------------------------------
+# small dense helpers (nu is tiny and static: closed-form Cholesky, vectorizes across vmap)
+
+
+def _mv(M, v):
+    return jnp.einsum("...ij,...j->...i", M, v)
+
+
+def _mtv(M, v):
+    return jnp.einsum("...ji,...j->...i", M, v)
+
+
+def _spd_inverse(G):
+    """Inverse of small SPD matrices ``[..., n, n]`` by an unrolled Cholesky (n static)."""
+    n = G.shape[-1]
+    L = [[None] * n for _ in range(n)]
+    for i in range(n):
+        for j in range(i + 1):
+            acc = G[..., i, j]
+            for k in range(j):
+                acc = acc - L[i][k] * L[j][k]
+            if i == j:
+                L[i][i] = jnp.sqrt(jnp.maximum(acc, jnp.finfo(G.dtype).tiny))
+            else:
+                L[i][j] = acc / L[j][j]
+    # inverse of L (lower triangular), then G^-1 = L^-T L^-1
+    Li = [[None] * n for _ in range(n)]
+    for i in range(n):
+        Li[i][i] = 1.0 / L[i][i]
+        for j in range(i):
+            acc = 0.0
+            for k in range(j, i):
+                acc = acc + L[i][k] * Li[k][j]
+            Li[i][j] = -acc * Li[i][i]
+    zero = jnp.zeros_like(G[..., 0, 0])
+    Lim = jnp.stack([jnp.stack([Li[i][j] if j <= i else zero for j in range(n)], -1) for i in range(n)], -2)
+    return jnp.einsum("...ki,...kj->...ij", Lim, Lim)
+
+
+# --------------------------------------------------------------------------------------------
+# Riccati solver of the equality-constrained LQ Newton system
+
+
+class _Factor(NamedTuple):
+    P: Any  # [N+1, nx, nx] cost-to-go Hessians
+    K: Any  # [N, nu, nx] feedback gains
+    Ginv: Any  # [N, nu, nu] inverse of R + B' P B
+
+
+def _factor(Qt, S, R, A, B):
+    """Backward Riccati factorization for the state weights ``Qt`` (``[N+1, nx, nx]``)."""
+
+    def step(P, inp):
+        Qj, Sj, Rj, Aj, Bj = inp
+        PA = P @ Aj
+        PB = P @ Bj
+        Guu = Rj + Bj.T @ PB
+        Gux = Sj.T + Bj.T @ PA
+        Ginv = _spd_inverse(0.5 * (Guu + Guu.T))
+        K = -Ginv @ Gux
+        Pn = Qj + Aj.T @ PA + Gux.T @ K
+        Pn = 0.5 * (Pn + Pn.T)
+        return Pn, (Pn, K, Ginv)
+
+    PN = Qt[-1]
+    _, (P, K, Ginv) = lax.scan(step, PN, (Qt[:-1], S, R, A, B), reverse=True)
+    return _Factor(jnp.concatenate([P, PN[None]], 0), K, Ginv)
+
+
+def _lq_solve(fac, A, B, gx, gu, f):
+    """Solve the LQ KKT system with linear terms ``gx [N+1,nx]``, ``gu [N,nu]``.
+
+    Solves, for (dx, du, dy)::
+
+        Qt_j dx_j + S_j du_j + A_j' dy_{j+1} - dy_j = -gx_j,  S_j' dx_j + R_j du_j + B_j' dy_{j+1} = -gu_j,
+        dx_0 = f_0,  dx_{j+1} = A_j dx_j + B_j du_j + f_{j+1},   (terminal: Qt_N dx_N - dy_N = -gx_N)
+
+    using the factorization of ``Qt`` (``dy_j = P_j dx_j + p_j``).
+    """
+
+    def bwd(p, inp):
+        Pn, Aj, Bj, Kj, Gj, gxj, guj, fn = inp
+        b = Pn @ fn + p
+        hu = guj + Bj.T @ b
+        k = -Gj @ hu
+        pj = gxj + Aj.T @ b + Kj.T @ hu
+        return pj, (pj, k)
+
+    pN = gx[-1]
+    _, (p, k) = lax.scan(bwd, pN, (fac.P[1:], A, B, fac.K, fac.Ginv, gx[:-1], gu, f[1:]), reverse=True)
+    p = jnp.concatenate([p, pN[None]], 0)
+
+    def fwd(dx, inp):
+        Kj, kj, Aj, Bj, fn = inp
+        du = Kj @ dx + kj
+        return Aj @ dx + Bj @ du + fn, (dx, du)
+
+    dxN, (dx, du) = lax.scan(fwd, f[0], (fac.K, k, A, B, f[1:]))
+    dx = jnp.concatenate([dx, dxN[None]], 0)
+    dy = _mv(fac.P, dx) + p
+    return dx, du, dy
+
+
+# --------------------------------------------------------------------------------------------
+# KKT residuals and the Newton step
+
+
+def _stage_Cx(prob, x):
+    return jnp.einsum("jmi,ji->jm", prob.C, x), prob.CT @ x[-1]
+
+
+def _residuals(prob, it):
+    """KKT residuals: (rx, ru, f, (rt, rp) per block)."""
+    x, u, y, rs, rT = it
+    ms, mT = prob.row_mask, prob.maskT
+    zs, zT = ms * rs.z, mT * rT.z
+    Qx = _mv(prob.Q, x)
+    rx = Qx + prob.q + _mtv(prob.C, zs)
+    rx = rx.at[:-1].add(_mv(prob.S, u) + _mtv(prob.A, y[1:]))
+    rx = rx - y
+    rx = rx.at[-1].add(prob.CT.T @ zT)
+    ru = _mtv(prob.S, x[:-1]) + _mv(prob.R, u) + prob.r + _mtv(prob.B, y[1:])
+    f0 = prob.x0 - x[0]
+    fd = _mv(prob.A, x[:-1]) + _mv(prob.B, u) + prob.c - x[1:]
+    f = jnp.concatenate([f0[None], fd], 0)
+    Cxs, CxT = _stage_Cx(prob, x)
+    rts = ms * (prob.w - rs.z - rs.v)
+    rtT = mT * (prob.wT - rT.z - rT.v)
+    rps = ms * (rs.s + Cxs - rs.t - prob.d)
+    rpT = mT * (rT.s + CxT - rT.t - prob.dT)
+    return rx, ru, f, (rts, rps), (rtT, rpT)
+
+
+def _row_D(rw, mask):
+    return mask * rw.z * rw.v / (rw.t * rw.z + rw.s * rw.v)
+
+
+def _row_e(rw, mask, rt, rp, rsz, rtv):
+    den = rw.t * rw.z + rw.s * rw.v
+    g = rw.z * rp - rsz - rw.s * rt - rw.s * rtv / rw.t
+    return mask * (rw.v * g / den + rt + rtv / rw.t), g
+
+
+def _row_back(rw, mask, Cdx, g, rp, rt, rtv):
+    den = rw.t * rw.z + rw.s * rw.v
+    dt = mask * rw.t * (rw.z * Cdx + g) / den
+    dz = mask * (rw.z * rw.v * Cdx / den + rw.v * g / den + rt + rtv / rw.t)
+    ds = mask * (-rp - Cdx + dt)
+    dv = mask * (-rtv - rw.v * dt) / rw.t
+    return _Rows(dt, ds, dz, dv)
+
+
+def _qtilde(prob, Ds, DT):
+    Qt = prob.Q + jnp.einsum("jmi,jm,jmk->jik", prob.C, Ds, prob.C)
+    return Qt.at[-1].add(jnp.einsum("mi,m,mk->ik", prob.CT, DT, prob.CT))
+
+
+def _direction(prob, fac, it, res, comp_s, comp_T):
+    """Newton direction for complementarity targets ``comp = (rsz, rtv)`` per block."""
+    rx, ru, f, (rts, rps), (rtT, rpT) = res
+    ms, mT = prob.row_mask, prob.maskT
+    es, gs = _row_e(it.rs, ms, rts, rps, *comp_s)
+    eT, gT = _row_e(it.rT, mT, rtT, rpT, *comp_T)
+    gx = rx + _mtv(prob.C, es)
+    gx = gx.at[-1].add(prob.CT.T @ eT)
+    dx, du, dy = _lq_solve(fac, prob.A, prob.B, gx, ru, f)
+    Cdxs, CdxT = _stage_Cx(prob, dx)
+    ds_ = _row_back(it.rs, ms, Cdxs, gs, rps, rts, comp_s[1])
+    dT_ = _row_back(it.rT, mT, CdxT, gT, rpT, rtT, comp_T[1])
+    return _Iterate(dx, du, dy, ds_, dT_)
+
+
+def _max_step(rw, drw, mask):
+    """Largest alpha in (0, 1] keeping every (t, s, z, v) of unmasked rows nonnegative."""
+    a = jnp.asarray(1.0, rw.t.dtype)
+    for val, dval in zip(rw, drw, strict=True):
+        ratio = jnp.where((mask > 0) & (dval < 0), -val / jnp.where(dval < 0, dval, -1.0), jnp.inf)
+        a = jnp.minimum(a, jnp.min(ratio, initial=jnp.inf))
+    return a
+
+
+def _comp_sum(rw, mask):
+    return jnp.sum(mask * (rw.s * rw.z + rw.t * rw.v))
+
+
+def _axpy(a, d, it):
+    return jax.tree_util.tree_map(lambda p, q: p + a * q, it, d)
+
+
+class _Config(NamedTuple):
+    max_iter: int
+    tol: float
+    tau: float
+
+
+class _State(NamedTuple):
+    it: _Iterate
+    k: Any  # iterations done
+    done: Any  # converged (or non-finite input)
+    conv: Any  # converged
+
+
+def _measures(prob, it, res):
+    rx, ru, f, (rts, rps), (rtT, rpT) = res
+
+    def amax(*xs):
+        return jnp.max(jnp.stack([jnp.max(jnp.abs(a), initial=0.0) for a in xs]))
+
+    rprim = amax(f, rps, rpT)
+    rdual = amax(rx, ru, rts, rtT)
+    nrow = 2.0 * jnp.maximum(jnp.sum(prob.row_mask) + jnp.sum(prob.maskT), 1.0)
+    mu = (_comp_sum(it.rs, prob.row_mask) + _comp_sum(it.rT, prob.maskT)) / nrow
+    return rprim, rdual, mu, nrow
+
+
+def _scales(prob):
+    def amax(*xs):
+        return jnp.max(jnp.stack([jnp.max(jnp.abs(a), initial=0.0) for a in xs]))
+
+    sp = 1.0 + amax(prob.x0, prob.c, prob.row_mask * prob.d, prob.maskT * prob.dT)
+    sd = 1.0 + amax(prob.q, prob.r, prob.row_mask * prob.w, prob.maskT * prob.wT)
+    return sp, sd
+
+
+def _converged(prob, cfg, it):
+    res = _residuals(prob, it)
+    rprim, rdual, mu, nrow = _measures(prob, it, res)
+    sp, sd = _scales(prob)
+    # the duality gap nrow * mu bounds the objective error: compare it with the objective
+    J = _objective(prob, it.x, it.u, prob.row_mask * it.rs.t, prob.maskT * it.rT.t)
+    return (rprim <= cfg.tol * sp) & (rdual <= cfg.tol * sd) & (nrow * mu <= cfg.tol * (1.0 + jnp.abs(J)))
+
+
+def _ipm_step(prob, cfg, it):
+    """One Mehrotra predictor-corrector iteration."""
+    ms, mT = prob.row_mask, prob.maskT
+    res = _residuals(prob, it)
+    _, _, mu, nrow = _measures(prob, it, res)
+    fac = _factor(_qtilde(prob, _row_D(it.rs, ms), _row_D(it.rT, mT)), prob.S, prob.R, prob.A, prob.B)
+    # predictor (affine scaling)
+    aff = _direction(prob, fac, it, res, (it.rs.s * it.rs.z, it.rs.t * it.rs.v), (it.rT.s * it.rT.z, it.rT.t * it.rT.v))
+    a_aff = jnp.minimum(_max_step(it.rs, aff.rs, ms), _max_step(it.rT, aff.rT, mT))
+    trial = _axpy(a_aff, aff, it)
+    mu_aff = (_comp_sum(trial.rs, ms) + _comp_sum(trial.rT, mT)) / nrow
+    sigma = jnp.clip((mu_aff / mu) ** 3, 0.0, 1.0)
+    smu = sigma * mu
+
+    def target(rw, drw):
+        return (rw.s * rw.z + drw.s * drw.z - smu, rw.t * rw.v + drw.t * drw.v - smu)
+
+    d = _direction(prob, fac, it, res, target(it.rs, aff.rs), target(it.rT, aff.rT))
+    alpha = jnp.minimum(_max_step(it.rs, d.rs, ms), _max_step(it.rT, d.rT, mT))
+    alpha = jnp.minimum(1.0, cfg.tau * alpha)
+    return _axpy(alpha, d, it)
+
+
+def _run_while(prob, cfg, it0, ok):
+    def cond(st):
+        return (~st.done) & (st.k < cfg.max_iter)
+
+    def body(st):
+        it = _ipm_step(prob, cfg, st.it)
+        conv = _converged(prob, cfg, it)
+        return _State(it, st.k + 1, conv, conv)
+
+    conv0 = _converged(prob, cfg, it0) & ok
+    st = lax.while_loop(cond, body, _State(it0, jnp.int32(0), conv0 | ~ok, conv0))
+    return st.it, st.k, st.conv
+
+
+def _run_scan(prob, cfg, it0, ok):
+    def body(st, _):
+        it = _ipm_step(prob, cfg, st.it)
+        conv = _converged(prob, cfg, it)
+        new = _State(it, st.k + 1, conv, conv)
+        st = jax.tree_util.tree_map(lambda a, b: jnp.where(st.done, a, b), st, new)
+        return st, None
+
+    conv0 = _converged(prob, cfg, it0) & ok
+    st, _ = lax.scan(body, _State(it0, jnp.int32(0), conv0 | ~ok, conv0), None, length=cfg.max_iter)
+    return st.it, st.k, st.conv
+
+
+# --------------------------------------------------------------------------------------------
+# implicit differentiation
+
+
+def kkt_residual(prob, it):
+    """The KKT residual map F(w, theta) whose zero is the solution (complementarity excluded).
+
+    Args:
+        prob: :class:`LQProblem` with float masks.
+        it: the primal-dual iterate.
+
+    Returns:
+        ``(rx, ru, f, (rt, rp) stage rows, (rt, rp) terminal rows)``.
+    """
+    return _residuals(prob, it)
+
+
+@partial(jax.custom_vjp, nondiff_argnums=(0,))
+def _solve_implicit(cfg, prob, it0, ok):
+    return _run_while(prob, cfg, it0, ok)
+
+
+def _solve_implicit_fwd(cfg, prob, it0, ok):
+    out = _run_while(prob, cfg, it0, ok)
+    return out, (prob, out[0])
+
+
+def _solve_implicit_bwd(cfg, resid, cts):
+    prob, it = resid
+    bar = cts[0]  # cotangent of the iterate; those of k, conv are float0
+    ms, mT = prob.row_mask, prob.maskT
+    fac = _factor(_qtilde(prob, _row_D(it.rs, ms), _row_D(it.rT, mT)), prob.S, prob.R, prob.A, prob.B)
+
+    def row_e(rw, brw, mask):
+        # transposed row elimination with b = -bar (b_s, b_v are 0: s and v are internal)
+        den = rw.t * rw.z + rw.s * rw.v
+        bz, bt = -brw.z, -brw.t
+        return -mask * rw.z * (rw.v * bz + rw.t * bt) / den
+
+    es = row_e(it.rs, bar.rs, ms)
+    eT = row_e(it.rT, bar.rT, mT)
+    gx = bar.x + _mtv(prob.C, es)
+    gx = gx.at[-1].add(prob.CT.T @ eT)
+    lx, lu, ly = _lq_solve(fac, prob.A, prob.B, gx, bar.u, bar.y)
+    Cls, ClT = _stage_Cx(prob, lx)
+
+    def row_l(rw, brw, mask, Cl):
+        den = rw.t * rw.z + rw.s * rw.v
+        bz, bt = -brw.z, -brw.t
+        lt = mask * (rw.z * rw.t * (Cl - bz) + rw.s * rw.t * bt) / den
+        lp = mask * (rw.z * rw.v * Cl / den) + row_e(rw, brw, mask)
+        return lt, lp
+
+    lts, lps = row_l(it.rs, bar.rs, ms, Cls)
+    ltT, lpT = row_l(it.rT, bar.rT, mT, ClT)
+    lam = (lx, lu, ly, (lts, lps), (ltT, lpT))
+    _, vjp = jax.vjp(lambda p: _residuals(p, it), prob)
+    (gprob,) = vjp(lam)
+    zero_masks = dict(
+        row_mask=jnp.zeros_like(prob.row_mask),
+        maskT=jnp.zeros_like(prob.maskT),
+        hard=jnp.zeros_like(prob.hard),
+        hardT=jnp.zeros_like(prob.hardT),
+    )
+    gprob = dataclasses.replace(gprob, **zero_masks)
+    return gprob, jax.tree_util.tree_map(jnp.zeros_like, it), None
+
+
+_solve_implicit.defvjp(_solve_implicit_fwd, _solve_implicit_bwd)
+
+
+# --------------------------------------------------------------------------------------------
+# initialization, warm start, API
+
+
+def _cold_start(prob):
+    dt = prob.x0.dtype
+
+    def roll(x, inp):
+        Aj, cj = inp
+        return Aj @ x + cj, x
+
+    xN, xs = lax.scan(roll, prob.x0, (prob.A, prob.c))
+    x = jnp.concatenate([xs, xN[None]], 0)
+    u = jnp.zeros(prob.r.shape, dt)
+    return x, u, None, None
+
+
+def _rows_from(prob_d, prob_w, Cx, mask, t0, z0, floor):
+    """Interior row variables from a primal guess (t0 None = cold) and duals (z0 None = cold)."""
+    viol = Cx - prob_d
+    if t0 is None:
+        t = jnp.maximum(viol, 0.0) + 1.0
+    else:
+        t = jnp.maximum(jnp.maximum(t0, viol + floor), floor)
+    s = jnp.maximum(prob_d + t - Cx, floor)
+    if z0 is None:
+        z = jnp.minimum(0.5 * prob_w, 1.0)
+    else:
+        z = jnp.clip(z0, floor * prob_w, (1.0 - floor) * prob_w)
+    v = prob_w - z
+    one = jnp.ones_like(t)
+    pick = lambda a: jnp.where(mask > 0, a, one)
+    return _Rows(pick(t), pick(s), pick(z), pick(v))
+
+
+def _initial_iterate(prob, warm, warm_floor):
+    if warm is None:
+        x, u, _, _ = _cold_start(prob)
+        ts = tT = zs = zT = y = None
+        floor = 1.0
+    else:
+        x, u = warm.x, warm.u
+        ts = getattr(warm, "t", None)
+        tT = getattr(warm, "tT", None)
+        zs = getattr(warm, "z", None)
+        zT = getattr(warm, "zT", None)
+        y = getattr(warm, "y", None)
+        floor = warm_floor
+    Cxs, CxT = _stage_Cx(prob, x)
+    rs = _rows_from(prob.d, prob.w, Cxs, prob.row_mask, ts, zs, floor)
+    rT = _rows_from(prob.dT, prob.wT, CxT, prob.maskT, tT, zT, floor)
+    if y is None:
+        y = jnp.zeros_like(x)
+    return _Iterate(x, u, y, rs, rT)
+
+
+def _all_finite(tree):
+    leaves = [jnp.all(jnp.isfinite(a)) for a in jax.tree_util.tree_leaves(tree) if jnp.issubdtype(a.dtype, jnp.inexact)]
+    return jnp.all(jnp.stack(leaves)) if leaves else jnp.asarray(True)
+
+
+def _safe_problem(prob):
+    """A benign problem of the same shapes (substituted for non-finite input)."""
+    nx = prob.A.shape[-1]
+    nu = prob.B.shape[-1]
+    zeros = jax.tree_util.tree_map(jnp.zeros_like, prob)
+    eye_u = jnp.broadcast_to(jnp.eye(nu, dtype=prob.R.dtype), prob.R.shape)
+    del nx
+    return dataclasses.replace(
+        zeros, R=eye_u, d=jnp.ones_like(prob.d), dT=jnp.ones_like(prob.dT), w=jnp.ones_like(prob.w), wT=jnp.ones_like(prob.wT)
+    )
+
+
+def _check_shapes(prob):
+    N, nx, nu = prob.B.shape
+    m = prob.C.shape[1]
+    mT = prob.CT.shape[0]
+    want = dict(
+        A=(N, nx, nx), B=(N, nx, nu), c=(N, nx), Q=(N + 1, nx, nx), S=(N, nx, nu), R=(N, nu, nu),
+        q=(N + 1, nx), r=(N, nu), x0=(nx,), C=(N + 1, m, nx), d=(N + 1, m), w=(N + 1, m),
+        row_mask=(N + 1, m), CT=(mT, nx), dT=(mT,), wT=(mT,), maskT=(mT,), hard=(N + 1, m), hardT=(mT,),
+    )  # fmt: skip
+    for name, shape in want.items():
+        got = tuple(jnp.shape(getattr(prob, name)))
+        if got != shape:
+            raise ValueError(f"LQProblem.{name} must have shape {shape} (N={N}, nx={nx}, nu={nu}, m={m}, mT={mT}), got {got}")
+    if N < 1:
+        raise ValueError(f"LQProblem horizon N must be >= 1, got {N}")
+
+
+def _objective(prob, x, u, t, tT):
+    J = 0.5 * jnp.einsum("ji,jik,jk->", x, prob.Q, x) + jnp.sum(prob.q * x)
+    J += jnp.einsum("ji,jik,jk->", x[:-1], prob.S, u) + 0.5 * jnp.einsum("ji,jik,jk->", u, prob.R, u)
+    J += jnp.sum(prob.r * u) + jnp.sum(prob.w * t) + jnp.sum(prob.wT * tT)
+    return J
+
+
+def solve(
+    prob: LQProblem,
+    *,
+    max_iter: int = 50,
+    tol: float | None = None,
+    warm: Any = None,
+    adjoint: str = "implicit",
+    infeas_tol: Any = 1e-4,
+    soft_tol: Any = 1e-3,
+    warm_floor: float = 1e-2,
+    tau: float = 0.995,
+) -> QPSolution:
+    """Solve the LQ-MPC QP of the module docstring by a Riccati-based interior-point method.
+
+    Args:
+        prob: the problem (one instance; ``vmap`` for batches).  float32 or float64.
+        max_iter: maximum interior-point iterations (static; >= 1).
+        tol: relative tolerance on the primal residual (scaled by 1 + max|x0, c, d|), the dual
+            residual (scaled by 1 + max|q, r, w|) and the duality gap (sum of ``s z + t v``,
+            scaled by 1 + |objective|).  Default 1e-10 in
+            float64, 1e-4 in float32.
+        warm: a previous :class:`QPSolution` (primal and dual start) or any object with ``x``
+            ``[N+1, nx]`` and ``u`` ``[N, nu]`` (primal start); None = cold start (rollout of
+            u = 0).  Not differentiated.
+        adjoint: "implicit" (KKT implicit differentiation, default) or "unrolled" (reverse
+            mode through ``max_iter`` frozen iterations; slower, for tests).
+        infeas_tol: a hard row's slack above this sets PRIMAL_INFEASIBLE.
+        soft_tol: a soft row's slack above this sets TERMINAL_SOFTENED.
+        warm_floor: how far a warm start is pushed into the interior (slacks >= floor, duals in
+            ``[floor w, (1 - floor) w]``).
+        tau: fraction-to-the-boundary factor of the step length.
+
+    Returns:
+        :class:`QPSolution`.
+
+    Example:
+        >>> sol = solve(prob)  # doctest: +SKIP
+        >>> bool(has(sol.status, Status.SOLVED))  # doctest: +SKIP
+        True
+    """
+    if adjoint not in ("implicit", "unrolled"):
+        raise ValueError(f"adjoint must be 'implicit' or 'unrolled', got {adjoint!r}")
+    if int(max_iter) < 1:
+        raise ValueError(f"max_iter must be an integer >= 1, got {max_iter}")
+    _check_shapes(prob)
+    dtype = jnp.result_type(prob.Q)
+    if not jnp.issubdtype(dtype, jnp.floating):
+        raise ValueError(f"LQProblem.Q must be float32 or float64, got {dtype}")
+    if tol is None:
+        tol = 1e-10 if dtype == jnp.float64 else 1e-4
+    if not tol > 0:
+        raise ValueError(f"tol must be > 0, got {tol}")
+    cfg = _Config(int(max_iter), float(tol), float(tau))
+
+    fl = lambda a: jnp.asarray(a, dtype)
+    probf = jax.tree_util.tree_map(fl, prob)
+    ok = _all_finite(probf)
+    if warm is not None:
+        warm = jax.tree_util.tree_map(lambda a: lax.stop_gradient(fl(a)), _WarmView.of(warm))
+        ok = ok & _all_finite(warm)
+    safe = _safe_problem(probf)
+    # double where: non-finite inputs never reach the numerics (nor their gradients)
+    probs = jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), probf, safe)
+    if warm is not None:
+        warm = jax.tree_util.tree_map(lambda a: jnp.where(ok, a, jnp.zeros_like(a)), warm)
+    it0 = lax.stop_gradient(_initial_iterate(probs, warm, warm_floor))
+
+    if adjoint == "implicit":
+        it, k, conv = _solve_implicit(cfg, probs, it0, ok)
+    else:
+        it, k, conv = _run_scan(probs, cfg, it0, ok)
+
+    ms, mT = probs.row_mask, probs.maskT
+    t, tT = ms * it.rs.t, mT * it.rT.t
+    z, zT = ms * it.rs.z, mT * it.rT.z
+    J = _objective(probs, it.x, it.u, t, tT)
+    res = _residuals(probs, lax.stop_gradient(it))
+    rprim, rdual, mu, _ = _measures(probs, lax.stop_gradient(it), res)
+
+    hard, hardT = probs.hard * ms, probs.hardT * mT
+    soft, softT = (1 - probs.hard) * ms, (1 - probs.hardT) * mT
+    tt, ttT = lax.stop_gradient(t), lax.stop_gradient(tT)
+    infeas = (jnp.max(hard * tt, initial=0.0) > infeas_tol) | (jnp.max(hardT * ttT, initial=0.0) > infeas_tol)
+    softened = (jnp.max(soft * tt, initial=0.0) > soft_tol) | (jnp.max(softT * ttT, initial=0.0) > soft_tol)
+    i32 = lambda flag, bit: jnp.where(flag, jnp.int32(int(bit)), jnp.int32(0))
+    status = (
+        i32(conv, Status.SOLVED)
+        | i32(~conv, Status.MAX_ITERATIONS)
+        | i32(infeas, Status.PRIMAL_INFEASIBLE)
+        | i32(softened, Status.TERMINAL_SOFTENED)
+    )
+    status = jnp.where(ok, status, jnp.int32(int(Status.NONFINITE_INPUT) | int(Status.MAX_ITERATIONS)))
+    zf = lambda a: jnp.where(ok, a, jnp.zeros_like(a))
+    return QPSolution(
+        x=zf(it.x), u=zf(it.u), t=zf(t), tT=zf(tT), y=zf(it.y), z=zf(z), zT=zf(zT), objective=zf(J),
+        status=status, iterations=jnp.where(ok, k, 0).astype(jnp.int32),
+        primal_residual=zf(rprim), dual_residual=zf(rdual), complementarity=zf(mu),
+    )  # fmt: skip
+
+
+class _WarmView(NamedTuple):
+    x: Any
+    u: Any
+    t: Any = None
+    tT: Any = None
+    z: Any = None
+    zT: Any = None
+    y: Any = None
+
+    @classmethod
+    def of(cls, warm):
+        if isinstance(warm, tuple) and not hasattr(warm, "x"):
+            return cls(*warm)
+        get = lambda n: getattr(warm, n, None)
+        return cls(warm.x, warm.u, get("t"), get("tT"), get("z"), get("zT"), get("y"))
