@@ -18,6 +18,7 @@ from jaxguide.planning.astar import astar
 from jaxguide.planning.dstar_lite import DStarLite
 from jaxguide.planning.kappa import biased_length, edge_lengths, heuristic, kappa, kappa_jax, kappa_of
 from jaxguide.planning.lpastar import LPAStar, lpastar
+from jaxguide.planning.safety import SafetyBias, SafetyMonitor, assess, plan_safe, theta_blind
 
 __all__ = [
     "DStarLite",
@@ -27,8 +28,11 @@ __all__ = [
     "OutsideMapError",
     "Path",
     "PlanningError",
+    "SafetyBias",
+    "SafetyMonitor",
     "StartInObstacleError",
     "UnreachableGoalError",
+    "assess",
     "astar",
     "biased_length",
     "edge_lengths",
@@ -37,4 +41,6 @@ __all__ = [
     "kappa_jax",
     "kappa_of",
     "lpastar",
+    "plan_safe",
+    "theta_blind",
 ]

@@ -207,6 +207,26 @@ def weights(d, clear, mu6, mu7, mu8):
     return w
 
 
+@njit(cache=True)
+def _padded_weights(d2, clear, mu6, mu7, mu8):
+    """Flat padded node weights in one pass: kappa(d2) (3.5) on the graph, inf off it and on the padding."""
+    nx, ny, nz = d2.shape
+    py, pz = ny + 2, nz + 2
+    w = np.full((nx + 2) * py * pz, np.inf)
+    for x in range(nx):
+        for y in range(ny):
+            base = ((x + 1) * py + y + 1) * pz + 1
+            for z in range(nz):
+                a = d2[x, y, z]
+                if a > clear:
+                    if a >= mu6 and a <= mu7:
+                        c = math.cos(2.0 * math.pi * (a - mu6) / (mu7 - mu6))
+                        w[base + z] = mu8 + 0.5 * (1.0 - mu8) * (1.0 + c)
+                    else:
+                        w[base + z] = 1.0
+    return w
+
+
 def build_grid(d2, O, voxel, origin, params: Params, connectivity=None, danger=None, bias_mode="both"):
     """The planner's graph for distance field d2 (m), obstacle mask O and the given parameters."""
     mu6, mu7, mu8 = check_params(params)
@@ -222,7 +242,7 @@ def build_grid(d2, O, voxel, origin, params: Params, connectivity=None, danger=N
     M = float(g.M) if bias_mode == "both" else float(g.M1)
     L = edge_lengths(ioffs, voxel)
     LD = edge_lengths(ioffs, voxel, M, bias_mode, float(g.M1))
-    w = pad(weights(d2, clear, mu6, mu7, mu8), INF).ravel()
+    w = _padded_weights(np.ascontiguousarray(d2, dtype=np.float64), clear, mu6, mu7, mu8)
     if danger is None:
         dz = np.zeros(int(np.prod(pshape)), dtype=np.bool_)
     else:
