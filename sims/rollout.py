@@ -47,6 +47,7 @@ through MJX; the polytope and the world lookups are under stop_gradient).
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 from collections.abc import Callable
@@ -185,26 +186,32 @@ def _mpc_init(params):
     return mpc.hover_prev(params)
 
 
-def _mpc_step(prev, inp: MPCInputs):
+def _mpc_ctrl_step(prev, inp: MPCInputs, max_iter=40, tol=None, adjoint="implicit"):
     from jaxguide import mpc
 
     out = mpc.mpc_step(
         inp.chi0, inp.i, inp.waypoints, inp.waypoint_mask, inp.F, inp.f, inp.plane_mask, inp.r_O,
-        inp.r_O_mask, inp.d_term, inp.psi_f, prev, inp.params,
+        inp.r_O_mask, inp.d_term, inp.psi_f, prev, inp.params, max_iter=max_iter, tol=tol, adjoint=adjoint,
     )
+    # the raw QP solution is dropped: the carried prev keeps hover_prev's pytree structure
+    out = dataclasses.replace(out, qp=None)
     return out.lam0, out.r_ref, out.psi_ref, jnp.asarray(out.status, jnp.int32), out
 
 
-def mpc_controller() -> Controller:
-    """The MPC of ``jaxguide.mpc`` (``mpc_step`` every dT, ``hover_prev`` as the first ``prev``)."""
+@functools.lru_cache(maxsize=32)
+def mpc_controller(max_iter: int = 60, tol=None, adjoint: str = "implicit") -> Controller:
+    """The MPC of ``jaxguide.mpc`` (``mpc_step`` every dT, ``hover_prev`` as the first ``prev``).
+
+    Cached, so equal settings give the same (hashable, static) :class:`Controller` and no recompile.
+    ``max_iter`` defaults to 60 interior-point iterations (mpc_step's 40 is sometimes one short at
+    the first step from hover).  ``adjoint`` is passed to ``jaxguide.qp.solve`` ("implicit" gradients).
+    """
     try:
         from jaxguide import mpc  # noqa: F401
     except ImportError as e:  # pragma: no cover - until the MPC lands
         raise ImportError("jaxguide.mpc is not available; use sims.rollout.LINEAR") from e
-    return _MPC
-
-
-_MPC = Controller(_mpc_init, _mpc_step, "mpc")
+    step = functools.partial(_mpc_ctrl_step, max_iter=int(max_iter), tol=tol, adjoint=adjoint)
+    return Controller(_mpc_init, step, f"mpc(max_iter={max_iter}, tol={tol}, adjoint={adjoint})")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -307,6 +314,7 @@ class Carry:
         infeas_run: int32 consecutive primal-infeasible MPC steps; n_infeas: int32 total.
         n_clamped: int32 physics steps with at least one clamped rotor command.
         goal_time: f, first time (s) the goal criterion held (inf if never).
+        thrust: f[4], the last rotor command applied (N, before clamping; hover at time 0).
     """
 
     plant: Any
@@ -324,6 +332,7 @@ class Carry:
     n_infeas: Any
     n_clamped: Any
     goal_time: Any
+    thrust: Any
 
 
 class Records(NamedTuple):
@@ -497,6 +506,7 @@ def init_carry(problem: Problem, x0, plant: quad.Plant, controller: Controller =
         n_infeas=jnp.int32(0),
         n_clamped=jnp.int32(0),
         goal_time=z + jnp.inf,
+        thrust=jnp.full(4, 0.25, dtype) * (v.m * v.g),
     )
 
 
@@ -538,14 +548,15 @@ def _physics_step(problem: Problem, plant: quad.Plant, goal, c: Carry, dtype):
     status = status | jnp.where(any_clamp, jnp.int32(int(Status.CLAMPED)), 0)
     status = status | jnp.where(jnp.isfinite(goal_time), jnp.int32(int(Status.GOAL_REACHED)), 0)
     status = status | jnp.where(goal_done, jnp.int32(int(Status.DONE)), 0)
+    T_s = jnp.where(keep, c.thrust, T)  # frozen members report their last applied command
     c = Carry(
         plant=plant_s, delta=delta_s, lam=c.lam, r_ref=c.r_ref, psi_ref=c.psi_ref, psi_f=c.psi_f, ctrl=c.ctrl,
         s=c.s, n_phys=c.n_phys + 1, status=status, done=c.done | diverged | goal_done,
         infeas_run=c.infeas_run, n_infeas=c.n_infeas, n_clamped=c.n_clamped + any_clamp.astype(jnp.int32),
-        goal_time=goal_time,
+        goal_time=goal_time, thrust=T_s,
     )
     tilt = jnp.maximum(jnp.abs(x_s[3]), jnp.abs(x_s[4]))
-    return c, (x_s, T, tilt, any_clamp)
+    return c, (x_s, T_s, tilt, any_clamp)
 
 
 def _mpc_step(problem: Problem, plant: quad.Plant, controller: Controller, n_sub: int, record_physics: bool,
@@ -559,6 +570,13 @@ def _mpc_step(problem: Problem, plant: quad.Plant, controller: Controller, n_sub
     chi0 = linearization.chi_of_state(xa, params.vehicle)
     inputs, k, _ = mpc_arguments(problem, chi0, c.s, c.psi_f)
     lam, r_ref, psi_ref, cstatus, ctrl = controller.step(c.ctrl, inputs)
+    cstatus = jnp.asarray(cstatus, jnp.int32)
+    # a controller that returns a non-finite input or origin ends the member (DIVERGED | DONE) before it
+    # is applied: its last finite outputs and controller state are kept
+    finite = jnp.all(jnp.isfinite(lam)) & jnp.all(jnp.isfinite(r_ref)) & jnp.isfinite(psi_ref)
+    bad_ctrl = ~c.done & ~finite
+    c = dataclasses.replace(c, done=c.done | bad_ctrl,
+                            status=c.status | jnp.where(bad_ctrl, jnp.int32(_RAW_BITS), 0))
     active = ~c.done
     # a done member keeps its last controller outputs (its plant is frozen anyway)
     lam = jnp.where(active, lam.astype(dtype), c.lam)
@@ -573,7 +591,7 @@ def _mpc_step(problem: Problem, plant: quad.Plant, controller: Controller, n_sub
         psi_f=jnp.where(active, inputs.psi_f, c.psi_f), ctrl=ctrl, s=c.s + active.astype(jnp.int32),
         n_phys=c.n_phys, status=c.status | jnp.where(stop, jnp.int32(int(Status.DONE)), 0),
         done=c.done | stop, infeas_run=infeas_run, n_infeas=c.n_infeas + infeasible.astype(jnp.int32),
-        n_clamped=c.n_clamped, goal_time=c.goal_time,
+        n_clamped=c.n_clamped, goal_time=c.goal_time, thrust=c.thrust,
     )
     start = c
 

@@ -322,3 +322,61 @@ def test_smoke_gradient_matches_fd(kind, request):
     g_fd = (vg(m0 + eps)[0] - vg(m0 - eps)[0]) / (2 * eps)
     assert np.isfinite(float(g)) and abs(float(g_fd)) > 1e-6
     assert abs(float(g) - float(g_fd)) <= 1e-3 * abs(float(g_fd)) + 1e-6, (float(g), float(g_fd))
+
+
+# ----------------------------------------------------------------------------------------------
+# with the MPC (jaxguide.mpc): slow, each variant compiles the interior-point QP inside the loop
+
+
+def _wall_world():
+    occ = np.zeros((30, 15, 12), bool)
+    occ[:, 10, :] = True  # a wall at y = 1.0 m along the path
+    return ro.world_of_map(make_map(occ, np.ones_like(occ), origin=(-1.0, -1.0, 0.0), voxel=0.2))
+
+
+WALL_PATH = [[0.2 * j, 0.0, 1.0] for j in range(8)]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("kind", ["rigid", "mjx"])
+def test_mpc_gradient_along_wall_matches_fd(kind, request):
+    """d loss / d (mu13, R_l scale) through 10 MPC steps along a wall (box polytope) vs central FD."""
+    plant = request.getfixturevalue(f"{kind}_plant")
+    world = _wall_world()
+    pp, L = _pad(WALL_PATH)
+    x0 = ro.initial_state(P, pp, L)
+    ctrl = ro.mpc_controller()
+
+    def loss(mu13, wl):
+        params = P.replace(mu13=mu13, R_l=jnp.eye(4) * wl)
+        problem = ro.make_problem(params, pp, L, world=world, goal_hold=math.inf)
+        carry = ro.init_carry(problem, x0, plant, ctrl)
+        _, rec = ro.run_chunk(plant, problem, carry, 10, n_sub=25, controller=ctrl)
+        return jnp.sum((rec.x[:, 1] - 0.5) ** 2) + jnp.sum(rec.x[:, 6:9] ** 2), rec
+
+    vg = jax.jit(jax.value_and_grad(lambda a, b: loss(a, b)[0], argnums=(0, 1)))
+    mu, wl = 0.6, 1e-2
+    (_, (g_mu, g_wl)) = vg(mu, wl)
+    e1, e2 = 1e-5, 1e-7
+    fd_mu = (vg(mu + e1, wl)[0] - vg(mu - e1, wl)[0]) / (2 * e1)
+    fd_wl = (vg(mu, wl + e2)[0] - vg(mu, wl - e2)[0]) / (2 * e2)
+    for g, fd in ((g_mu, fd_mu), (g_wl, fd_wl)):
+        assert abs(float(fd)) > 1e-6
+        assert abs(float(g) - float(fd)) <= 1e-3 * abs(float(fd)) + 1e-6, (float(g), float(fd))
+    rec = jax.jit(loss)(mu, wl)[1]
+    assert all(int(s) & int(Status.SOLVED) for s in np.asarray(rec.ctrl_status))
+
+
+@pytest.mark.slow
+def test_mpc_closed_loop_along_wall(rigid_plant):
+    """The MPC in the loop along a wall: finite, within the attitude limits, moving along the path."""
+    world = _wall_world()
+    pp, L = _pad(WALL_PATH)
+    x0 = ro.initial_state(P, pp, L)
+    ctrl = ro.mpc_controller()
+    problem = ro.make_problem(P, pp, L, world=world, goal_hold=math.inf)
+    carry = ro.init_carry(problem, x0, rigid_plant, ctrl)
+    carry, rec = ro.make_chunk(rigid_plant, problem, ctrl)(carry, 40)
+    assert bool(jnp.all(jnp.isfinite(rec.x)))
+    assert float(rec.max_tilt.max()) <= min(float(V.phi_max), float(V.theta_max))
+    assert float(rec.x[-1, 0]) > 0.3  # it advanced along the wall
