@@ -84,10 +84,11 @@ def study(rows, n_maps, n_sets, s1, s2, quick):
     jax.block_until_ready(one_partition(m0, (*s1[0], *s2[0])).leaf)
     compile_single = time.perf_counter() - t0
     mus = np.array([(a, b, c, d) for (a, b) in s1 for (c, d) in s2])
-    batched = jax.jit(jax.vmap(G.leaves_from_counts, in_axes=(None, 0, 0, 0, 0)))
+    # the sweep keeps only the partition counts, so XLA drops the per-set leaf masks
+    batched = jax.jit(lambda t, *mu: jax.vmap(G.leaves_from_counts, in_axes=(None, 0, 0, 0, 0))(t, *mu).n_partitions)
     mj = [jnp.asarray(mus[:, k]) for k in range(4)]
     t0 = time.perf_counter()
-    jax.block_until_ready(batched(G.counts_table(m0, D), *mj).n_partitions)
+    jax.block_until_ready(batched(G.counts_table(m0, D), *mj))
     compile_batched = time.perf_counter() - t0
     times = np.zeros((n_maps, n_sets, len(s1), len(s2)))
     counts = np.zeros_like(times, dtype=np.int64)
@@ -101,8 +102,7 @@ def study(rows, n_maps, n_sets, s1, s2, quick):
                     times[a, b, i, j] = ts[0] * 1e3
                     counts[a, b, i, j] = int(out.n_partitions)
             t = time.perf_counter()
-            res = batched(G.counts_table(m, D), *mj)
-            nb = np.asarray(res.n_partitions)
+            nb = np.asarray(batched(G.counts_table(m, D), *mj))
             batch_times.append(time.perf_counter() - t)
             assert (nb.reshape(len(s1), len(s2)) == counts[a, b]).all(), "batched and single calls disagree"
     per_s1 = times.transpose(2, 0, 1, 3).reshape(len(s1), -1)

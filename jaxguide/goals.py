@@ -295,9 +295,18 @@ def leaves_from_counts(table: CountTable, mu1, mu3, mu4, mu5) -> Partition:
             leaf = live & exist
         else:
             leaf = live & exist & ~div
-            live = _upsample(live & div)
+            parent = live & div
+            live = _upsample(parent)
+            if L == D - 1:
+                # the deepest level's partitions are the non-empty children of the nodes that
+                # divided here: counted without materializing that level, so a caller that keeps
+                # only n_partitions (a sweep) lets XLA drop the largest array
+                lx, ly, lz = _lengths(table.shape, D, L)
+                kids = [(lv // 2 > 0).astype(np.int32) + (lv - lv // 2 > 0) for lv in (lx, ly, lz)]
+                n_kids = kids[0][:, None, None] * kids[1][None, :, None] * kids[2][None, None, :]
+                n_deep = jnp.sum(jnp.where(parent, jnp.asarray(n_kids), 0), dtype=jnp.int32)
         leaves.append(leaf)
-    n_parts = sum(jnp.sum(lf, dtype=jnp.int32) for lf in leaves)
+    n_parts = sum(jnp.sum(lf, dtype=jnp.int32) for lf in leaves[:D]) + n_deep
     return Partition(tuple(leaves), n_parts, truncated, None)
 
 

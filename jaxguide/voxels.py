@@ -210,9 +210,11 @@ def _min_plus(g, v, axis):
     n = g.shape[-1]
     j = jnp.arange(n)
     w = ((j[:, None] - j[None, :]).astype(g.dtype) * v) ** 2  # [n_out, n_in]
-    tot = g[..., None, :] + w  # [..., n_out, n_in]
-    best = jnp.min(tot, axis=-1)
+    tot = g[..., None, :] + w  # [..., n_out, n_in], fused into the one reduction below
+    # a single argmin pass (a separate min would make XLA materialize tot); the value is then
+    # recomputed from the argmin in O(N)
     arg = jnp.argmin(tot, axis=-1).astype(jnp.int32)
+    best = jnp.take_along_axis(g, arg, axis=-1) + ((j - arg).astype(g.dtype) * v) ** 2
     return jnp.moveaxis(best, -1, axis), jnp.moveaxis(arg, -1, axis)
 
 
