@@ -117,12 +117,12 @@ def lp_ipm(c, Gt, h, mask, iters: int = 14):
     return jnp.stack([x0, x1, x2]), gap
 
 
-def lp_active(c, Wt, wmask, lo, hi, init: int = 4, rounds: int = 6, iters: int = 14):
+def lp_active(c, Wt, wmask, lo, hi, init: int = 4, rounds: int = 3, iters: int = 12, per_round: int = 3):
     """min c^T q s.t. Wt^T q >= 1 (columns where ``wmask``), lo <= q <= hi: an active-set LP.
 
     A 3-unknown LP has at most 3 binding rows.  The working set starts with the first ``init``
-    valid rows (the caller orders rows nearest first) and each round adds the most violated row
-    under the current optimum, then re-solves the restricted LP with :func:`lp_ipm`.  The
+    valid rows (the caller orders rows nearest first) and each round adds the ``per_round`` most
+    violated rows under the current optimum, then re-solves the restricted LP with :func:`lp_ipm`.  The
     restricted optimum is the full optimum as soon as it violates no row; ``converged`` says
     whether that held after the last (static) round.  Rows are columns of ``Wt`` f[3, K]
     (structure of arrays: the margin pass over K vectorizes).
@@ -136,7 +136,7 @@ def lp_active(c, Wt, wmask, lo, hi, init: int = 4, rounds: int = 6, iters: int =
     eye = jnp.eye(3, dtype=dtype)
     Gb = jnp.concatenate([eye, -eye])
     hb = jnp.concatenate([lo, -hi]).astype(dtype)
-    n_rows = S + rounds
+    n_rows = S + rounds * per_round
 
     def margins(q):
         m = q[0] * Wt[0] + q[1] * Wt[1] + q[2] * Wt[2] - 1.0
@@ -155,11 +155,15 @@ def lp_active(c, Wt, wmask, lo, hi, init: int = 4, rounds: int = 6, iters: int =
     def one_round(carry, t):
         q, rows, rmask = carry
         m = margins(q)
-        j = jnp.argmin(m).astype(jnp.int32)
-        add = m[j] < -1e-12
-        rows = rows.at[S + t].set(j)
-        rmask = rmask.at[S + t].set(add)
-        q = jnp.where(add, solve(rows, rmask), q)
+        any_add = jnp.zeros((), bool)
+        for k in range(per_round):
+            j = jnp.argmin(m).astype(jnp.int32)
+            add = m[j] < -1e-12
+            rows = rows.at[S + t * per_round + k].set(j)
+            rmask = rmask.at[S + t * per_round + k].set(add)
+            any_add = any_add | add
+            m = m.at[j].set(jnp.inf)
+        q = jnp.where(any_add, solve(rows, rmask), q)
         return (q, rows, rmask), None
 
     (q, _, _), _ = jax.lax.scan(one_round, (q, rows, rmask), jnp.arange(rounds))

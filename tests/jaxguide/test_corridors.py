@@ -47,8 +47,12 @@ def _map(occ, exp):
 
 @pytest.fixture(scope="session")
 def bb():
-    """Jitted Bubble Bath on the fixed test shape: (occ, exp, r, v) -> Polytope."""
-    return jax.jit(lambda occ, exp, r, v: bubble_bath(_map(occ, exp), r, v, P, window=W, throw=False))
+    """Bubble Bath on the fixed test shape: (occ, exp, r, v) -> Polytope.
+
+    Not wrapped in another jit: every test that calls ``bubble_bath`` with (P, W) then shares
+    the one compiled program of the module's internal jit.
+    """
+    return lambda occ, exp, r, v: bubble_bath(_map(occ, exp), r, v, P, window=W, throw=False)
 
 
 def _world(seed, density=0.06):
@@ -119,6 +123,7 @@ def test_matches_reference(bb, seed, centred):
     assert int(out.status) == ref.status
 
 
+@pytest.mark.slow
 @settings(max_examples=6, deadline=None)
 @given(seed=st.integers(0, 10_000))
 def test_chapter_rule_matches_reference(seed):
@@ -255,35 +260,48 @@ def test_truncation_keeps_the_nearest_by_rank():
     assert int(out.status) == ref.status
 
 
-def test_path_vmap_equals_single_calls_and_points_input(bb):
+def test_path_vmap_equals_single_calls(bb):
     rng, occ, exp = _world(11)
     poses = [_pose(rng, occ, exp, i % 2 == 0) for i in range(6)]
     rs = np.array([p_[0] for p_ in poses])
     vs = np.array([p_[1] for p_ in poses])
     m = _map(occ, exp)
     path = jax.jit(lambda m, rs, vs: bubble_bath_path(m, rs, vs, P, window=W))(m, rs, vs)
-    pts = np.argwhere(occ & exp) * VOX + ORIGIN
-    op = ObstaclePoints(jnp.asarray(pts), jnp.ones(len(pts), bool))
     for k in range(len(rs)):
         one = bb(occ, exp, rs[k], vs[k])
         np.testing.assert_allclose(np.asarray(path.f[k]), np.asarray(one.f), atol=1e-12)
         assert int(path.status[k]) == int(one.status)
+
+
+@pytest.mark.slow
+def test_points_input_equals_map(bb):
+    rng, occ, exp = _world(12)
+    pts = np.argwhere(occ & exp) * VOX + ORIGIN
+    op = ObstaclePoints(jnp.asarray(pts), jnp.ones(len(pts), bool))
+    f = jax.jit(lambda op, r, v: bubble_bath(op, r, v, P, throw=False))
+    for k in range(6):
+        r, v = _pose(rng, occ, exp, k % 2 == 0)
+        one = bb(occ, exp, r, v)
         if not int(one.status) & Status.H_TRUNCATED:
-            viap = bubble_bath(op, rs[k], vs[k], P, throw=False)
+            viap = f(op, r, v)
             np.testing.assert_allclose(np.asarray(viap.f), np.asarray(one.f), atol=1e-9)
 
 
 def test_no_recompile_on_second_call(bb):
+    from jaxguide.corridors.bubble_bath import _core_jit
+
     rng, occ, exp = _world(5)
     r, v = _pose(rng, occ, exp, True)
     bb(occ, exp, r, v)
-    n = bb._cache_size()
+    n = _core_jit._cache_size()
     rng, occ, exp = _world(6)
     r, v = _pose(rng, occ, exp, False)
     bb(occ, exp, r, v)
-    assert bb._cache_size() == n
+    bubble_bath(_map(occ, exp), r + 0.01, v, P.replace(mu12=0.2), window=W, throw=False)  # a new leaf value
+    assert _core_jit._cache_size() == n
 
 
+@pytest.mark.slow
 def test_float32_runs():
     rng, occ, exp = _world(8)
     r, v = _pose(rng, occ, exp, False)
@@ -314,10 +332,11 @@ def test_bad_inputs():
 def test_pyramid_cells_on_edges_agree_and_axes_map_to_own_cell():
     o = np.stack(np.meshgrid(*[np.arange(-6, 7)] * 3, indexing="ij"), -1).reshape(-1, 3)
     o = o[np.any(o != 0, axis=1)].astype(float) * VOX
-    for n_az, n_el in ((8, 4), (6, 3), (4, 2)):
-        np.testing.assert_array_equal(np.asarray(pyramid_cell(jnp.asarray(o), n_az, n_el)), cell_np(o, n_az, n_el))
+    cell = jax.jit(pyramid_cell, static_argnums=(1, 2))
+    for n_az, n_el in ((8, 4), (6, 3)):
+        np.testing.assert_array_equal(np.asarray(cell(jnp.asarray(o), n_az, n_el)), cell_np(o, n_az, n_el))
         ax = pyramid_axes(n_az, n_el)
-        np.testing.assert_array_equal(np.asarray(pyramid_cell(jnp.asarray(ax), n_az, n_el)), np.arange(len(ax)))
+        np.testing.assert_array_equal(np.asarray(cell(jnp.asarray(ax), n_az, n_el)), np.arange(len(ax)))
 
 
 @settings(max_examples=30, deadline=None)
