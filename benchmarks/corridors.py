@@ -32,7 +32,6 @@ from pathlib import Path
 os.environ.setdefault("JAX_ENABLE_X64", "1")
 
 import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
@@ -164,7 +163,7 @@ def main(argv=None):
     n_wp = np.array([len(p) for p in paths], float)
     reg = {}
     for name in algs:
-        if len(paths) >= 2:
+        if np.ptp(n_wp) > 0:
             slope, off = np.polyfit(n_wp, np.array(times[name]), 1)
         else:
             slope, off = times[name][0] / n_wp[0], 0.0
