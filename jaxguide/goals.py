@@ -310,6 +310,10 @@ def leaves_from_counts(table: CountTable, mu1, mu3, mu4, mu5) -> Partition:
     return Partition(tuple(leaves), n_parts, truncated, None)
 
 
+def _is_concrete(x) -> bool:
+    return not isinstance(x, jax.core.Tracer)
+
+
 def check_mus(mu1=None, mu3=None, mu4=None, mu5=None, voxel=None, mu2=None):
     """Raise ValueError naming the parameter and its range for concrete out-of-range values."""
 
@@ -342,7 +346,9 @@ def partition(m: VoxelMap, mu1, mu3, mu4, mu5, max_depth: int | None = None) -> 
     Args:
         m: the map.
         mu1: in (0, 1); mu3: > voxel / 2 (m); mu4: integer >= 1; mu5: in [0, 1).
-        max_depth: static depth D (default :func:`depth_for` of the shape: exact for any mu3).
+        max_depth: static depth D.  Default: ``depth_for(shape, voxel, mu3)`` when mu3 and the voxel
+            are concrete (fewest levels, exact), else ``depth_for(shape)`` (exact for any mu3,
+            used under vmap / jit).  Node indices depend on D (see ``counts.depth``).
 
     Returns:
         :class:`Partition` (with its :class:`CountTable`).
@@ -360,7 +366,13 @@ def partition(m: VoxelMap, mu1, mu3, mu4, mu5, max_depth: int | None = None) -> 
     if not isinstance(m.occupied, jax.core.Tracer):
         check_map(m)
     check_mus(mu1=mu1, mu3=mu3, mu4=mu4, mu5=mu5, voxel=m.voxel)
-    D = depth_for(m.occupied.shape[-3:]) if max_depth is None else int(max_depth)
+    if max_depth is not None:
+        D = int(max_depth)
+    elif _is_concrete(mu3) and _is_concrete(m.voxel) and np.ndim(mu3) == 0 and np.ndim(m.voxel) == 1:
+        # a concrete mu3 bounds the depth (exact: no node of level D passes the size test)
+        D = depth_for(m.occupied.shape[-3:], np.asarray(m.voxel), float(mu3))
+    else:
+        D = depth_for(m.occupied.shape[-3:])
     if D < 1:
         raise ValueError(f"max_depth must be an integer >= 1, got {max_depth}")
     table = counts_table(m, D)

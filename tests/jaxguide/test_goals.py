@@ -114,15 +114,18 @@ def test_vmap_over_mus_and_maps_shares_one_table():
     rng = np.random.default_rng(1)
     mus = np.stack([rng.uniform(0.1, 0.95, 16), rng.uniform(0.11, 1.0, 16), rng.integers(1, 40, 16),
                     rng.uniform(0, 0.4, 16)], 1)
+    mus[:, 1] = np.repeat([0.16, 0.45], 8)  # two depths for the single calls (fewer compiles)
     batched = jax.vmap(G.leaves_from_counts, in_axes=(None, 0, 0, 0, 0))(
         table, jnp.asarray(mus[:, 0]), jnp.asarray(mus[:, 1]), jnp.asarray(mus[:, 2]), jnp.asarray(mus[:, 3]))
-    for b in range(16):
-        single = G.partition(m0, float(mus[b, 0]), float(mus[b, 1]), int(mus[b, 2]), float(mus[b, 3]))
+    for b in range(0, 16, 3):
+        single = G.partition(m0, float(mus[b, 0]), float(mus[b, 1]), int(mus[b, 2]), float(mus[b, 3]), max_depth=D)
+        auto = G.partition(m0, float(mus[b, 0]), float(mus[b, 1]), int(mus[b, 2]), float(mus[b, 3]))
+        assert auto.counts.depth <= D and int(auto.n_partitions) == int(single.n_partitions)
         np.testing.assert_array_equal(np.asarray(G.flat(batched.leaf)[b]), np.asarray(G.flat(single.leaf)))
     maps = jax.tree_util.tree_map(lambda *a: np.stack(a), *[c[0] for c in cases])
     pm = jax.vmap(lambda m: G.partition(m, 0.8, 0.4, 5, 0.1))(maps)
     for b, (m, _) in enumerate(cases):
-        single = G.partition(m, 0.8, 0.4, 5, 0.1)
+        single = G.partition(m, 0.8, 0.4, 5, 0.1, max_depth=G.depth_for(m.shape))
         np.testing.assert_array_equal(np.asarray(G.flat(pm.leaf)[b]), np.asarray(G.flat(single.leaf)))
 
 
