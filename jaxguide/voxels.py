@@ -186,41 +186,75 @@ class DistanceField(NamedTuple):
     has_O: Any
 
 
-def _pass_x(O, vx, dtype):
+_IBIG = 1 << 29  # "infinite" squared index distance of the integer path (sums stay < 2^31)
+
+
+def _pass_x(O, vx, dtype, integer):
     """Exact 1-D nearest O along axis 0: (squared distance, nearest i')."""
     nx = O.shape[0]
     i = jnp.arange(nx, dtype=jnp.int32)[:, None, None]
     big = jnp.int32(1 << 30)
     left = jax.lax.cummax(jnp.where(O, i, -big), axis=0)  # nearest O at or before i
     right = jax.lax.cummin(jnp.where(O, i, big), axis=0, reverse=True)  # at or after i
-    dl = (i - left).astype(dtype)
-    dr = (right - i).astype(dtype)
+    dl = i - left
+    dr = right - i
     # ties go to the smaller index (left)
     use_left = dl <= dr
     nearest = jnp.where(use_left, left, right)
-    dist = jnp.where(use_left, dl, dr) * vx
     any_o = (left >= 0) | (right < big)
-    g = jnp.where(any_o, dist * dist, jnp.inf)
-    return g.astype(dtype), nearest
+    if integer:
+        dist = jnp.where(use_left, dl, dr)
+        return jnp.where(any_o, dist * dist, _IBIG), nearest
+    dist = jnp.where(use_left, dl, dr).astype(dtype) * vx
+    return jnp.where(any_o, dist * dist, jnp.inf).astype(dtype), nearest
 
 
-def _min_plus(g, v, axis):
-    """Lower envelope along ``axis``: min_{j'} g[.., j', ..] + ((j - j') v)^2 and its argmin j'."""
+def _min_plus(g, v, axis, integer):
+    """Lower envelope along ``axis``: min_{j'} g[.., j', ..] + ((j - j') v)^2 and its argmin j'.
+
+    With ``integer`` the squared distances are int32 voxel counts (isotropic voxels, v = 1):
+    exact, and twice as many lanes per SIMD instruction as float64.
+    """
     g = jnp.moveaxis(g, axis, -1)  # [..., n_in]
     n = g.shape[-1]
-    j = jnp.arange(n)
-    w = ((j[:, None] - j[None, :]).astype(g.dtype) * v) ** 2  # [n_out, n_in]
+    j = jnp.arange(n, dtype=jnp.int32)
+    if integer:
+        w = (j[:, None] - j[None, :]) ** 2
+    else:
+        w = ((j[:, None] - j[None, :]).astype(g.dtype) * v) ** 2  # [n_out, n_in]
     tot = g[..., None, :] + w  # [..., n_out, n_in], fused into the one reduction below
     # a single argmin pass (a separate min would make XLA materialize tot); the value is then
     # recomputed from the argmin in O(N)
     arg = jnp.argmin(tot, axis=-1).astype(jnp.int32)
-    best = jnp.take_along_axis(g, arg, axis=-1) + ((j - arg).astype(g.dtype) * v) ** 2
+    d = j - arg
+    best = jnp.take_along_axis(g, arg, axis=-1) + (d * d if integer else (d.astype(g.dtype) * v) ** 2)
+    if integer:
+        best = jnp.minimum(best, _IBIG)
     return jnp.moveaxis(best, -1, axis), jnp.moveaxis(arg, -1, axis)
 
 
-@jax.jit
+@functools.partial(jax.jit, static_argnames=("integer",))
+def _distance_transform(m: VoxelMap, integer: bool) -> DistanceField:
+    O = obstacles(m)
+    vox = jnp.asarray(m.voxel)
+    dtype = jnp.result_type(vox.dtype, jnp.float32)
+    vox = vox.astype(dtype)
+    g1, ix = _pass_x(O, vox[0], dtype, integer)  # ix[i, j, k]: nearest i' on row (., j, k)
+    g2, jy = _min_plus(g1, vox[1], 1, integer)  # jy[i, j, k]: best j'
+    ix2 = jnp.take_along_axis(ix, jy, axis=1)  # nearest i' of (i, jy, k)
+    g3, kz = _min_plus(g2, vox[2], 2, integer)  # kz[i, j, k]: best k'
+    ix3 = jnp.take_along_axis(ix2, kz, axis=2)
+    jy3 = jnp.take_along_axis(jy, kz, axis=2)
+    has_O = jnp.any(O)
+    nearest = jnp.stack([ix3, jy3, kz], axis=-1)
+    nearest = jnp.where(has_O, nearest, -1).astype(jnp.int32)
+    d = jnp.sqrt(g3.astype(dtype)) * vox[0] if integer else jnp.sqrt(g3)
+    d2 = jnp.where(has_O, d, jnp.inf)
+    return DistanceField(d2, nearest, has_O)
+
+
 def distance_transform(m: VoxelMap) -> DistanceField:
-    """Exact Euclidean distance transform of O with nearest-O indices, in JAX.
+    """Exact Euclidean distance transform of O with nearest-O indices, in JAX (jit inside).
 
     Args:
         m: the map; O = occupied & explored.  Voxel edges may differ per axis.
@@ -230,24 +264,15 @@ def distance_transform(m: VoxelMap) -> DistanceField:
         d2 = inf and nearest = -1 everywhere when O is empty.  The float dtype is that of
         ``m.voxel`` (float64 under x64).  Equals ``scipy.ndimage.distance_transform_edt(~O,
         sampling=voxel, return_indices=True)`` up to rounding (indices equal where the nearest O
-        voxel is unique).
+        voxel is unique).  With concrete isotropic voxels the passes run on exact int32 squared
+        voxel counts (about 2x faster); under an outer jit / vmap (traced voxel) in floats.
     """
-    O = obstacles(m)
-    vox = jnp.asarray(m.voxel)
-    dtype = jnp.result_type(vox.dtype, jnp.float32)
-    vox = vox.astype(dtype)
-    nx, ny, nz = O.shape
-    g1, ix = _pass_x(O, vox[0], dtype)  # ix[i, j, k]: nearest i' on row (., j, k)
-    g2, jy = _min_plus(g1, vox[1], axis=1)  # jy[i, j, k]: best j'
-    ix2 = jnp.take_along_axis(ix, jy, axis=1)  # nearest i' of (i, jy, k)
-    g3, kz = _min_plus(g2, vox[2], axis=2)  # kz[i, j, k]: best k'
-    ix3 = jnp.take_along_axis(ix2, kz, axis=2)
-    jy3 = jnp.take_along_axis(jy, kz, axis=2)
-    has_O = jnp.any(O)
-    nearest = jnp.stack([ix3, jy3, kz], axis=-1)
-    nearest = jnp.where(has_O, nearest, -1).astype(jnp.int32)
-    d2 = jnp.where(has_O, jnp.sqrt(g3), jnp.inf)
-    return DistanceField(d2, nearest, has_O)
+    v = m.voxel
+    integer = False
+    if not isinstance(v, jax.core.Tracer):
+        a = np.asarray(v, dtype=float)
+        integer = bool(a.shape == (3,) and a[0] == a[1] == a[2])
+    return _distance_transform(m, integer)
 
 
 def distance_transform_np(m: VoxelMap) -> DistanceField:

@@ -82,10 +82,11 @@ def _check_dt(m, res):
     return unique.mean()
 
 
+@pytest.mark.parametrize("voxel", [VOX, (0.2, 0.2, 0.2)], ids=["anisotropic", "isotropic-int"])
 @pytest.mark.parametrize("seed", range(4))
-def test_distance_transform_matches_scipy(seed):
+def test_distance_transform_matches_scipy(seed, voxel):
     rng = np.random.default_rng(seed)
-    m = random_map(rng, p_occ=[0.01, 0.05, 0.2, 0.6][seed])
+    m = random_map(rng, p_occ=[0.01, 0.05, 0.2, 0.6][seed], voxel=voxel)
     if not (m.occupied & m.explored).any():
         pytest.skip("empty O")
     frac_unique = _check_dt(m, V.distance_transform(m))
@@ -112,6 +113,16 @@ def test_distance_transform_empty_O(rng, what):
         assert np.isinf(np.asarray(res.d2)).all()
         assert (np.asarray(res.nearest) == -1).all()
         assert not bool(res.has_O)
+
+
+def test_distance_transform_integer_and_float_paths_agree(rng):
+    m = random_map(rng, voxel=(0.25, 0.25, 0.25))
+    a = V._distance_transform(m, True)
+    b = V._distance_transform(m, False)
+    np.testing.assert_allclose(np.asarray(a.d2), np.asarray(b.d2), rtol=0, atol=1e-12)
+    O = m.occupied & m.explored
+    na, nb = np.asarray(a.nearest), np.asarray(b.nearest)
+    assert O[na[..., 0], na[..., 1], na[..., 2]].all() and O[nb[..., 0], nb[..., 1], nb[..., 2]].all()
 
 
 def test_distance_transform_vmap_and_float32(rng):
