@@ -82,13 +82,16 @@ def chunked(fn, *arrays):
 
 
 def timed(fn, *arrays, repeats=3):
-    ts = []
+    """(median wall ms, median process-CPU ms, output).  CPU time sums threads; on a shared,
+    overloaded machine it is the stabler measure (wall time counts the other tenants' load)."""
+    ts, cs = [], []
     out = None
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         out = chunked(fn, *arrays)
         ts.append((time.perf_counter() - t0) * 1e3)
-    return statistics.median(ts), out
+        cs.append((time.process_time() - c0) * 1e3)
+    return statistics.median(ts), statistics.median(cs), out
 
 
 def main(argv=None):
@@ -120,6 +123,7 @@ def main(argv=None):
         "bubble_bath": jax.jit(lambda r, v: bubble_bath_path(m, r, v, params, window=W)),
         "mdca": jax.jit(lambda r, v: mdca_path(m, r, params, window=Wm)),
         "sfc": jax.jit(lambda a, b: sfc_path(m, a, b, params, radius=sfc_radius, window=Ws)),
+        "sfc_box": jax.jit(lambda a, b: sfc_path(m, a, b, params, radius=sfc_radius, window=Ws, bbox=1.0)),
     }
     peers_missing = {}
     try:
@@ -132,7 +136,7 @@ def main(argv=None):
         peers_missing["pydecomp"] = "pydecomp not installed"
 
     def inputs(name, path):
-        if name == "sfc":
+        if name.startswith("sfc"):
             nxt = np.minimum(np.arange(len(path)) + g.nu_s, len(path) - 1)
             return path, path[nxt]
         return path, tangents(path, speed)
@@ -145,19 +149,24 @@ def main(argv=None):
         compile_ms[name] = (time.perf_counter() - t0) * 1e3
 
     times = {k: [] for k in algs}
+    cpu = {k: [] for k in algs}
     results = {k: [] for k in algs}
     for i, path in enumerate(paths):
-        row = {}
+        row, crow = {}, {}
         for name, fn in algs.items():
-            t, out = timed(fn, *inputs(name, path), repeats=repeats)
+            t, c, out = timed(fn, *inputs(name, path), repeats=repeats)
             times[name].append(t)
+            cpu[name].append(c)
             results[name].append(out)
-            row[name] = t
+            row[name], crow[name] = t, c
         ours = row.pop("bubble_bath")
+        ours_c = crow.pop("bubble_bath")
         emit({
             "bench": "corridors", "case": {"kind": "path", "path": i, "n_waypoints": len(path)},
             "ours_ms": ours, "ours_ms_per_waypoint": ours / len(path), "peers_ms": row,
-            "ratio": {k: v / ours for k, v in row.items()}, "skipped": peers_missing,
+            "ratio": {k: v / ours for k, v in row.items()},
+            "ours_cpu_ms": ours_c, "ours_cpu_ms_per_waypoint": ours_c / len(path), "peers_cpu_ms": crow,
+            "skipped": peers_missing,
         })
 
     n_wp = np.array([len(p) for p in paths], float)
@@ -167,20 +176,24 @@ def main(argv=None):
             slope, off = np.polyfit(n_wp, np.array(times[name]), 1)
         else:
             slope, off = times[name][0] / n_wp[0], 0.0
+        cs, co = np.polyfit(n_wp, np.array(cpu[name]), 1) if np.ptp(n_wp) > 0 else (cpu[name][0] / n_wp[0], 0.0)
         reg[name] = {"slope_ms_per_waypoint": float(slope), "offset_ms": float(off),
                      "median_ms_per_waypoint": float(np.median(np.array(times[name]) / n_wp)),
+                     "cpu_slope_ms_per_waypoint": float(cs), "cpu_offset_ms": float(co),
+                     "cpu_median_ms_per_waypoint": float(np.median(np.array(cpu[name]) / n_wp)),
                      "compile_ms": compile_ms[name]}
     emit({"bench": "corridors", "case": {"kind": "regression", "n_paths": len(paths)},
           "ours_ms": reg["bubble_bath"]["median_ms_per_waypoint"],
-          "peers_ms": {k: reg[k]["median_ms_per_waypoint"] for k in ("mdca", "sfc")},
+          "peers_ms": {k: reg[k]["median_ms_per_waypoint"] for k in algs if k != "bubble_bath"},
           "ratio": {k: reg[k]["median_ms_per_waypoint"] / reg["bubble_bath"]["median_ms_per_waypoint"]
-                    for k in ("mdca", "sfc")},
+                    for k in algs if k != "bubble_bath"},
           "regression": reg, "chapter_table_3_1": CHAPTER_TABLE_3_1, "skipped": peers_missing})
-    print("\nTable 3.1 (slope ms/waypoint, offset ms): ours (this machine) | chapter (MATLAB)", file=sys.stderr)
-    for name in CHAPTER_TABLE_3_1:
-        ch = CHAPTER_TABLE_3_1[name]
+    print("\nTable 3.1 (slope ms/waypoint, offset ms): ours wall | ours CPU | chapter (MATLAB)", file=sys.stderr)
+    for name in list(CHAPTER_TABLE_3_1) + ["sfc_box"]:
+        ch = CHAPTER_TABLE_3_1.get(name, (float("nan"), float("nan")))
         ours = reg.get(name)
-        o = f"{ours['slope_ms_per_waypoint']:8.4f} {ours['offset_ms']:8.3f}" if ours else "   skipped        "
+        o = (f"{ours['slope_ms_per_waypoint']:8.4f} {ours['offset_ms']:8.3f} | "
+             f"{ours['cpu_slope_ms_per_waypoint']:8.4f} {ours['cpu_offset_ms']:8.3f}") if ours else " " * 17 + "skipped"
         print(f"  {name:12s} {o} | {ch[0]:7.3f} {ch[1]:7.3f}", file=sys.stderr)
 
     if not args.quick:
@@ -192,9 +205,10 @@ def main(argv=None):
             t0 = time.perf_counter()
             jax.block_until_ready(fn(r[:CHUNK], v[:CHUNK]))
             c_ms = (time.perf_counter() - t0) * 1e3
-            t, out = timed(fn, r, v, repeats=repeats)
+            t, c, out = timed(fn, r, v, repeats=repeats)
             emit({"bench": "corridors", "case": {"kind": "K_H", "K_H": K, "n_waypoints": len(path)},
-                  "ours_ms": t / len(path), "peers_ms": {}, "ratio": {}, "compile_ms": c_ms,
+                  "ours_ms": t / len(path), "ours_cpu_ms": c / len(path), "peers_ms": {}, "ratio": {},
+                  "compile_ms": c_ms,
                   "truncated": int(np.sum(np.asarray(out.status) & int(Status.H_TRUNCATED) > 0))})
 
     # volumes (exact) and status counts
@@ -241,7 +255,7 @@ def _plots(out_dir, n_wp, times, results):
         xs = np.linspace(n_wp.min(), n_wp.max(), 10)
         ax.plot(xs, s * xs + o, "-", alpha=0.5)
     ax.set_xlabel("waypoints")
-    ax.set_ylabel("time per path (ms)")
+    ax.set_ylabel("wall time per path (ms)")
     ax.legend()
     ax.set_title("Corridor time vs waypoints (cf. Fig. 3.15, Table 3.1)")
     fig.tight_layout()

@@ -4,7 +4,16 @@ All builders return a :class:`Polytope` ``F x <= f`` (world frame) padded to a s
 planes with ``plane_mask``, exactly what the MPC step takes.
 """
 
-from jaxguide.corridors._common import Ellipsoid, ObstaclePoints, Polytope, box_polytope, pyramid_cell, velocity_frame
+from jaxguide.corridors._common import (
+    Ellipsoid,
+    ObstaclePoints,
+    PaddedObstacles,
+    Polytope,
+    box_polytope,
+    pad_map,
+    pyramid_cell,
+    velocity_frame,
+)
 from jaxguide.corridors.baselines import iris, is_bounded, mdca, mdca_path, polytope_volume, sfc, sfc_path
 from jaxguide.corridors.bubble_bath import (
     DEFAULT_CHILDREN,
@@ -19,12 +28,14 @@ __all__ = [
     "DEFAULT_CHILDREN",
     "Ellipsoid",
     "ObstaclePoints",
+    "PaddedObstacles",
     "Polytope",
     "box_polytope",
     "iris",
     "is_bounded",
     "mdca",
     "mdca_path",
+    "pad_map",
     "polytope_volume",
     "sfc",
     "sfc_path",

@@ -18,7 +18,10 @@ import numpy as np
 
 from jaxguide.pyramids import alpha_max, pyramid_axes
 
-__all__ = ["Polytope", "Ellipsoid", "ObstaclePoints", "box_polytope", "pyramid_cell", "velocity_frame"]
+__all__ = [
+    "Polytope", "Ellipsoid", "ObstaclePoints", "PaddedObstacles", "box_polytope", "pad_map", "pyramid_cell",
+    "velocity_frame",
+]
 
 #: relative tolerance of the angle-cell, radius and half-space tests (shared with the reference)
 CELL_TOL = 1e-9
@@ -202,12 +205,42 @@ def window_offsets(W: tuple[int, int, int]) -> np.ndarray:
     return out
 
 
+@_register(["flat", "origin", "voxel"], ["window", "pshape", "shape"])
+@dataclass(frozen=True)
+class PaddedObstacles:
+    """O = occupied & explored of a map, padded once for a gather window (see :func:`pad_map`).
+
+    Pass it instead of the map to :func:`jaxguide.corridors.bubble_bath` when many poses share
+    one map (e.g. every MPC step of a rollout between map updates): padding a large map costs
+    more than a Bubble Bath call.
+    """
+
+    flat: Any  #: bool[prod(pshape)] padded O, flattened
+    origin: Any  #: f[3] (m)
+    voxel: Any  #: f[3] (m)
+    window: tuple  #: static gather half-widths (voxels)
+    pshape: tuple  #: static padded shape
+    shape: tuple  #: static map shape (nx, ny, nz)
+
+
 def pad_obstacles(m, W):
     """O = occupied & explored padded by 2 W + 1 voxels per side (flat bool, padded shape)."""
     O = jnp.logical_and(jnp.asarray(m.occupied), jnp.asarray(m.explored))
     pad = [(2 * w + 1, 2 * w + 1) for w in W]
     Op = jnp.pad(O, pad)
     return Op.reshape(-1), Op.shape
+
+
+def pad_map(m, window) -> PaddedObstacles:
+    """Pad a VoxelMap's O once for the static gather ``window`` (e.g. ``bubble_window(params, voxel)``)."""
+    W = tuple(int(w) for w in window)
+    flat, pshape = pad_obstacles(m, W)
+    return PaddedObstacles(flat, jnp.asarray(m.origin), jnp.asarray(m.voxel), W, tuple(pshape),
+                           tuple(int(s) for s in np.shape(m.occupied)))
+
+
+def _map_shape(m):
+    return m.shape if isinstance(m, PaddedObstacles) else m.occupied.shape
 
 
 def _select_bit(w, j):
@@ -272,7 +305,7 @@ def gather_window(m, Oflat, pshape, W, r):
     dtype = jnp.result_type(vox.dtype, jnp.asarray(r).dtype, jnp.float32)
     vox = vox.astype(dtype)
     org = jnp.asarray(m.origin, dtype)
-    shape = jnp.asarray(m.occupied.shape)
+    shape = jnp.asarray(_map_shape(m))
     Wa = jnp.asarray(W)
     u = (r - org) / vox
     idx = jnp.floor(u + 0.5).astype(jnp.int32)

@@ -6,7 +6,7 @@ r"""Baseline corridor builders on the same :class:`Polytope` interface (Table 3.
   radius) defines the plane through that point orthogonal to the line of minimum distance,
   n_q = (p_q - r) / |p_q - r|, f_q = n_q . p_q - margin; an empty pyramid gets F_q . r + rho_s.
   Unlike Bubble Bath's min-projection rule this does not exclude every point of the pyramid.
-  Points come from the K nearest (``K_H``) of the sensing-radius window; a pyramid with none of
+  Points come from the K nearest (``K``, default 2048) of the sensing-radius window; a pyramid with none of
   them but with points beyond (truncation) gets the conservative offset d_K cos(alpha_max) - margin
   (d_K the distance of the K-th point) and ``Status.H_TRUNCATED``.
 - :func:`sfc` - safe flight corridor of Liu et al. (2017) for the segment a -> b: an ellipsoid
@@ -59,9 +59,9 @@ def _nearest(m, Oflat, pshape, W, c, radius, K):
     return dpk, valid, n, dK
 
 
-def _mdca_core(m, Oflat, pshape, W, r, params, tol):
+def _mdca_core(m, Oflat, pshape, W, r, params, tol, K):
     g, veh = params.guidance, params.vehicle
-    n_az, n_el, K = g.n_az, g.n_el, g.K_H
+    n_az, n_el = g.n_az, g.n_el
     n_p = n_az * n_el
     dtype = jnp.result_type(jnp.asarray(r).dtype, jnp.float32)
     r = jnp.asarray(r, dtype)
@@ -87,35 +87,36 @@ def _mdca_core(m, Oflat, pshape, W, r, params, tol):
     return Polytope(nq, f, jnp.ones(n_p, bool), status, None)
 
 
-_mdca_jit = jax.jit(_mdca_core, static_argnames=("pshape", "W", "tol"))
+_mdca_jit = jax.jit(_mdca_core, static_argnames=("pshape", "W", "tol", "K"))
 
 
 def _window(m, radius):
     return window_halfwidth(float(radius), np.asarray(m.voxel, float))
 
 
-def mdca(m, r, params, *, window=None, tol: float = 1e-9) -> Polytope:
+def mdca(m, r, params, *, window=None, K: int = 2048, tol: float = 1e-9) -> Polytope:
     """MDCA polytope at r on map ``m`` (see the module docstring); jit/vmap-able.
 
     Args:
         m: VoxelMap.  r: f[3] position (m).  params: Params (n_az, n_el, K_H, sensing radius).
         window: static gather half-widths (default: the sensing radius; pass it under jit).
+        K: static number of nearest obstacle voxels examined (more: ``Status.H_TRUNCATED``).
     """
     W = tuple(window or _window(m, params.guidance.sensing_radius))
     Oflat, pshape = pad_obstacles(m, W)
-    return _mdca_jit(m, Oflat, pshape, W, r, params, float(tol))
+    return _mdca_jit(m, Oflat, pshape, W, r, params, float(tol), int(K))
 
 
-def mdca_path(m, rs, params, *, window=None, tol: float = 1e-9) -> Polytope:
+def mdca_path(m, rs, params, *, window=None, K: int = 2048, tol: float = 1e-9) -> Polytope:
     """:func:`mdca` at every position rs f[L, 3] (map padded once, poses vmapped)."""
     W = tuple(window or _window(m, params.guidance.sensing_radius))
     Oflat, pshape = pad_obstacles(m, W)
-    return jax.vmap(lambda r: _mdca_core(m, Oflat, pshape, W, r, params, tol))(rs)
+    return jax.vmap(lambda r: _mdca_core(m, Oflat, pshape, W, r, params, tol, int(K)))(rs)
 
 
-def _sfc_core(m, Oflat, pshape, W, a, b, params, radius, bbox, tol):
+def _sfc_core(m, Oflat, pshape, W, a, b, params, radius, bbox, tol, K):
     g, veh = params.guidance, params.vehicle
-    n_p, K = g.n_az * g.n_el, g.K_H
+    n_p = g.n_az * g.n_el
     dtype = jnp.result_type(jnp.asarray(a).dtype, jnp.float32)
     a = jnp.asarray(a, dtype)
     b = jnp.asarray(b, dtype)
@@ -167,10 +168,10 @@ def _sfc_core(m, Oflat, pshape, W, a, b, params, radius, bbox, tol):
     return Polytope(Fs, fs, oks, status, None)
 
 
-_sfc_jit = jax.jit(_sfc_core, static_argnames=("pshape", "W", "radius", "bbox", "tol"))
+_sfc_jit = jax.jit(_sfc_core, static_argnames=("pshape", "W", "radius", "bbox", "tol", "K"))
 
 
-def sfc(m, a, b, params, *, radius=None, bbox=None, window=None, tol: float = 1e-9) -> Polytope:
+def sfc(m, a, b, params, *, radius=None, bbox=None, window=None, K: int = 1024, tol: float = 1e-9) -> Polytope:
     """Safe-flight-corridor polytope of the segment a -> b (Liu et al. 2017); jit/vmap-able.
 
     Args:
@@ -179,20 +180,22 @@ def sfc(m, a, b, params, *, radius=None, bbox=None, window=None, tol: float = 1e
         radius: obstacle points within this distance (m) of the segment's midpoint are used
             (default: the sensing radius).  bbox: optional half-size (m) of a box around the segment.
         window: static gather half-widths (default from ``radius``; pass it under jit).
+        K: static number of nearest obstacle voxels used (more: ``Status.H_TRUNCATED``).
     """
     radius = float(params.guidance.sensing_radius) if radius is None else radius
     W = tuple(window or _window(m, radius))
     Oflat, pshape = pad_obstacles(m, W)
     bbox = None if bbox is None else float(bbox)
-    return _sfc_jit(m, Oflat, pshape, W, a, b, params, float(radius), bbox, float(tol))
+    return _sfc_jit(m, Oflat, pshape, W, a, b, params, float(radius), bbox, float(tol), int(K))
 
 
-def sfc_path(m, a, b, params, *, radius=None, bbox=None, window=None, tol: float = 1e-9) -> Polytope:
+def sfc_path(m, a, b, params, *, radius=None, bbox=None, window=None, K: int = 1024,
+             tol: float = 1e-9) -> Polytope:
     """:func:`sfc` for every segment (a[k], b[k]), a, b f[L, 3] (map padded once)."""
     radius = float(params.guidance.sensing_radius) if radius is None else radius
     W = tuple(window or _window(m, radius))
     Oflat, pshape = pad_obstacles(m, W)
-    return jax.vmap(lambda x, y: _sfc_core(m, Oflat, pshape, W, x, y, params, radius, bbox, tol))(a, b)
+    return jax.vmap(lambda x, y: _sfc_core(m, Oflat, pshape, W, x, y, params, radius, bbox, tol, int(K)))(a, b)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -51,6 +51,7 @@ from jaxguide.corridors._common import (
     CELL_TOL,
     Ellipsoid,
     ObstaclePoints,
+    PaddedObstacles,
     Polytope,
     _register,
     axes,
@@ -129,6 +130,24 @@ def bubble_window(params, voxel=None, full_set: bool = False) -> tuple[int, int,
 
 def _is_map(src):
     return hasattr(src, "occupied") and hasattr(src, "explored")
+
+
+def _source(src, params, window, full_set):
+    """(Oflat, pshape, W, voxel) for a map / padded map, or Nones for a point list."""
+    if isinstance(src, PaddedObstacles):
+        if window is not None and tuple(int(w) for w in window) != src.window:
+            raise ValueError(f"window={tuple(window)} differs from the padded map's window {src.window}")
+        return src.flat, src.pshape, src.window, jnp.asarray(src.voxel)
+    if _is_map(src):
+        if window is None:
+            if not _concrete(src.voxel, params):
+                raise ValueError("window= is required when params or the map's voxel are traced: "
+                                 "pass window=bubble_window(params, voxel, full_set) computed outside jit")
+            window = bubble_window(params, np.asarray(src.voxel), full_set)
+        W = tuple(int(w) for w in window)
+        Oflat, pshape = pad_obstacles(src, W)
+        return Oflat, pshape, W, jnp.asarray(src.voxel)
+    return None, None, None, jnp.broadcast_to(jnp.asarray(params.guidance.voxel), (3,))
 
 
 def _in_H(dp, v, rho, srad, occ):
@@ -302,8 +321,9 @@ def _check(src, r, v, params, rule, children):
             raise ValueError(
                 f"sensing_radius = {g.sensing_radius} m must exceed the UAV radius {params.vehicle.radius} m"
             )
-    if not isinstance(src, ObstaclePoints) and not _is_map(src):
-        raise ValueError("map_or_points must be a VoxelMap (occupied, explored, origin, voxel) or ObstaclePoints")
+    if not isinstance(src, (ObstaclePoints, PaddedObstacles)) and not _is_map(src):
+        raise ValueError("map_or_points must be a VoxelMap (occupied, explored, origin, voxel), PaddedObstacles "
+                         "or ObstaclePoints")
 
 
 def _concrete(*xs):
@@ -329,8 +349,9 @@ def bubble_bath(
     path; or :func:`bubble_bath_path`, which pads the map once).
 
     Args:
-        map_or_points: a ``jaxguide.voxels.VoxelMap`` (O = occupied & explored) or an
-            :class:`ObstaclePoints` padded list.
+        map_or_points: a ``jaxguide.voxels.VoxelMap`` (O = occupied & explored), the same
+            padded once by :func:`pad_map` (cheaper when many calls share a map), or an
+            :class:`ObstaclePoints` padded list (ranked by metric distance, ties by row).
         r: f[3] UAV position (m, world frame).  v: f[3] velocity (m/s).
         params: :class:`jaxguide.Params` (guidance n_az, n_el, K_H static; mu11, mu12, v_bar,
             v_cap, sensing_radius, safety_radius_factor, n_t, nu_s, dT; vehicle radius).
@@ -352,18 +373,7 @@ def bubble_bath(
     """
     _check(map_or_points, r, v, params, rule, children)
     children = tuple(tuple(float(a) for a in c) for c in children)
-    if _is_map(map_or_points):
-        voxel = jnp.asarray(map_or_points.voxel)
-        if window is None:
-            if not _concrete(map_or_points.voxel, params):
-                raise ValueError("window= is required when params or the map's voxel are traced: "
-                                 "pass window=bubble_window(params, voxel, full_set) computed outside jit")
-            window = bubble_window(params, np.asarray(map_or_points.voxel), full_set)
-        W = tuple(int(w) for w in window)
-        Oflat, pshape = pad_obstacles(map_or_points, W)
-    else:
-        voxel = jnp.broadcast_to(jnp.asarray(params.guidance.voxel), (3,))
-        W, Oflat, pshape = None, None, None
+    Oflat, pshape, W, voxel = _source(map_or_points, params, window, full_set)
     out = _core_jit(map_or_points, Oflat, pshape, W, r, v, params, full_set, rule, children, float(tol), voxel)
     if throw and _concrete(map_or_points, r, v, params):
         st = int(out.status)
@@ -383,20 +393,11 @@ def bubble_bath_path(map_or_points, rs, vs, params, *, window=None, **kw) -> Pol
     The map is padded once and the per-pose work is vmapped; jit it with ``params`` and the
     options closed over or static.  Accepts the keyword options of :func:`bubble_bath`.
     """
-    kw.setdefault("throw", False)
-    if _is_map(map_or_points) and window is None:
-        window = bubble_window(params, np.asarray(map_or_points.voxel), kw.get("full_set", False))
     rule = kw.get("rule", "pyramid")
     children = tuple(tuple(float(a) for a in c) for c in kw.get("children", DEFAULT_CHILDREN))
     _check(map_or_points, rs[0], vs[0], params, rule, children)
-    if _is_map(map_or_points):
-        W = tuple(int(w) for w in window)
-        Oflat, pshape = pad_obstacles(map_or_points, W)
-        voxel = jnp.asarray(map_or_points.voxel)
-    else:
-        W, Oflat, pshape = None, None, None
-        voxel = jnp.broadcast_to(jnp.asarray(params.guidance.voxel), (3,))
     full_set = kw.get("full_set", False)
+    Oflat, pshape, W, voxel = _source(map_or_points, params, window, full_set)
     tol = kw.get("tol", 1e-9)
     return jax.vmap(
         lambda r, v: _core(map_or_points, Oflat, pshape, W, r, v, params, full_set, rule, children, tol, voxel)

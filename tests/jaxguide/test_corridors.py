@@ -21,6 +21,7 @@ from jaxguide.corridors import (
     iris,
     is_bounded,
     mdca,
+    pad_map,
     polytope_volume,
     pyramid_cell,
     sfc,
@@ -266,7 +267,8 @@ def test_path_vmap_equals_single_calls(bb):
     rs = np.array([p_[0] for p_ in poses])
     vs = np.array([p_[1] for p_ in poses])
     m = _map(occ, exp)
-    path = jax.jit(lambda m, rs, vs: bubble_bath_path(m, rs, vs, P, window=W))(m, rs, vs)
+    # the map padded once (what a rollout passes), vmapped over the poses
+    path = jax.jit(lambda pm, rs, vs: bubble_bath_path(pm, rs, vs, P))(pad_map(m, W), rs, vs)
     for k in range(len(rs)):
         one = bb(occ, exp, rs[k], vs[k])
         np.testing.assert_allclose(np.asarray(path.f[k]), np.asarray(one.f), atol=1e-12)
