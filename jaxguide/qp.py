@@ -353,54 +353,76 @@ class _Config(NamedTuple):
     max_iter: int
     tol: float
     tau: float
+    dmax: float | None = None  # cap of D in the iterations, relative to 1 + max|q, r, w|
+    dmax_bwd: float | None = None  # cap of D in the adjoint
+
+
+def _dmax(dtype, value):
+    if value is not None:
+        return value
+    return 1e10 if dtype == jnp.float64 else 1e5
 
 
 class _State(NamedTuple):
     it: _Iterate
+    res: Any  # KKT residuals at it
     k: Any  # iterations done
     done: Any  # converged (or non-finite input)
     conv: Any  # converged
 
 
+def _amax(*xs):
+    return jnp.max(jnp.stack([jnp.max(jnp.abs(a), initial=0.0) for a in xs]))
+
+
 def _measures(prob, it, res):
     rx, ru, f, (rts, rps), (rtT, rpT) = res
-
-    def amax(*xs):
-        return jnp.max(jnp.stack([jnp.max(jnp.abs(a), initial=0.0) for a in xs]))
-
-    rprim = amax(f, rps, rpT)
-    rdual = amax(rx, ru, rts, rtT)
+    rprim = _amax(f, rps, rpT)
+    rdual = _amax(rx, ru, rts, rtT)
     nrow = 2.0 * jnp.maximum(jnp.sum(prob.row_mask) + jnp.sum(prob.maskT), 1.0)
     mu = (_comp_sum(it.rs, prob.row_mask) + _comp_sum(it.rT, prob.maskT)) / nrow
     return rprim, rdual, mu, nrow
 
 
 def _scales(prob):
-    def amax(*xs):
-        return jnp.max(jnp.stack([jnp.max(jnp.abs(a), initial=0.0) for a in xs]))
-
-    sp = 1.0 + amax(prob.x0, prob.c, prob.row_mask * prob.d, prob.maskT * prob.dT)
-    sd = 1.0 + amax(prob.q, prob.r, prob.row_mask * prob.w, prob.maskT * prob.wT)
+    sp = 1.0 + _amax(prob.x0, prob.c, prob.row_mask * prob.d, prob.maskT * prob.dT)
+    sd = 1.0 + _amax(prob.q, prob.r, prob.row_mask * prob.w, prob.maskT * prob.wT)
     return sp, sd
 
 
 def _converged(prob, cfg, it):
+    """Convergence test; returns (converged, residuals at it)."""
     res = _residuals(prob, it)
     rprim, rdual, mu, nrow = _measures(prob, it, res)
     sp, sd = _scales(prob)
     # the duality gap nrow * mu bounds the objective error: compare it with the objective
     J = _objective(prob, it.x, it.u, prob.row_mask * it.rs.t, prob.maskT * it.rT.t)
-    return (rprim <= cfg.tol * sp) & (rdual <= cfg.tol * sd) & (nrow * mu <= cfg.tol * (1.0 + jnp.abs(J)))
+    conv = (rprim <= cfg.tol * sp) & (rdual <= cfg.tol * sd) & (nrow * mu <= cfg.tol * (1.0 + jnp.abs(J)))
+    finite = jnp.isfinite(rprim) & jnp.isfinite(rdual) & jnp.isfinite(mu) & jnp.isfinite(J)
+    return conv, res, finite
 
 
-def _ipm_step(prob, cfg, it):
-    """One Mehrotra predictor-corrector iteration."""
+def _cap_D(it, dmax):
+    """Raise s so that D = z v / (t z + s v) <= dmax on every row (a consistent perturbation)."""
+
+    def cap(rw):
+        s = jnp.maximum(rw.s, rw.z / dmax - rw.t * rw.z / rw.v)
+        return rw._replace(s=s)
+
+    return it._replace(rs=cap(it.rs), rT=cap(it.rT))
+
+
+def _ipm_step(prob, cfg, it, res):
+    """One Mehrotra predictor-corrector iteration from ``it`` with residuals ``res``."""
     ms, mT = prob.row_mask, prob.maskT
-    res = _residuals(prob, it)
     _, _, mu, nrow = _measures(prob, it, res)
-    fac = _factor(_qtilde(prob, _row_D(it.rs, ms), _row_D(it.rT, mT)), prob.S, prob.R, prob.A, prob.B)
+    # cap D (see _cap_D): without it the Riccati products lose all precision near mu ~ 1e-13
+    itc = _cap_D(it, _dmax(it.x.dtype, cfg.dmax) * _scales(prob)[1])
+    fac = _factor(_qtilde(prob, _row_D(itc.rs, ms), _row_D(itc.rT, mT)), prob.S, prob.R, prob.A, prob.B)
     # predictor (affine scaling)
-    aff = _direction(prob, fac, it, res, (it.rs.s * it.rs.z, it.rs.t * it.rs.v), (it.rT.s * it.rT.z, it.rT.t * it.rT.v))
+    aff = _direction(
+        prob, fac, itc, res, (it.rs.s * it.rs.z, it.rs.t * it.rs.v), (it.rT.s * it.rT.z, it.rT.t * it.rT.v)
+    )
     a_aff = jnp.minimum(_max_step(it.rs, aff.rs, ms), _max_step(it.rT, aff.rT, mT))
     trial = _axpy(a_aff, aff, it)
     mu_aff = (_comp_sum(trial.rs, ms) + _comp_sum(trial.rT, mT)) / nrow
@@ -410,36 +432,40 @@ def _ipm_step(prob, cfg, it):
     def target(rw, drw):
         return (rw.s * rw.z + drw.s * drw.z - smu, rw.t * rw.v + drw.t * drw.v - smu)
 
-    d = _direction(prob, fac, it, res, target(it.rs, aff.rs), target(it.rT, aff.rT))
+    d = _direction(prob, fac, itc, res, target(it.rs, aff.rs), target(it.rT, aff.rT))
     alpha = jnp.minimum(_max_step(it.rs, d.rs, ms), _max_step(it.rT, d.rT, mT))
     alpha = jnp.minimum(1.0, cfg.tau * alpha)
     return _axpy(alpha, d, it)
 
 
+def _init_state(prob, cfg, it0, ok):
+    conv0, res0, _ = _converged(prob, cfg, it0)
+    conv0 = conv0 & ok
+    return _State(it0, res0, jnp.int32(0), conv0 | ~ok, conv0)
+
+
+def _body(prob, cfg, st):
+    it = _ipm_step(prob, cfg, st.it, st.res)
+    conv, res, finite = _converged(prob, cfg, it)
+    new = _State(it, res, st.k + 1, conv, conv)
+    # a non-finite step (numerical breakdown) keeps the last iterate and stops, unconverged
+    stop = _State(st.it, st.res, st.k + 1, jnp.asarray(True), jnp.asarray(False))
+    return jax.tree_util.tree_map(lambda a, b: jnp.where(finite, a, b), new, stop)
+
+
 def _run_while(prob, cfg, it0, ok):
-    def cond(st):
-        return (~st.done) & (st.k < cfg.max_iter)
-
-    def body(st):
-        it = _ipm_step(prob, cfg, st.it)
-        conv = _converged(prob, cfg, it)
-        return _State(it, st.k + 1, conv, conv)
-
-    conv0 = _converged(prob, cfg, it0) & ok
-    st = lax.while_loop(cond, body, _State(it0, jnp.int32(0), conv0 | ~ok, conv0))
+    st = lax.while_loop(
+        lambda st: (~st.done) & (st.k < cfg.max_iter), partial(_body, prob, cfg), _init_state(prob, cfg, it0, ok)
+    )
     return st.it, st.k, st.conv
 
 
 def _run_scan(prob, cfg, it0, ok):
     def body(st, _):
-        it = _ipm_step(prob, cfg, st.it)
-        conv = _converged(prob, cfg, it)
-        new = _State(it, st.k + 1, conv, conv)
-        st = jax.tree_util.tree_map(lambda a, b: jnp.where(st.done, a, b), st, new)
-        return st, None
+        new = _body(prob, cfg, st)
+        return jax.tree_util.tree_map(lambda a, b: jnp.where(st.done, a, b), st, new), None
 
-    conv0 = _converged(prob, cfg, it0) & ok
-    st, _ = lax.scan(body, _State(it0, jnp.int32(0), conv0 | ~ok, conv0), None, length=cfg.max_iter)
+    st, _ = lax.scan(body, _init_state(prob, cfg, it0, ok), None, length=cfg.max_iter)
     return st.it, st.k, st.conv
 
 
@@ -474,6 +500,11 @@ def _solve_implicit_bwd(cfg, resid, cts):
     prob, it = resid
     bar = cts[0]  # cotangent of the iterate; those of k, conv are float0
     ms, mT = prob.row_mask, prob.maskT
+    # D ~ z^2 / mu reaches 1e18 on active rows at mu ~ 1e-12, which wipes out the Riccati
+    # products in float64 (and D C lambda_x multiplies huge by tiny); capping it is a
+    # consistent O(1/D_MAX) perturbation of the active constraints (tested against FD).
+    dmax = cfg.dmax_bwd if cfg.dmax_bwd is not None else 1e-2 * _dmax(it.x.dtype, None)
+    it = _cap_D(it, dmax * _scales(prob)[1])
     fac = _factor(_qtilde(prob, _row_D(it.rs, ms), _row_D(it.rT, mT)), prob.S, prob.R, prob.A, prob.B)
 
     def row_e(rw, brw, mask):
@@ -583,7 +614,12 @@ def _safe_problem(prob):
     eye_u = jnp.broadcast_to(jnp.eye(nu, dtype=prob.R.dtype), prob.R.shape)
     del nx
     return dataclasses.replace(
-        zeros, R=eye_u, d=jnp.ones_like(prob.d), dT=jnp.ones_like(prob.dT), w=jnp.ones_like(prob.w), wT=jnp.ones_like(prob.wT)
+        zeros,
+        R=eye_u,
+        d=jnp.ones_like(prob.d),
+        dT=jnp.ones_like(prob.dT),
+        w=jnp.ones_like(prob.w),
+        wT=jnp.ones_like(prob.wT),
     )
 
 
@@ -599,7 +635,9 @@ def _check_shapes(prob):
     for name, shape in want.items():
         got = tuple(jnp.shape(getattr(prob, name)))
         if got != shape:
-            raise ValueError(f"LQProblem.{name} must have shape {shape} (N={N}, nx={nx}, nu={nu}, m={m}, mT={mT}), got {got}")
+            raise ValueError(
+                f"LQProblem.{name} must have shape {shape} (N={N}, nx={nx}, nu={nu}, m={m}, mT={mT}), got {got}"
+            )
     if N < 1:
         raise ValueError(f"LQProblem horizon N must be >= 1, got {N}")
 

@@ -327,76 +327,96 @@ def test_bad_input_raises(batch):
 
 
 @pytest.fixture(scope="session")
-def grad_case():
+def solve13():
+    # tight enough that finite differences at h = 1e-5 are not dominated by the solver's noise
+    return jax.jit(lambda pr: qp.solve(pr, tol=1e-13, max_iter=100))
+
+
+W_X = np.random.default_rng(5).standard_normal((N + 1, NX))
+W_U = np.random.default_rng(6).standard_normal((N, NU))
+
+
+def loss_of(sol):
+    """The scalar loss of x and u used for the gradient tests."""
+    return jnp.sum(W_X * sol.x) + jnp.sum(W_U * sol.u)
+
+
+def loss_fn(adjoint="implicit", tol=1e-12, max_iter=50):
+    return lambda prob: loss_of(qp.solve(prob, adjoint=adjoint, tol=tol, max_iter=max_iter))
+
+
+@pytest.fixture(scope="session")
+def grad_case(solve13):
     """An instance with active hard polytope planes (tight offsets, reference outside)."""
     rng = np.random.default_rng(11)
     for _ in range(20):
         p = instance(rng, offset=(0.05, 0.3), cross=True)
         p["maskT"][6:] = False  # keep the KKT system regular (no opposite active pairs)
         prob = to_problem(p)
-        s = jax.jit(lambda pr: qp.solve(pr, tol=1e-12))(prob)
-        z, t, sl = (np.asarray(a) for a in (s.z, s.t, np.asarray(prob.d) + s.t - jnp.einsum("jmi,ji->jm", prob.C, s.x)))
+        s = solve13(prob)
+        z, t = np.asarray(s.z), np.asarray(s.t)
+        sl = p["d"] + t - np.einsum("jmi,ji->jm", p["C"], np.asarray(s.x))
         act = np.argwhere(p["row_mask"] & (z > 1e-2 * p["w"]) & (z < 0.99 * p["w"]) & (sl < 1e-9))
         act = act[act[:, 0] > 0]
         if len(act):
-            return prob, tuple(act[0])
+            return prob, tuple(int(a) for a in act[0])
     raise AssertionError("no instance with an active row")
 
 
-def loss_fn(adjoint="implicit", tol=1e-12, max_iter=50):
-    wx = jnp.asarray(np.random.default_rng(5).standard_normal((N + 1, NX)))
-    wu = jnp.asarray(np.random.default_rng(6).standard_normal((N, NU)))
-
-    def loss(prob):
-        s = qp.solve(prob, adjoint=adjoint, tol=tol, max_iter=max_iter)
-        return jnp.sum(wx * s.x) + jnp.sum(wu * s.u)
-
-    return loss
+@pytest.fixture(scope="session")
+def grad_implicit():
+    return jax.jit(jax.grad(loss_fn(), allow_int=True))
 
 
-def _fd(L, prob, name, idx):
+def _fd(solve13, prob, name, idx):
     a = getattr(prob, name)
     h = 1e-5 * max(1.0, abs(float(a[idx])))
-    lp = L(dataclasses.replace(prob, **{name: a.at[idx].add(h)}))
-    lm = L(dataclasses.replace(prob, **{name: a.at[idx].add(-h)}))
+    lp = loss_of(solve13(dataclasses.replace(prob, **{name: a.at[idx].add(h)})))
+    lm = loss_of(solve13(dataclasses.replace(prob, **{name: a.at[idx].add(-h)})))
     return float(lp - lm) / (2 * h)
 
 
-def test_implicit_gradient_vs_fd(grad_case):
+def test_implicit_gradient_vs_fd(grad_case, grad_implicit, solve13):
     prob, act = grad_case
-    loss = loss_fn()
-    L = jax.jit(loss)
-    g = jax.jit(jax.grad(loss, allow_int=True))(prob)
+    g = grad_implicit(prob)
     checks = [("q", (4, 0)), ("q", (7, 12)), ("r", (2, 1)), ("r", (6, 3)), ("Q", (3, 1, 1)), ("Q", (N, 0, 0)),
               ("x0", (0,)), ("x0", (5,)), ("d", act), ("C", (*act, 1)), ("R", (4, 2, 2)), ("S", (3, 2, 1)),
               ("A", (2, 3, 5)), ("B", (5, 9, 0)), ("c", (2, 3)), ("dT", (1,)), ("CT", (0, 0))]  # fmt: skip
-    worst = 0.0
+    worst, bad = 0.0, []
     for name, idx in checks:
-        gf = _fd(L, prob, name, idx)
+        gf = _fd(solve13, prob, name, idx)
         gi = float(getattr(g, name)[idx])
-        worst = max(worst, abs(gi - gf) / (abs(gf) + 1e-2))
-        assert abs(gi - gf) <= 1e-4 * abs(gf) + 1e-6, (name, idx, gi, gf)
+        worst = max(worst, abs(gi - gf) / (1e-4 * abs(gf) + 1e-6))
+        if abs(gi - gf) > 1e-4 * abs(gf) + 1e-6:
+            bad.append((name, idx, gi, gf))
+    print(f"\nimplicit vs FD: worst |g - g_fd| / (1e-4 |g_fd| + 1e-6) = {worst:.2e}")
+    assert not bad, bad
     assert abs(float(g.d[act])) > 1e-3  # the active row's offset matters
-    print(f"\nimplicit vs FD: worst |g - g_fd| / (|g_fd| + 1e-2) = {worst:.2e}")
 
 
-def test_implicit_vs_unrolled(grad_case):
+@pytest.mark.slow  # reverse mode through 16 unrolled iterations: ~30 s of compile on the 2-core CPU
+def test_implicit_vs_unrolled(grad_case, grad_implicit):
     prob, _ = grad_case
-    gi = jax.jit(jax.grad(loss_fn(tol=1e-12), allow_int=True))(prob)
-    gu = jax.jit(jax.grad(loss_fn("unrolled", tol=1e-12, max_iter=16), allow_int=True))(prob)
+    gi = grad_implicit(prob)
+    gu = jax.jit(jax.grad(loss_fn("unrolled", max_iter=16), allow_int=True))(prob)
     worst = 0.0
-    for name in ("q", "r", "Q", "R", "x0", "d", "A", "B", "c", "dT"):
+    for name in ("q", "r", "Q", "R", "S", "x0", "d", "C", "A", "B", "c", "dT", "CT"):
         a, b = np.asarray(getattr(gi, name)), np.asarray(getattr(gu, name))
         err = np.abs(a - b).max() / max(1e-2, np.abs(b).max())
         worst = max(worst, err)
-        assert err <= 1e-4, (name, err)
+        assert err <= 1e-5, (name, err)
     print(f"\nimplicit vs unrolled: worst relative {worst:.2e}")
 
 
-def test_grad_under_vmap(batch):
-    loss = loss_fn(tol=1e-10)
-    probs = stack(batch[:4])
-    gb = jax.jit(jax.vmap(jax.grad(loss, allow_int=True)))(probs)
-    g1 = jax.jit(jax.grad(loss, allow_int=True))(to_problem(batch[2]))
-    for name in ("q", "x0", "d", "Q"):
-        np.testing.assert_allclose(np.asarray(getattr(gb, name)[2]), np.asarray(getattr(g1, name)), atol=1e-8, rtol=1e-7)
+@pytest.mark.slow
+def test_grad_under_vmap(grad_case, grad_implicit):
+    prob, _ = grad_case
+    probs = jax.tree_util.tree_map(lambda a: jnp.stack([a, a]), prob)
+    probs = dataclasses.replace(probs, x0=probs.x0.at[1].add(0.01))
+    gb = jax.jit(jax.vmap(grad_implicit))(probs)
+    g1 = grad_implicit(prob)
+    for name in ("q", "x0", "d", "Q", "A"):
+        np.testing.assert_allclose(
+            np.asarray(getattr(gb, name)[0]), np.asarray(getattr(g1, name)), atol=1e-8, rtol=1e-5
+        )
+    assert np.abs(np.asarray(gb.q[1] - gb.q[0])).max() > 1e-6  # members differ

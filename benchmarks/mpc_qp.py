@@ -1,0 +1,343 @@
+"""Benchmark: the LQ-MPC QP solver (``jaxguide.qp.solve``) against general QP solvers.
+
+Instances are realistic MPC problems for the 14-state output-feedback-linearized quadcopter
+(three 4th-order chains for x, y, z, one 2nd-order chain for psi, Hurwitz pole placement, ZOH at
+dT = 0.05 s): per stage m = 76 row slots of which 16-32 polytope planes on the position (of 64
+slots), 2 yaw rows, 8 tilt-polygon rows on r'' (x, y) and 2 thrust rows on r''_z are unmasked;
+mT = 24 soft terminal rows (position and acceleration pairs, plus velocity and jerk pairs); the
+reference moves away from the start so that planes become active.
+
+Cases (one JSON line each, medians):
+
+- ``mode == "single"``: latency of one jitted solve (batch 1, no vmap) for N in {20, 40, 80},
+  float64 and float32, against proxsuite dense and sparse, OSQP, PIQP and Clarabel called one at
+  a time through ``qpsolvers.solve_qp`` on the same QPs (sparse matrices, dense for proxsuite
+  dense; each peer at eps_abs ~ 1e-8; slow peers on a subset).  ``max_abs_diff`` is our max
+  primal difference to proxsuite dense; ``passes`` the Newton passes (IPM iterations, each one
+  Riccati factorization + two solves) per solve and ``us_per_pass`` the time per pass.
+- ``mode == "batch"``: per-solve time of ``jit(vmap(solve))`` over batches of 64 and 1024 (CPU),
+  ratio against the one-at-a-time peers; under vmap every member runs as many passes as the
+  slowest one (``passes`` = max).
+- ``mode == "gpu"``: batches up to 16384, only when ``jax.devices()[0].platform == "gpu"``.
+- ``mode == "targets"``: the stretch targets met or not.
+
+``--quick``: N = 20, batch {1, 64}, float64, 4 instances (< 60 s on an idle 2-core CPU).  The full
+run writes ``benchmarks/results/mpc_qp.jsonl``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import time
+import warnings
+from pathlib import Path
+
+os.environ.setdefault("JAX_ENABLE_X64", "1")
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+import scipy.linalg as sla  # noqa: E402
+import scipy.sparse as sp  # noqa: E402
+
+jax.config.update("jax_enable_x64", True)
+
+from jaxguide import qp  # noqa: E402
+
+NX, NU, M, MT, NPL = 14, 4, 76, 24, 64
+OUT = Path(__file__).parent / "results" / "mpc_qp.jsonl"
+
+
+def machine() -> str:
+    la = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    dev = jax.devices()[0]
+    return (
+        f"{os.cpu_count()}-core {platform.machine()}, jax {jax.__version__}, {dev.platform} ({dev.device_kind}), "
+        f"shared machine load avg {la:.1f}"
+    )
+
+
+def system(dt=0.05, pole=2.0):
+    Ac, Bc = np.zeros((NX, NX)), np.zeros((NX, NU))
+    k4 = np.array([pole**4, 4 * pole**3, 6 * pole**2, 4 * pole])
+    for a in range(3):
+        idx = [a, 3 + a, 6 + a, 9 + a]
+        for i in range(3):
+            Ac[idx[i], idx[i + 1]] = 1.0
+        Ac[idx[3], idx] = -k4
+        Bc[idx[3], a] = 1.0
+    Ac[12, 13] = 1.0
+    Ac[13, 12:14] = -np.array([pole**2, 2 * pole])
+    Bc[13, 3] = 1.0
+    Mx = np.zeros((NX + NU, NX + NU))
+    Mx[:NX, :NX], Mx[:NX, NX:] = Ac, Bc
+    E = sla.expm(Mx * dt)
+    return E[:NX, :NX], E[:NX, NX:]
+
+
+def instance(rng, N):
+    """One realistic MPC QP (dict of NumPy arrays, LQProblem fields)."""
+    Ad, Bd = system()
+    A, B = np.repeat(Ad[None], N, 0), np.repeat(Bd[None], N, 0)
+    c = np.zeros((N, NX))
+    x0 = np.zeros(NX)
+    x0[3:6] = rng.uniform(-0.4, 0.4, 3)
+    x0[12] = rng.uniform(-0.2, 0.2)
+    goal = rng.uniform(-1, 1, 3)
+    goal *= 1.2 / np.linalg.norm(goal)
+    qd = np.zeros(NX)
+    qd[:3], qd[12], qd[3:6] = 1.0, 0.3, 0.05
+    Q = np.repeat(np.diag(qd)[None], N + 1, 0)
+    S = np.zeros((N, NX, NU))
+    R = np.repeat(np.diag([0.02, 0.02, 0.02, 0.05])[None], N, 0)
+    alpha = np.minimum(1.0, (np.arange(N + 1) + 1) / N)[:, None]
+    xref = np.zeros((N + 1, NX))
+    xref[:, :3] = alpha * goal
+    q = -np.einsum("jab,jb->ja", Q, xref)
+    r = np.zeros((N, NU))
+    C, d = np.zeros((N + 1, M, NX)), np.zeros((N + 1, M))
+    mask = np.zeros((N + 1, M), bool)
+    n_pl = rng.integers(16, 33)
+    nrm = rng.standard_normal((n_pl, 3))
+    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+    off = rng.uniform(0.3, 1.5, n_pl)
+    C[:, :n_pl, :3], d[:, :n_pl] = nrm, off
+    mask[:, :n_pl] = True
+    k = NPL
+    C[:, k, 12], C[:, k + 1, 12], d[:, k : k + 2] = 1.0, -1.0, 0.8  # yaw
+    k += 2
+    ang = 2 * np.pi * np.arange(8) / 8
+    amax = 9.81 * np.tan(np.radians(15.0)) * np.cos(np.pi / 8)
+    C[:, k : k + 8, 6], C[:, k : k + 8, 7], d[:, k : k + 8] = np.cos(ang), np.sin(ang), amax  # tilt polygon
+    k += 8
+    C[:, k, 8], C[:, k + 1, 8] = 1.0, -1.0  # thrust on r''_z
+    d[:, k], d[:, k + 1] = 15.0, 9.81 - 1.0
+    mask[:, NPL : k + 2] = True
+    mask[0] = False  # stage 0 is the measured state: checked, not constrained
+    w = np.full((N + 1, M), 1e4)
+    hard = np.ones((N + 1, M), bool)
+    CT, dT = np.zeros((MT, NX)), np.zeros(MT)
+    for blk, off_ in enumerate((0, 3, 6, 9)):  # position, velocity, acceleration, jerk pairs
+        for i in range(3):
+            row = 6 * blk + 2 * i
+            CT[row, off_ + i], CT[row + 1, off_ + i] = 1.0, -1.0
+            if blk == 0:
+                dT[row], dT[row + 1] = goal[i], -goal[i]
+    maskT = np.ones(MT, bool)
+    wT = np.full(MT, 1e3)
+    hardT = np.zeros(MT, bool)
+    return dict(A=A, B=B, c=c, Q=Q, S=S, R=R, q=q, r=r, x0=x0, C=C, d=d, w=w, row_mask=mask,
+                CT=CT, dT=dT, wT=wT, maskT=maskT, hard=hard, hardT=hardT)  # fmt: skip
+
+
+def to_problem(ps, dtype, batched=True):
+    if batched:
+        return qp.LQProblem(
+            **{k: jnp.asarray(np.stack([p[k] for p in ps]), None if ps[0][k].dtype == bool else dtype) for k in ps[0]}
+        )
+    return qp.LQProblem(**{k: jnp.asarray(v, None if v.dtype == bool else dtype) for k, v in ps.items()})
+
+
+def qpsolvers_form(p):
+    """min 1/2 z'Pz + g'z, G z <= h, A z = b, lb <= z over z = [x, u, t (unmasked), tT]."""
+    N = p["B"].shape[0]
+    nX, nU = (N + 1) * NX, N * NU
+    rows = np.argwhere(p["row_mask"])
+    rowsT = np.flatnonzero(p["maskT"])
+    nt, ntT = len(rows), len(rowsT)
+    n = nX + nU + nt + ntT
+    P = sp.block_diag([*p["Q"], *p["R"], sp.csr_matrix((nt + ntT, nt + ntT))], format="csc")
+    g = np.concatenate([p["q"].ravel(), p["r"].ravel(), p["w"][p["row_mask"]], p["wT"][p["maskT"]]])
+    Aeq = sp.lil_matrix(((N + 1) * NX, n))
+    beq = np.zeros((N + 1) * NX)
+    Aeq[:NX, :NX] = np.eye(NX)
+    beq[:NX] = p["x0"]
+    for j in range(N):
+        e = slice((j + 1) * NX, (j + 2) * NX)
+        Aeq[e, (j + 1) * NX : (j + 2) * NX] = np.eye(NX)
+        Aeq[e, j * NX : (j + 1) * NX] = -p["A"][j]
+        Aeq[e, nX + j * NU : nX + (j + 1) * NU] = -p["B"][j]
+        beq[e] = p["c"][j]
+    G = sp.lil_matrix((nt + ntT, n))
+    h = np.zeros(nt + ntT)
+    for k, (j, i) in enumerate(rows):
+        G[k, j * NX : (j + 1) * NX] = p["C"][j, i]
+        G[k, nX + nU + k] = -1.0
+        h[k] = p["d"][j, i]
+    for k, i in enumerate(rowsT):
+        G[nt + k, N * NX : (N + 1) * NX] = p["CT"][i]
+        G[nt + k, nX + nU + nt + k] = -1.0
+        h[nt + k] = p["dT"][i]
+    lb = np.full(n, -np.inf)
+    lb[nX + nU :] = 0.0
+    return dict(P=P, q=g, G=G.tocsc(), h=h, A=Aeq.tocsc(), b=beq, lb=lb, nz=nX + nU)
+
+
+PEERS = {
+    "proxsuite_dense": dict(solver="proxqp", backend="dense", eps_abs=1e-8, eps_rel=0.0),
+    "proxsuite_sparse": dict(solver="proxqp", backend="sparse", eps_abs=1e-8, eps_rel=0.0),
+    "osqp": dict(solver="osqp", eps_abs=1e-8, eps_rel=0.0, polish=True, max_iter=200_000),
+    "piqp": dict(solver="piqp", eps_abs=1e-8, eps_rel=0.0),
+    "clarabel": dict(solver="clarabel", tol_gap_abs=1e-8, tol_gap_rel=1e-8, tol_feas=1e-8),
+}
+
+
+def run_peer(name, F, reps=1):
+    import qpsolvers
+
+    kw = dict(PEERS[name])
+    solver = kw.pop("solver")
+    dense = kw.get("backend") == "dense"
+    args = dict(P=F["P"], q=F["q"], G=F["G"], h=F["h"], A=F["A"], b=F["b"], lb=F["lb"])
+    if dense:
+        args = {k: (v.toarray() if sp.issparse(v) else v) for k, v in args.items()}
+    times, x = [], None
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            x = qpsolvers.solve_qp(**args, solver=solver, **kw)
+        times.append(time.perf_counter() - t0)
+    return min(times), x
+
+
+def timeit(fn, *args, reps=5):
+    out = fn(*args)
+    jax.block_until_ready(out)
+    ts = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        out = fn(*args)
+        jax.block_until_ready(out)
+        ts.append(time.perf_counter() - t0)
+    return statistics.median(ts), out
+
+
+def emit(rows, **row):
+    row.setdefault("machine", machine())
+    line = json.dumps(row)
+    print(line, flush=True)
+    rows.append(row)
+
+
+def primal(sol, i=None):
+    g = (lambda a: np.asarray(a)) if i is None else (lambda a: np.asarray(a[i]))
+    return np.concatenate([g(sol.x).ravel(), g(sol.u).ravel()])
+
+
+def bench(args):
+    rows = []
+    rng = np.random.default_rng(0)
+    Ns = [20] if args.quick else [20, 40, 80]
+    batches = [64] if args.quick else [64, 1024]
+    dtypes = [jnp.float64] if args.quick else [jnp.float64, jnp.float32]
+    n_inst = 4 if args.quick else 20
+    peers = ["proxsuite_dense", "osqp"] if args.quick else list(PEERS)
+    single_ms = {}
+    osqp_ms = {}
+    for N in Ns:
+        insts = [instance(rng, N) for _ in range(n_inst)]
+        forms = [qpsolvers_form(p) for p in insts]
+        # peers, one at a time on the same QPs
+        peer_ms, peer_x = {}, {}
+        for name in peers:
+            ts, xs = [], []
+            for F in forms:
+                t, x = run_peer(name, F, reps=1 if args.quick else 2)
+                ts.append(t)
+                xs.append(x)
+            peer_ms[name] = 1e3 * statistics.median(ts)
+            peer_x[name] = xs
+        ref = peer_x["proxsuite_dense"]
+        osqp_ms[N] = peer_ms.get("osqp")
+        peer_diff = {
+            k: float(max(np.abs(x[: F["nz"]] - r[: F["nz"]]).max() for x, r, F in zip(v, ref, forms, strict=True)))
+            for k, v in peer_x.items()
+            if k != "proxsuite_dense" and all(x is not None for x in v)
+        }
+        for dtype in dtypes:
+            dname = jnp.dtype(dtype).name
+            tol = 1e-8 if dtype == jnp.float64 else 1e-4
+            f1 = jax.jit(lambda p, tol=tol: qp.solve(p, tol=tol))
+            p0 = to_problem(insts[0], dtype, batched=False)
+            t0 = time.perf_counter()
+            jax.block_until_ready(f1(p0))
+            compile_s = time.perf_counter() - t0
+            ts, its, diff = [], [], 0.0
+            for i, p in enumerate(insts):
+                t, sol = timeit(f1, to_problem(p, dtype, batched=False), reps=3 if args.quick else 5)
+                ts.append(t)
+                its.append(int(sol.iterations))
+                diff = max(diff, float(np.abs(primal(sol) - ref[i][: forms[i]["nz"]]).max()))
+            ours = 1e3 * statistics.median(ts)
+            single_ms[(N, dname)] = ours
+            emit(rows, bench="mpc_qp", case=dict(mode="single", N=N, batch=1, dtype=dname, m=M, mT=MT, tol=tol),
+                 ours_ms=ours, compile_s=compile_s, peers_ms=peer_ms,
+                 ratio={k: v / ours for k, v in peer_ms.items()}, max_abs_diff=diff, peer_diff_vs_proxsuite=peer_diff,
+                 passes=float(np.mean(its)), us_per_pass=1e3 * ours / float(np.mean(its)))  # fmt: skip
+            for nb in batches:
+                ps = [insts[k % n_inst] if k < n_inst else instance(rng, N) for k in range(nb)]
+                fb = jax.jit(jax.vmap(lambda p, tol=tol: qp.solve(p, tol=tol)))
+                P = to_problem(ps, dtype)
+                t0 = time.perf_counter()
+                jax.block_until_ready(fb(P))
+                compile_s = time.perf_counter() - t0
+                t, sol = timeit(fb, P, reps=3)
+                per = 1e3 * t / nb
+                diff = max(float(np.abs(primal(sol, i) - ref[i][: forms[i]["nz"]]).max()) for i in range(n_inst))
+                passes = int(np.max(np.asarray(sol.iterations)))
+                emit(rows, bench="mpc_qp", case=dict(mode="batch", N=N, batch=nb, dtype=dname, m=M, mT=MT, tol=tol),
+                     ours_ms=per, compile_s=compile_s, peers_ms=peer_ms,
+                     ratio={k: v / per for k, v in peer_ms.items()}, max_abs_diff=diff, passes=passes,
+                     passes_mean=float(np.mean(np.asarray(sol.iterations))), us_per_pass=1e3 * per / passes,
+                     solved=float(np.mean(np.asarray(sol.status) & 1)))  # fmt: skip
+                if nb == 1024:
+                    single_ms[(N, dname, "b1024")] = per
+    if jax.devices()[0].platform == "gpu":
+        for N in Ns:
+            for dtype in dtypes:
+                dname = jnp.dtype(dtype).name
+                tol = 1e-8 if dtype == jnp.float64 else 1e-4
+                fb = jax.jit(jax.vmap(lambda p, tol=tol: qp.solve(p, tol=tol)))
+                for nb in [64, 1024, 16384] if not args.quick else [64, 1024]:
+                    ps = [instance(rng, N) for _ in range(min(nb, 256))]
+                    ps = [ps[k % len(ps)] for k in range(nb)]
+                    P = to_problem(ps, dtype)
+                    t0 = time.perf_counter()
+                    jax.block_until_ready(fb(P))
+                    compile_s = time.perf_counter() - t0
+                    t, sol = timeit(fb, P, reps=3)
+                    emit(rows, bench="mpc_qp", case=dict(mode="gpu", N=N, batch=nb, dtype=dname, tol=tol),
+                         ours_ms=1e3 * t / nb, total_ms=1e3 * t, compile_s=compile_s,
+                         passes=int(np.max(np.asarray(sol.iterations))))  # fmt: skip
+    if not args.quick:
+        tg = {}
+        s40 = single_ms.get((40, "float64"))
+        tg["single_N40_le_1ms"] = dict(value_ms=s40, met=bool(s40 is not None and s40 <= 1.0))
+        b = single_ms.get((40, "float64", "b1024"))
+        if b is not None and osqp_ms.get(40):
+            tg["batch1024_ge_20x_osqp"] = dict(ratio=osqp_ms[40] / b, met=bool(osqp_ms[40] / b >= 20))
+        b32 = single_ms.get((40, "float32", "b1024"))
+        if b32 is not None and osqp_ms.get(40):
+            tg["batch1024_f32_ge_20x_osqp"] = dict(ratio=osqp_ms[40] / b32, met=bool(osqp_ms[40] / b32 >= 20))
+        if (80, "float64") in single_ms and s40:
+            r = single_ms[(80, "float64")] / s40
+            tg["N80_over_N40_le_2.3"] = dict(ratio=r, met=bool(r <= 2.3))
+        emit(rows, bench="mpc_qp", case=dict(mode="targets"), targets=tg)
+        OUT.parent.mkdir(parents=True, exist_ok=True)
+        OUT.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    return rows
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="small smoke run (< 60 s), writes nothing")
+    bench(ap.parse_args())
+
+
+if __name__ == "__main__":
+    main()
