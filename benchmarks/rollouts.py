@@ -111,12 +111,15 @@ def mpc_solve(params, path, X0, plant):
     return c, t, float(np.median(iters))
 
 
-def closed_loop(params, path, X0, plant, controller, n_mpc):
+def closed_loop(params, path, X0, plant, controller, n_mpc, reps=2):
+    """(compile_s, median_s, median MPC iterations per step in the loop)."""
     problem = ro.make_problem(params, path, len(PATH), goal_hold=math.inf)
     carry = jax.vmap(lambda x: ro.init_carry(problem, x, plant, controller))(X0)
     chunk = ro.make_chunk(plant, problem, controller, batched=True, problem_axis=None)
-    fn = lambda c: chunk(c, n_mpc)[1].x
-    return timed(fn, carry, reps=2)
+    fn = lambda c: chunk(c, n_mpc)[1]
+    c, t = timed(fn, carry, reps=reps)
+    iters = float(np.median(np.asarray(fn(carry).ctrl_iterations))) if reps else 0.0
+    return c, t, iters
 
 
 def gradient_cost(params, path, X0, plant, controller, n_mpc):
@@ -167,11 +170,10 @@ def main(argv=None):
         t_mjx = t_raw / n_sub
         res = {}
         for name, ctrl in controllers:
-            c_cl, t_cl = closed_loop(params, path, X0, plant, ctrl, n_mpc)
-            res[name] = (c_cl, t_cl)
+            res[name] = closed_loop(params, path, X0, plant, ctrl, n_mpc, reps=2 if B <= 64 else 1)
         t_lin = res["linear"][1] / n_mpc  # per MPC interval
         for name, _ in controllers:
-            c_cl, t_cl = res[name]
+            c_cl, t_cl, it_loop = res[name]
             t_int = t_cl / n_mpc  # closed loop, per MPC interval (n_sub physics steps)
             case = {"batch": B, "controller": name, "dtype": args.dtype, "n_sub": n_sub, "n_mpc": n_mpc,
                     "polytope": "box", "plant": "mjx"}
@@ -193,7 +195,12 @@ def main(argv=None):
                 line["peers_ms"]["implied"] = 1e3 * implied
                 line["ratio"]["implied"] = t_int / implied
                 line["rate_vs_implied"] = implied / t_int  # target >= 2/3
-                line["mpc_iterations_median"] = iters
+                line["mpc_iterations_median"] = {"separate": iters, "in_loop": it_loop}
+                # the separate solve starts from hover; the loop's problems need more iterations: scale the
+                # solve time by the iteration ratio for a like-for-like implied rate
+                implied_adj = t_m * it_loop / max(iters, 1.0) + n_sub * t_mjx
+                line["peers_ms"]["implied_iteration_adjusted"] = 1e3 * implied_adj
+                line["rate_vs_implied_iteration_adjusted"] = implied_adj / t_int
                 line["split"] = {
                     "controller_share_separate": t_m / implied,
                     "controller_share_in_loop": max(t_int - t_lin, 0.0) / t_int,

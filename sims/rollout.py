@@ -69,6 +69,8 @@ __all__ = [
     "GOAL_TOL_VEL",
     "World",
     "world_of_map",
+    "BubbleSource",
+    "bubble_bath_source",
     "MPCInputs",
     "Controller",
     "LINEAR",
@@ -218,7 +220,43 @@ def mpc_controller(max_iter: int = 60, tol=None, adjoint: str = "implicit") -> C
 # the problem (inputs that stay constant over a rollout) and the carry
 
 
-@functools.partial(_register, static=("has_world",))
+@functools.partial(_register, static=("pshape", "W"))
+@dataclass(frozen=True)
+class BubbleSource:
+    """A Bubble Bath polytope source: the world's map with O padded once for the static gather window.
+
+    Built by :func:`bubble_bath_source`; with it, :func:`mpc_arguments` builds the Bubble Bath polytope
+    (``jaxguide.corridors``) at every MPC step from the measured position and velocity, under
+    stop_gradient (Bubble Bath is piecewise: argmin, K-nearest, an LP), and applies it to every stage.
+    """
+
+    map: Any
+    Oflat: Any
+    pshape: tuple = ()
+    W: tuple = ()
+
+
+def bubble_bath_source(vmap, params: Params) -> BubbleSource:
+    """A :class:`BubbleSource` for a ``jaxguide.voxels.VoxelMap`` (O = occupied & explored)."""
+    from jaxguide.corridors._common import pad_obstacles
+    from jaxguide.corridors.bubble_bath import bubble_window
+
+    W = tuple(int(w) for w in bubble_window(params, np.asarray(vmap.voxel)))
+    Oflat, pshape = pad_obstacles(vmap, W)
+    return BubbleSource(vmap, Oflat, tuple(int(p) for p in pshape), W)
+
+
+def _bubble_polytope(src: BubbleSource, r, v, params: Params):
+    from jaxguide.corridors.bubble_bath import DEFAULT_CHILDREN, _core
+
+    src = jax.tree_util.tree_map(jax.lax.stop_gradient, src)
+    P = _core(src.map, src.Oflat, src.pshape, src.W, jax.lax.stop_gradient(r), jax.lax.stop_gradient(v), params,
+              False, "pyramid", DEFAULT_CHILDREN, 1e-9, jnp.asarray(src.map.voxel))
+    return (jax.lax.stop_gradient(P.F).astype(r.dtype), jax.lax.stop_gradient(P.f).astype(r.dtype),
+            P.plane_mask, P.status)
+
+
+@functools.partial(_register, static=("has_world", "has_poly"))
 @dataclass(frozen=True)
 class Problem:
     """Rollout inputs constant over time.
@@ -231,6 +269,8 @@ class Problem:
         goal_hold: seconds the goal is held before the member is done (inf: never).
         world: :class:`World` or None (then ``has_world`` is False).
         has_world: static flag.
+        poly: :class:`BubbleSource` or None (then the fixed box polytope F, f is used).
+        has_poly: static flag.
     """
 
     params: Any
@@ -242,6 +282,8 @@ class Problem:
     goal_hold: Any
     world: Any = None
     has_world: bool = False
+    poly: Any = None
+    has_poly: bool = False
 
 
 def _box(lo, hi, n_p, dtype):
@@ -257,7 +299,8 @@ def _box(lo, hi, n_p, dtype):
         return F, f, jnp.arange(n_p) < 6
 
 
-def make_problem(params: Params, path, path_len=None, world: World | None = None, box_margin=1.0, goal_hold=2.0):
+def make_problem(params: Params, path, path_len=None, world: World | None = None, box_margin=1.0, goal_hold=2.0,
+                 polytope_source: BubbleSource | None = None):
     """Build and check a :class:`Problem` (the API boundary: shapes and ranges raise here).
 
     Args:
@@ -267,6 +310,8 @@ def make_problem(params: Params, path, path_len=None, world: World | None = None
         world: optional :class:`World` (distance transform of the map).
         box_margin: margin (m) of the fixed box polytope around the path's bounding box, > 0.
         goal_hold: seconds to hold the goal before done, > 0 (inf: never done on the goal).
+        polytope_source: optional :class:`BubbleSource`: a Bubble Bath polytope at every MPC step
+            instead of the fixed box.
     """
     if not isinstance(path, jax.core.Tracer):
         path = np.asarray(path)
@@ -294,7 +339,8 @@ def make_problem(params: Params, path, path_len=None, world: World | None = None
     hi = jax.lax.stop_gradient(jnp.max(jnp.where(valid, path, -big), axis=0) + box_margin)
     g = params.guidance
     F, f, pm = _box(lo, hi, g.n_az * g.n_el, path.dtype)
-    return Problem(params, path, path_len, F, f, pm, jnp.asarray(goal_hold, path.dtype), world, world is not None)
+    return Problem(params, path, path_len, F, f, pm, jnp.asarray(goal_hold, path.dtype), world, world is not None,
+                   polytope_source, polytope_source is not None)
 
 
 @functools.partial(_register, static=())
@@ -340,7 +386,8 @@ class Records(NamedTuple):
 
     t: f[n] time (s) at the start of the step; x: f[n, 12] state there; delta: f[n, 2];
     lam: f[n, 4]; r_ref: f[n, 3]; psi_ref: f[n]; psi_f: f[n]; k, i: int32[n];
-    ctrl_status: int32[n] (the controller's status word); status: int32[n] (rollout bits after the step);
+    ctrl_status: int32[n] (the controller's status word); ctrl_iterations: int32[n] (the MPC's
+    interior-point iterations, 0 for controllers without); status: int32[n] (rollout bits after the step);
     done: bool[n]; thrust: f[n, 4] last rotor command (N) of the interval; thrust_min, thrust_max:
     f[n, 4] over the interval (commands, before clamping); max_tilt: f[n] max(|phi|, |theta|) over
     the interval's physics steps (rad); n_clamped: int32[n] physics steps with clamping;
@@ -358,6 +405,7 @@ class Records(NamedTuple):
     k: Any
     i: Any
     ctrl_status: Any
+    ctrl_iterations: Any
     status: Any
     done: Any
     thrust: Any
@@ -442,10 +490,11 @@ def mpc_arguments(problem: Problem, chi0, s, psi_prev) -> tuple[MPCInputs, Any, 
         rO = jnp.zeros((nu_s, 3), dtype)
         okO = jnp.zeros((nu_s,), bool)
         d_term = jnp.asarray(NO_WORLD_DISTANCE, dtype)
-    inputs = MPCInputs(
-        chi0, i, window, wmask, jax.lax.stop_gradient(problem.F), jax.lax.stop_gradient(problem.f),
-        problem.plane_mask, rO, okO, d_term, psi_f, params,
-    )
+    if problem.has_poly:
+        F, f, pm, _ = _bubble_polytope(problem.poly, chi0[0:3], chi0[3:6], params)
+    else:
+        F, f, pm = jax.lax.stop_gradient(problem.F), jax.lax.stop_gradient(problem.f), problem.plane_mask
+    inputs = MPCInputs(chi0, i, window, wmask, F, f, pm, rO, okO, d_term, psi_f, params)
     return inputs, k, hold
 
 
@@ -472,7 +521,7 @@ def substeps(params: Params, plant: quad.Plant) -> int:
         raise ParameterError("dT must be the same for every member of a batch (it fixes the scan length)")
     dT = float(dT.flat[0])
     n = round(dT / h)
-    if n < 1 or abs(n * h - dT) > 1e-9 * max(dT, 1.0):
+    if n < 1 or abs(n * h - dT) > 1e-6 * max(dT, 1.0):  # h may be a float32 0.002
         raise ParameterError(f"dT = {dT} s must be a positive multiple of the physics step h = {h} s")
     return n
 
@@ -582,6 +631,7 @@ def _mpc_step(problem: Problem, plant: quad.Plant, controller: Controller, n_sub
     lam = jnp.where(active, lam.astype(dtype), c.lam)
     r_ref = jnp.where(active, r_ref.astype(dtype), c.r_ref)
     psi_ref = jnp.where(active, jnp.asarray(psi_ref, dtype), c.psi_ref)
+    iters = jnp.asarray(getattr(ctrl, "iterations", 0), jnp.int32)
     ctrl = _tree_where(active, ctrl, c.ctrl)
     infeasible = active & ((cstatus & jnp.int32(int(Status.PRIMAL_INFEASIBLE))) != 0)
     infeas_run = jnp.where(infeasible, c.infeas_run + 1, jnp.where(active, 0, c.infeas_run))
@@ -602,7 +652,7 @@ def _mpc_step(problem: Problem, plant: quad.Plant, controller: Controller, n_sub
     c, (xs, Ts, tilts, clamps) = jax.lax.scan(body, c, None, length=n_sub)
     rec = Records(
         t=t0, x=x, delta=start.delta, lam=lam, r_ref=r_ref, psi_ref=psi_ref, psi_f=start.psi_f, k=k,
-        i=inputs.i, ctrl_status=cstatus, status=c.status, done=c.done, thrust=Ts[-1],
+        i=inputs.i, ctrl_status=cstatus, ctrl_iterations=iters, status=c.status, done=c.done, thrust=Ts[-1],
         thrust_min=jnp.min(Ts, axis=0), thrust_max=jnp.max(Ts, axis=0), max_tilt=jnp.max(tilts),
         n_clamped=jnp.sum(clamps.astype(jnp.int32)),
         phys_x=xs if record_physics else None, phys_thrust=Ts if record_physics else None,
@@ -635,17 +685,12 @@ def make_chunk(plant: quad.Plant, problem: Problem, controller: Controller = LIN
     With ``batched``, the carry has a leading batch axis and ``problem`` is mapped along ``problem_axis``
     (0: one problem per member, e.g. a parameter sweep; None: shared).
     """
-    n_sub = substeps(problem.params, plant) if not batched or problem_axis is None else _batched_substeps(problem,
-                                                                                                          plant)
+    n_sub = substeps(problem.params, plant)
     if not batched:
         return lambda carry, n: run_chunk(plant, problem, carry, n, controller=controller, n_sub=n_sub,
                                           record_physics=record_physics)
     fn = _batched_chunk(controller, n_sub, record_physics, problem_axis)
     return lambda carry, n: fn(plant, problem, carry, n)
-
-
-def _batched_substeps(problem, plant):
-    return substeps(problem.params, plant)
 
 
 @functools.lru_cache(maxsize=64)
