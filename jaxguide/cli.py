@@ -2,6 +2,10 @@
 
 Subcommands:
   jaxguide params [--preset tactical|reckless]   print the parameter table
+  jaxguide fly [--scenario office|building|house|random] [--preset tactical|reckless]
+               [--start X Y Z] [--goal X Y Z] [--out DIR] [--small]
+               plan (LPA*) and fly (MPC + Bubble Bath + MJX) a tactical path; write trajectory.npz,
+               metrics.json and plots into DIR
 """
 
 from __future__ import annotations
@@ -19,12 +23,51 @@ def _cmd_params(args) -> int:
     return 0
 
 
+def _cmd_fly(args) -> int:
+    import jax
+
+    jax.config.update("jax_enable_x64", True)  # the flight runs in float64 (MPC to tight tolerances)
+    # sims is imported lazily: jaxguide itself never imports it (SPEC, Layout)
+    from sims.fly import fly
+
+    print(f"jaxguide fly: scenario {args.scenario!r}{' (small)' if args.small else ''}, preset {args.preset!r}; "
+          "the map is taken as fully explored (camera and online replanning come with the mission)")
+    fl = fly(args.scenario, args.preset, start=args.start, goal=args.goal, out_dir=args.out, small=args.small,
+             max_steps=args.max_steps, polytopes=args.polytopes, progress=not args.no_progress)
+    m = fl.metrics
+    ft = f"{m['flight_time_s']:.2f} s" if m["reached_goal"] else "not reached"
+    print(f"path: {m['path_waypoints']} waypoints, {m['path_length_m']:.2f} m; goal {ft}; "
+          f"flown {m['distance_flown_m']:.2f} m in {m['simulated_time_s']:.2f} s simulated")
+    print(f"distance to O: mean {m['mean_distance_to_O_m']:.3f} m, std {m['std_distance_to_O_m']:.3f} m; "
+          f"min clearance {m['min_clearance_m']:.3f} m (UAV radius {m['uav_radius_m']} m)")
+    print(f"max roll {m['max_roll_deg']:.2f} deg, max pitch {m['max_pitch_deg']:.2f} deg; rotor thrust "
+          f"[{m['rotor_thrust_min_N']:.2f}, {m['rotor_thrust_max_N']:.2f}] N, "
+          f"clamped steps {m['clamped_physics_steps']}")
+    print(f"MPC: {m['mpc_steps']} steps, {m['mpc_iterations_mean']:.1f} iterations mean, solve median "
+          f"{m['mpc_solve_ms_median']:.2f} ms (p95 {m['mpc_solve_ms_p95']:.2f} ms), infeasible steps "
+          f"{m['infeasible_mpc_steps']}; wall {m['wall_time_s']:.1f} s")
+    if fl.out_dir is not None:
+        print(f"wrote {fl.out_dir}/trajectory.npz, metrics.json, flight_3d.png, flight_time.png")
+    return 0 if m["reached_goal"] and not m["collision"] else 1
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="jaxguide", description="Tactical coverage guidance for quadcopters (JAX).")
     sub = ap.add_subparsers(dest="cmd", required=True)
     pp = sub.add_parser("params", help="print the parameter table of a preset")
     pp.add_argument("--preset", choices=["tactical", "reckless"], default="tactical")
     pp.set_defaults(func=_cmd_params)
+    fp = sub.add_parser("fly", help="plan and fly a tactical path on a built-in scenario")
+    fp.add_argument("--scenario", default="office", help="office (default), building, house or random")
+    fp.add_argument("--preset", choices=["tactical", "reckless"], default="tactical")
+    fp.add_argument("--start", type=float, nargs=3, metavar=("X", "Y", "Z"), default=None)
+    fp.add_argument("--goal", type=float, nargs=3, metavar=("X", "Y", "Z"), default=None)
+    fp.add_argument("--out", default="jaxguide_out", help="output folder (default ./jaxguide_out)")
+    fp.add_argument("--small", action="store_true", help="the scenario's small variant")
+    fp.add_argument("--max-steps", type=int, default=None, help="MPC steps before the time limit")
+    fp.add_argument("--polytopes", choices=["bubble_bath", "box"], default="bubble_bath")
+    fp.add_argument("--no-progress", action="store_true")
+    fp.set_defaults(func=_cmd_fly)
     return ap
 
 

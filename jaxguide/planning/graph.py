@@ -13,7 +13,7 @@ import itertools
 import numpy as np
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def neighbour_offsets(connectivity: int = 26) -> np.ndarray:
     """Integer offsets int32[K, 3] of the 6-, 18- or 26-neighbourhood, K = connectivity.
 
