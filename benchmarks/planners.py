@@ -131,7 +131,7 @@ def warmup():
     return time.perf_counter() - t0
 
 
-def run_map(name, m, start, goal, ns, runs, scipy_runs, d3_dijkstra_runs, seed, out_lines, times_by):
+def run_map(name, m, start, goal, ns, runs, scipy_runs, d3_dijkstra_runs, seed, out_lines, times_by, sink=None):
     vox = np.asarray(m.voxel, float)
     O0 = np.asarray(m.occupied, bool) & np.asarray(m.explored, bool)
     d20 = edt(O0, vox)
@@ -229,6 +229,9 @@ def run_map(name, m, start, goal, ns, runs, scipy_runs, d3_dijkstra_runs, seed, 
             }
             print(json.dumps(line), flush=True)
             out_lines.append(line)
+            if sink is not None:
+                sink.write(json.dumps(line) + "\n")
+                sink.flush()
             times_by[(name, pname, n)] = {k: T[k] for k in ("astar", "lpastar_repair", "dstar_lite_repair")}
 
 
@@ -269,14 +272,15 @@ def main(argv=None):
         maps = [("office", scenarios.office()), ("random300k", scenarios.random_cubes(0))]
         ns, runs, scipy_runs, d3r = tuple(range(13)), args.runs, 3, 10
     lines, times_by = [], {}
+    sink = None
+    if not args.quick:  # written line by line, so a partial run keeps its cases
+        RESULTS.mkdir(parents=True, exist_ok=True)
+        sink = open(RESULTS / "planners.jsonl", "w")
     for name, sc in maps:
         m = sc.map.replace(explored=np.ones(sc.map.shape, bool))  # the fully mapped world
-        run_map(name, m, sc.start, sc.goal, ns, runs, scipy_runs, d3r, 0, lines, times_by)
+        run_map(name, m, sc.start, sc.goal, ns, runs, scipy_runs, d3r, 0, lines, times_by, sink)
     if not args.quick:
-        RESULTS.mkdir(parents=True, exist_ok=True)
-        with open(RESULTS / "planners.jsonl", "w") as f:
-            for line in lines:
-                f.write(json.dumps(line) + "\n")
+        sink.close()
         for name, _ in maps:
             for pname in PRESETS:
                 plot(times_by, name, pname, ns, RESULTS / f"planners_{name}_{pname}.png")
