@@ -14,6 +14,7 @@ nearest O voxel *box*; the goal is reached when ||r - goal|| <= 0.1 m and |v| <=
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import pathlib
@@ -109,7 +110,7 @@ def resolve_mpc_inputs(problem, records, params: Params, max_steps: int = 300):
         jax.block_until_ready(out.lam)
         times.append((time.perf_counter() - t0) * 1e3)
         iters.append(int(out.iterations))
-        prev = jax.tree_util.tree_map(lambda x: x, out)
+        prev = dataclasses.replace(out, qp=None)  # the carried prev keeps hover_prev's structure
     # the first call compiles: drop it from the timing statistics
     return np.array(iters), np.array(times[1:] if len(times) > 1 else times)
 
