@@ -10,19 +10,23 @@ reference moves away from the start so that planes become active.
 Cases (one JSON line each, medians):
 
 - ``mode == "single"``: latency of one jitted solve (batch 1, no vmap) for N in {20, 40, 80},
-  float64 and float32, against proxsuite dense and sparse, OSQP, PIQP and Clarabel called one at
-  a time through ``qpsolvers.solve_qp`` on the same QPs (sparse matrices, dense for proxsuite
-  dense; each peer at eps_abs ~ 1e-8; slow peers on a subset).  ``max_abs_diff`` is our max
-  primal difference to proxsuite dense; ``passes`` the Newton passes (IPM iterations, each one
-  Riccati factorization + two solves) per solve and ``us_per_pass`` the time per pass.
+  float64 and float32, against OSQP, PIQP and Clarabel called one at a time through
+  ``qpsolvers.solve_qp`` on the same QPs (sparse matrices; eps ~ 1e-8), and proxsuite dense and
+  sparse called directly with the reference settings (eps_abs 1e-8, duality-gap check; through
+  qpsolvers its infeasibility threshold cannot be set, SPEC) on a subset: 2 instances at N = 20,
+  1 at N = 40, none at N = 80 (about 25 s per instance here).  ``max_abs_diff`` is our max
+  primal difference to Clarabel (all instances), ``max_abs_diff_vs_proxsuite`` to proxsuite dense
+  on its subset; ``passes`` the Newton passes (IPM iterations, each one Riccati factorization +
+  two solves) per solve and ``us_per_pass`` the time per pass.
 - ``mode == "batch"``: per-solve time of ``jit(vmap(solve))`` over batches of 64 and 1024 (CPU),
   ratio against the one-at-a-time peers; under vmap every member runs as many passes as the
   slowest one (``passes`` = max).
 - ``mode == "gpu"``: batches up to 16384, only when ``jax.devices()[0].platform == "gpu"``.
 - ``mode == "targets"``: the stretch targets met or not.
 
-``--quick``: N = 20, batch {1, 64}, float64, 4 instances (< 60 s on an idle 2-core CPU).  The full
-run writes ``benchmarks/results/mpc_qp.jsonl``.
+``--quick``: N = 20, batch {1, 64}, float64, 4 instances, proxsuite dense on one, OSQP and PIQP
+(about a minute on an idle 2-core CPU: proxsuite's one instance takes ~25 s).  The full run writes
+``benchmarks/results/mpc_qp.jsonl`` line by line.
 """
 
 from __future__ import annotations
@@ -178,23 +182,51 @@ def qpsolvers_form(p):
 
 
 PEERS = {
-    "proxsuite_dense": dict(solver="proxqp", backend="dense", eps_abs=1e-8, eps_rel=0.0),
-    "proxsuite_sparse": dict(solver="proxqp", backend="sparse", eps_abs=1e-8, eps_rel=0.0),
+    # proxsuite is called directly (SPEC: through qpsolvers its infeasibility threshold cannot be
+    # set and it misreports these problems); the others through qpsolvers.solve_qp
+    "proxsuite_dense": None,
+    "proxsuite_sparse": None,
     "osqp": dict(solver="osqp", eps_abs=1e-8, eps_rel=0.0, polish=True, max_iter=200_000),
     "piqp": dict(solver="piqp", eps_abs=1e-8, eps_rel=0.0),
     "clarabel": dict(solver="clarabel", tol_gap_abs=1e-8, tol_gap_rel=1e-8, tol_feas=1e-8),
 }
 
 
+def run_proxsuite(F, dense, eps=1e-8):
+    """proxsuite called directly with the project's reference settings (setup + solve timed)."""
+    import proxsuite
+
+    n = F["P"].shape[0]
+    Cin = sp.vstack([F["G"], sp.eye(n, format="csc")[F["nz"] :]], format="csc")
+    lo = np.concatenate([np.full(F["G"].shape[0], -1e20), np.zeros(n - F["nz"])])
+    up = np.concatenate([F["h"], np.full(n - F["nz"], 1e20)])
+    t0 = time.perf_counter()
+    if dense:
+        solver = proxsuite.proxqp.dense.QP(n, F["A"].shape[0], Cin.shape[0])
+        H, A, C = F["P"].toarray(), F["A"].toarray(), Cin.toarray()
+    else:
+        solver = proxsuite.proxqp.sparse.QP(n, F["A"].shape[0], Cin.shape[0])
+        H, A, C = F["P"], F["A"], Cin
+    s = solver.settings
+    s.eps_abs, s.eps_rel = eps, 0.0
+    s.check_duality_gap, s.eps_duality_gap_abs = True, eps
+    s.eps_primal_inf = s.eps_dual_inf = 1e-12
+    solver.init(H, F["q"], A, F["b"], C, lo, up)
+    solver.solve()
+    dt = time.perf_counter() - t0
+    ok = solver.results.info.status == proxsuite.proxqp.PROXQP_SOLVED
+    return dt, (solver.results.x.copy() if ok else None)
+
+
 def run_peer(name, F, reps=1):
     import qpsolvers
 
+    if name.startswith("proxsuite"):
+        best = [run_proxsuite(F, name.endswith("dense")) for _ in range(reps)]
+        return min(b[0] for b in best), best[-1][1]
     kw = dict(PEERS[name])
     solver = kw.pop("solver")
-    dense = kw.get("backend") == "dense"
     args = dict(P=F["P"], q=F["q"], G=F["G"], h=F["h"], A=F["A"], b=F["b"], lb=F["lb"])
-    if dense:
-        args = {k: (v.toarray() if sp.issparse(v) else v) for k, v in args.items()}
     times, x = [], None
     for _ in range(reps):
         t0 = time.perf_counter()
@@ -222,6 +254,12 @@ def emit(rows, **row):
     line = json.dumps(row)
     print(line, flush=True)
     rows.append(row)
+    if WRITE[0]:
+        with OUT.open("a") as fh:
+            fh.write(line + "\n")
+
+
+WRITE = [False]
 
 
 def primal(sol, i=None):
@@ -231,33 +269,44 @@ def primal(sol, i=None):
 
 def bench(args):
     rows = []
+    if not args.quick:
+        OUT.parent.mkdir(parents=True, exist_ok=True)
+        OUT.write_text("")
+        WRITE[0] = True
     rng = np.random.default_rng(0)
     Ns = [20] if args.quick else [20, 40, 80]
     batches = [64] if args.quick else [64, 1024]
     dtypes = [jnp.float64] if args.quick else [jnp.float64, jnp.float32]
-    n_inst = 4 if args.quick else 20
-    peers = ["proxsuite_dense", "osqp"] if args.quick else list(PEERS)
+    n_inst = 4 if args.quick else args.instances
+    peers = ["proxsuite_dense", "osqp", "piqp"] if args.quick else list(PEERS)
     single_ms = {}
     osqp_ms = {}
     for N in Ns:
         insts = [instance(rng, N) for _ in range(n_inst)]
         forms = [qpsolvers_form(p) for p in insts]
-        # peers, one at a time on the same QPs
+        # peers, one at a time on the same QPs; proxsuite needs ~25 s per instance here (its
+        # proximal iterations crawl with the 1e3-1e4 slack penalties), so it gets a subset
+        n_prox = {20: 2, 40: 1}.get(N, 0) if not args.quick else 1
         peer_ms, peer_x = {}, {}
         for name in peers:
+            sub = forms[:n_prox] if name.startswith("proxsuite") else forms
+            if not sub:
+                continue
             ts, xs = [], []
-            for F in forms:
-                t, x = run_peer(name, F, reps=1 if args.quick else 2)
+            for F in sub:
+                t, x = run_peer(name, F, reps=1 if (args.quick or name.startswith("proxsuite")) else 2)
                 ts.append(t)
                 xs.append(x)
             peer_ms[name] = 1e3 * statistics.median(ts)
             peer_x[name] = xs
-        ref = peer_x["proxsuite_dense"]
+        ref_name = "clarabel" if "clarabel" in peer_x else "piqp"
+        ref = peer_x[ref_name]  # all instances; proxsuite agreement reported on its subset
+        prox = peer_x.get("proxsuite_dense", [])
         osqp_ms[N] = peer_ms.get("osqp")
         peer_diff = {
-            k: float(max(np.abs(x[: F["nz"]] - r[: F["nz"]]).max() for x, r, F in zip(v, ref, forms, strict=True)))
+            k: float(max(np.abs(x[: F["nz"]] - r[: F["nz"]]).max() for x, r, F in zip(v, prox, forms, strict=False)))
             for k, v in peer_x.items()
-            if k != "proxsuite_dense" and all(x is not None for x in v)
+            if prox and all(x is not None for x in v)
         }
         for dtype in dtypes:
             dname = jnp.dtype(dtype).name
@@ -267,17 +316,21 @@ def bench(args):
             t0 = time.perf_counter()
             jax.block_until_ready(f1(p0))
             compile_s = time.perf_counter() - t0
-            ts, its, diff = [], [], 0.0
+            ts, its, diff, dprox = [], [], 0.0, 0.0
             for i, p in enumerate(insts):
                 t, sol = timeit(f1, to_problem(p, dtype, batched=False), reps=3 if args.quick else 5)
                 ts.append(t)
                 its.append(int(sol.iterations))
                 diff = max(diff, float(np.abs(primal(sol) - ref[i][: forms[i]["nz"]]).max()))
+                if i < len(prox) and prox[i] is not None:
+                    dprox = max(dprox, float(np.abs(primal(sol) - prox[i][: forms[i]["nz"]]).max()))
             ours = 1e3 * statistics.median(ts)
             single_ms[(N, dname)] = ours
             emit(rows, bench="mpc_qp", case=dict(mode="single", N=N, batch=1, dtype=dname, m=M, mT=MT, tol=tol),
                  ours_ms=ours, compile_s=compile_s, peers_ms=peer_ms,
-                 ratio={k: v / ours for k, v in peer_ms.items()}, max_abs_diff=diff, peer_diff_vs_proxsuite=peer_diff,
+                 ratio={k: v / ours for k, v in peer_ms.items()}, max_abs_diff=diff, diff_reference=ref_name,
+                 max_abs_diff_vs_proxsuite=dprox if prox else None, n_proxsuite=len(prox),
+                 peer_diff_vs_proxsuite=peer_diff,
                  passes=float(np.mean(its)), us_per_pass=1e3 * ours / float(np.mean(its)))  # fmt: skip
             for nb in batches:
                 ps = [insts[k % n_inst] if k < n_inst else instance(rng, N) for k in range(nb)]
@@ -286,7 +339,7 @@ def bench(args):
                 t0 = time.perf_counter()
                 jax.block_until_ready(fb(P))
                 compile_s = time.perf_counter() - t0
-                t, sol = timeit(fb, P, reps=3)
+                t, sol = timeit(fb, P, reps=3 if nb <= 64 else 1)
                 per = 1e3 * t / nb
                 diff = max(float(np.abs(primal(sol, i) - ref[i][: forms[i]["nz"]]).max()) for i in range(n_inst))
                 passes = int(np.max(np.asarray(sol.iterations)))
@@ -328,14 +381,13 @@ def bench(args):
             r = single_ms[(80, "float64")] / s40
             tg["N80_over_N40_le_2.3"] = dict(ratio=r, met=bool(r <= 2.3))
         emit(rows, bench="mpc_qp", case=dict(mode="targets"), targets=tg)
-        OUT.parent.mkdir(parents=True, exist_ok=True)
-        OUT.write_text("".join(json.dumps(r) + "\n" for r in rows))
     return rows
 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="small smoke run (< 60 s), writes nothing")
+    ap.add_argument("--instances", type=int, default=10, help="instances per N for the single-solve and peer cases")
     bench(ap.parse_args())
 
 
