@@ -127,8 +127,12 @@ def gradient_cost(params, path, X0, plant, controller, n_mpc):
     n_sub = ro.substeps(params, plant)
     x0 = X0[0]
 
-    def loss(mu13):
-        p = params.replace(mu13=mu13)
+    # the MPC's mu13 (3.40); the linear controller ignores mu13, so its gradient is taken w.r.t. the
+    # controller model's mass instead (a zero gradient would let XLA prune the backward pass)
+    pname = "mu13" if controller.name.startswith("mpc") else "m"
+
+    def loss(val):
+        p = params.replace(**{pname: val})
         problem = ro.Problem(p, problem0.path, problem0.path_len, problem0.F, problem0.f, problem0.plane_mask,
                              problem0.goal_hold)
         carry = ro.init_carry(problem, x0, plant, controller)
@@ -137,10 +141,12 @@ def gradient_cost(params, path, X0, plant, controller, n_mpc):
 
     fwd = jax.jit(loss)
     vg = jax.jit(jax.value_and_grad(loss))
-    mu = jnp.asarray(float(params.guidance.mu13), x0.dtype)
+    obj = params.guidance if pname == "mu13" else params.vehicle
+    mu = jnp.asarray(float(getattr(obj, pname)), x0.dtype)
     cf, tf = timed(fwd, mu, reps=2)
     cg, tg = timed(vg, mu, reps=2)
-    return cf, tf, cg, tg
+    g = float(vg(mu)[1])
+    return cf, tf, cg, tg, pname, g
 
 
 def main(argv=None):
@@ -148,6 +154,11 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true",
                     help="small version (< 60 s on an idle 2-core CPU): batch 4, linear, rigid-plant gradient")
     ap.add_argument("--dtype", default="float64", choices=["float64", "float32"])
+    ap.add_argument("--batches", type=int, nargs="*", help="override the batch sizes")
+    ap.add_argument("--controllers", nargs="*", choices=["mpc", "linear"], help="override the controllers")
+    ap.add_argument("--grad-controller", choices=["mpc", "linear"], help="controller of the gradient case")
+    ap.add_argument("--grad-only", action="store_true", help="only the gradient case")
+    ap.add_argument("--append", action="store_true", help="append to the results file instead of replacing it")
     args = ap.parse_args(argv)
     dtype = jnp.dtype(args.dtype)
     params = TACTICAL
@@ -161,18 +172,21 @@ def main(argv=None):
         have_mpc = False
     if args.quick:
         controllers = [c for c in controllers if c[0] == "linear"]
+    if args.batches:
+        batches = args.batches
+    run_ctrl = [c for c in controllers if not args.controllers or c[0] in args.controllers]
     lines = []
     mach = machine()
-    for B in batches:
+    for B in [] if args.grad_only else batches:
         n_mpc = 2 if args.quick else (10 if B <= 64 else 4)  # batch 1024 x MPC: ~seconds per MPC step on 2 cores
         plant, path, X0 = setup(B, dtype, params)
         c_raw, t_raw = raw_mjx(plant, X0, n_sub)  # n_sub steps at batch B
         t_mjx = t_raw / n_sub
         res = {}
-        for name, ctrl in controllers:
+        for name, ctrl in run_ctrl:
             res[name] = closed_loop(params, path, X0, plant, ctrl, n_mpc, reps=2 if B <= 64 else 1)
-        t_lin = res["linear"][1] / n_mpc  # per MPC interval
-        for name, _ in controllers:
+        t_lin = res["linear"][1] / n_mpc if "linear" in res else float("nan")  # per MPC interval
+        for name, _ in run_ctrl:
             c_cl, t_cl, it_loop = res[name]
             t_int = t_cl / n_mpc  # closed loop, per MPC interval (n_sub physics steps)
             case = {"batch": B, "controller": name, "dtype": args.dtype, "n_sub": n_sub, "n_mpc": n_mpc,
@@ -210,16 +224,19 @@ def main(argv=None):
             print(json.dumps(line), flush=True)
     # the cost of one gradient (B = 1, the first controller)
     name, ctrl = controllers[0]
+    if args.grad_controller:
+        name, ctrl = next(c for c in controllers if c[0] == args.grad_controller)
     plant, path, X0 = setup(1, dtype, params)
     plant_kind = "mjx"
     if args.quick:  # the MJX gradient alone compiles for ~1 min on a 2-core CPU
         plant, plant_kind = quad.rigid_plant(params.vehicle, dtype=dtype), "rigid"
     n_mpc = 2 if args.quick else 10
-    cf, tf, cg, tg = gradient_cost(params, path, X0, plant, ctrl, n_mpc)
+    cf, tf, cg, tg, pname, gval = gradient_cost(params, path, X0, plant, ctrl, n_mpc)
     line = {
         "bench": "rollouts",
         "case": {"batch": 1, "controller": name, "dtype": args.dtype, "n_sub": n_sub, "n_mpc": n_mpc,
-                 "what": "value_and_grad wrt mu13 of a tracking loss", "plant": plant_kind},
+                 "what": f"value_and_grad wrt {pname} of a tracking loss", "plant": plant_kind},
+        "grad": gval,
         "ours_ms": 1e3 * tg,
         "peers_ms": {"forward": 1e3 * tf},
         "ratio": {"forward": tg / tf},
@@ -230,7 +247,8 @@ def main(argv=None):
     print(json.dumps(line), flush=True)
     if not args.quick:
         RESULTS.parent.mkdir(parents=True, exist_ok=True)
-        RESULTS.write_text("".join(json.dumps(x) + "\n" for x in lines))
+        with RESULTS.open("a" if args.append else "w") as fh:
+            fh.write("".join(json.dumps(x) + "\n" for x in lines))
     if not have_mpc:
         print(json.dumps({"bench": "rollouts", "note": "jaxguide.mpc not available: linear controller only"}))
 
