@@ -371,7 +371,8 @@ def test_mpc_gradient_along_wall_matches_fd(kind, request):
 def test_mpc_closed_loop_along_wall(rigid_plant):
     """The MPC in the loop along a wall: finite, within the attitude limits, moving along the path."""
     world = _wall_world()
-    pp, L = _pad(WALL_PATH)
+    pp = jnp.asarray([[0.2 * j, 0.0, 1.0] for j in range(20)])  # the 2 s run stays clear of the path end
+    L = 20
     x0 = ro.initial_state(P, pp, L)
     ctrl = ro.mpc_controller()
     problem = ro.make_problem(P, pp, L, world=world, goal_hold=math.inf)
@@ -380,3 +381,4 @@ def test_mpc_closed_loop_along_wall(rigid_plant):
     assert bool(jnp.all(jnp.isfinite(rec.x)))
     assert float(rec.max_tilt.max()) <= min(float(V.phi_max), float(V.theta_max))
     assert float(rec.x[-1, 0]) > 0.3  # it advanced along the wall
+    assert not int(carry.status) & int(Status.DIVERGED) and not bool(carry.done)
