@@ -33,7 +33,8 @@ def _cmd_fly(args) -> int:
     print(f"jaxguide fly: scenario {args.scenario!r}{' (small)' if args.small else ''}, preset {args.preset!r}; "
           "the map is taken as fully explored (camera and online replanning come with the mission)")
     fl = fly(args.scenario, args.preset, start=args.start, goal=args.goal, out_dir=args.out, small=args.small,
-             max_steps=args.max_steps, polytopes=args.polytopes, progress=not args.no_progress)
+             max_steps=args.max_steps, polytopes=args.polytopes, progress=not args.no_progress,
+             resolve_steps=args.resolve_steps)
     m = fl.metrics
     ft = f"{m['flight_time_s']:.2f} s" if m["reached_goal"] else "not reached"
     print(f"path: {m['path_waypoints']} waypoints, {m['path_length_m']:.2f} m; goal {ft}; "
@@ -66,6 +67,8 @@ def build_parser() -> argparse.ArgumentParser:
     fp.add_argument("--small", action="store_true", help="the scenario's small variant")
     fp.add_argument("--max-steps", type=int, default=None, help="MPC steps before the time limit")
     fp.add_argument("--polytopes", choices=["bubble_bath", "box"], default="bubble_bath")
+    fp.add_argument("--resolve-steps", type=int, default=300,
+                    help="MPC steps re-solved after the flight for the solve-time statistics")
     fp.add_argument("--no-progress", action="store_true")
     fp.set_defaults(func=_cmd_fly)
     return ap

@@ -1,0 +1,80 @@
+"""The first flight (`jaxguide fly`): end to end on a small scenario, metrics vs trajectory, bad options."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from sims import fly as flymod
+from sims import scenarios
+
+
+@pytest.fixture(scope="module")
+def small_flight(tmp_path_factory):
+    """`jaxguide fly` end to end (console script entry point) on the small office: a short flight."""
+    out = tmp_path_factory.mktemp("fly")
+    res = subprocess.run([sys.executable, "-m", "jaxguide.cli", "fly", "--small", "--out", str(out), "--no-progress",
+                          "--resolve-steps", "20"], capture_output=True, text=True)
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert "fully explored" in res.stdout and "metrics.json" in res.stdout
+    return res, out
+
+
+def test_fly_writes_files_and_reaches_goal(small_flight):
+    fl, out = small_flight
+    for name in ("trajectory.npz", "metrics.json", "flight_3d.png", "flight_time.png"):
+        assert (out / name).exists(), name
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["reached_goal"], m
+    assert not m["collision"] and m["min_clearance_m"] > m["uav_radius_m"]
+    assert m["max_roll_deg"] < m["roll_limit_deg"] and m["max_pitch_deg"] < m["pitch_limit_deg"]
+    assert not m["diverged"]
+
+
+def test_metrics_match_trajectory(small_flight):
+    fl, out = small_flight
+    m = json.loads((out / "metrics.json").read_text())
+    tr = np.load(out / "trajectory.npz")
+    x, T = tr["x"], tr["thrust"]
+    r = x[:, 0:3]
+    # recompute the metrics from the saved trajectory, independently of sims.fly
+    flown = np.linalg.norm(np.diff(np.concatenate([x[:1, 0:3], r]), axis=0), axis=1).sum()
+    np.testing.assert_allclose(m["distance_flown_m"], flown, rtol=1e-9)
+    np.testing.assert_allclose(m["max_speed_mps"], np.linalg.norm(x[:, 6:9], axis=1).max(), rtol=1e-9)
+    np.testing.assert_allclose(m["max_roll_deg"], np.degrees(np.abs(x[:, 3]).max()), rtol=1e-9)
+    np.testing.assert_allclose(m["rotor_thrust_max_N"], T.max(), rtol=1e-9)
+    sc = scenarios.get("office", small=True)
+    O = np.argwhere(sc.map.occupied)  # fully explored: O = occupied
+    centres = np.asarray(sc.map.origin) + O * np.asarray(sc.map.voxel)
+    sample = r[:: max(1, len(r) // 50)]
+    d = np.sqrt(((sample[:, None, :] - centres[None]) ** 2).sum(-1)).min(1)
+    d_c, _ = flymod.distance_metrics(sample, sc.map.replace(explored=np.ones_like(sc.map.occupied)))
+    np.testing.assert_allclose(d_c, d, rtol=1e-12)
+    goal = tr["goal"]
+    reach = (np.linalg.norm(r - goal, axis=1) <= 0.1) & (np.linalg.norm(x[:, 6:9], axis=1) <= 0.1)
+    np.testing.assert_allclose(m["flight_time_s"], tr["t"][np.argmax(reach)], atol=1e-9)
+
+
+@pytest.mark.parametrize(
+    "args, fragment",
+    [
+        (["--scenario", "moon"], "unknown scenario"),
+        (["--small", "--start", "-50", "0", "1"], "outside"),
+    ],
+)
+def test_cli_bad_options(args, fragment, tmp_path):
+    res = subprocess.run([sys.executable, "-m", "jaxguide.cli", "fly", "--out", str(tmp_path), "--no-progress", *args],
+                         capture_output=True, text=True)
+    assert res.returncode != 0
+    assert fragment in res.stderr.lower(), res.stderr
+
+
+def test_cli_start_in_obstacle(tmp_path):
+    sc = scenarios.get("office", small=True)
+    occ = np.argwhere(sc.map.occupied)
+    p = np.asarray(sc.map.origin) + occ[len(occ) // 2] * np.asarray(sc.map.voxel)
+    res = subprocess.run([sys.executable, "-m", "jaxguide.cli", "fly", "--small", "--no-progress", "--out",
+                          str(tmp_path), "--start", *map(str, p)], capture_output=True, text=True)
+    assert res.returncode != 0 and "obstacle" in res.stderr.lower(), res.stderr
