@@ -339,6 +339,8 @@ def _check_against_reference(outs, insts, solvers):
         r = solve_ref(inst, solver)
         ez, eJ, viol = compare(out, r)
         errs.append((ez, eJ, viol))
+        if not int(out.status) & Status.SOLVED:
+            print(f"\n  MAX_ITERATIONS instance: z err {ez:.2e}, J err {eJ:.2e}")
         # an active plane: a polytope row tight (within 1e-7) at some stage of the reference solution
         x = r["x"][int(inst["i"]) + 1:, 0:3] + r["r_ref"]
         pm = inst["plane_mask"]
@@ -575,7 +577,7 @@ def test_gradients_vs_reference_fd_more(grad_fn, seed):
     inst = grad_instance()
     p = inst["params"].replace(mu13=rng.uniform(0.3, 0.9), mu14=rng.uniform(0.8, 2.0),
                                R_r=np.diag(rng.uniform(0.5, 3.0, 3)))
-    inst = dict(inst, params=_as_float(p), i=np.int32(rng.integers(0, N_T)))
+    inst = dict(inst, params=_as_float(p), i=np.int32(rng.integers(0, 3)))  # early i: the plane stays active
     _check_grads(grad_fn, inst, FAST, wp_index=int(rng.integers(1, NU_S + 1)))
 
 
