@@ -293,22 +293,27 @@ def _residuals(prob, it):
     return rx, ru, f, (rts, rps), (rtT, rpT)
 
 
+def _pos(a):
+    # guards divisions: a slack or dual rounded to exactly 0 (float32) must not give inf/NaN
+    return jnp.maximum(a, jnp.finfo(a.dtype).tiny)
+
+
 def _row_D(rw, mask):
-    return mask * rw.z * rw.v / (rw.t * rw.z + rw.s * rw.v)
+    return mask * rw.z * rw.v / _pos(rw.t * rw.z + rw.s * rw.v)
 
 
 def _row_e(rw, mask, rt, rp, rsz, rtv):
-    den = rw.t * rw.z + rw.s * rw.v
-    g = rw.z * rp - rsz - rw.s * rt - rw.s * rtv / rw.t
-    return mask * (rw.v * g / den + rt + rtv / rw.t), g
+    den, t = _pos(rw.t * rw.z + rw.s * rw.v), _pos(rw.t)
+    g = rw.z * rp - rsz - rw.s * rt - rw.s * rtv / t
+    return mask * (rw.v * g / den + rt + rtv / t), g
 
 
 def _row_back(rw, mask, Cdx, g, rp, rt, rtv):
-    den = rw.t * rw.z + rw.s * rw.v
+    den, t = _pos(rw.t * rw.z + rw.s * rw.v), _pos(rw.t)
     dt = mask * rw.t * (rw.z * Cdx + g) / den
-    dz = mask * (rw.z * rw.v * Cdx / den + rw.v * g / den + rt + rtv / rw.t)
+    dz = mask * (rw.z * rw.v * Cdx / den + rw.v * g / den + rt + rtv / t)
     ds = mask * (-rp - Cdx + dt)
-    dv = mask * (-rtv - rw.v * dt) / rw.t
+    dv = mask * (-rtv - rw.v * dt) / t
     return _Rows(dt, ds, dz, dv)
 
 
@@ -406,7 +411,8 @@ def _cap_D(it, dmax):
     """Raise s so that D = z v / (t z + s v) <= dmax on every row (a consistent perturbation)."""
 
     def cap(rw):
-        s = jnp.maximum(rw.s, rw.z / dmax - rw.t * rw.z / rw.v)
+        tiny = jnp.finfo(rw.v.dtype).tiny
+        s = jnp.maximum(rw.s, rw.z / dmax - rw.t * rw.z / jnp.maximum(rw.v, tiny))
         return rw._replace(s=s)
 
     return it._replace(rs=cap(it.rs), rT=cap(it.rT))
