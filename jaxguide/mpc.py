@@ -104,7 +104,7 @@ def build_qp(chi0, i, waypoints, waypoint_mask, F, f, plane_mask, r_O, r_O_mask,
 
     # --- stage costs (3.38a)+(3.40), weighted by discount and 1 / g_barrier
     quad = jax.vmap(lambda t, a, ro, rv: cost.stage_quadratic(t, a, ro, rv, params))(
-        wp_e[o + 1], wp_e[o], rO_e[o], r_O_mask[o]
+        wp_e[o + 1], wp_e[o], rO_e[o], jnp.asarray(r_O_mask)[o]
     )
     H_rr, H_rl, H_ll, H_pp, h_r, h_l, const = quad
     # prev is the previous call's output (relative index); shift by one stage and pad with its last
