@@ -412,7 +412,7 @@ def test_implicit_vs_unrolled(grad_case, grad_implicit):
 def test_grad_under_vmap(grad_case, grad_implicit):
     prob, _ = grad_case
     probs = jax.tree_util.tree_map(lambda a: jnp.stack([a, a]), prob)
-    probs = dataclasses.replace(probs, x0=probs.x0.at[1].add(0.01))
+    probs = dataclasses.replace(probs, Q=probs.Q.at[1].multiply(1.1))  # d sol / d q depends on Q
     gb = jax.jit(jax.vmap(grad_implicit))(probs)
     g1 = grad_implicit(prob)
     for name in ("q", "x0", "d", "Q", "A"):
