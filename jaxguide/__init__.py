@@ -1,7 +1,20 @@
 """jaxguide: tactical coverage guidance for quadcopters, in JAX.
 
-The public API is small; see the README for the map of modules.
+The small public API (``import jaxguide as jg``):
+
+* parameters: ``Params``, ``Vehicle``, ``Guidance``, ``TACTICAL``, ``RECKLESS``, ``preset``, ``validate``,
+  ``clearance``, ``ParameterError``; status bits: ``Status``;
+* maps and goals: ``VoxelMap``, ``make_map``, ``distance_transform``, ``ray_cast``, ``partition``,
+  ``select_goal``;
+* planning: ``astar``, ``lpastar``, ``LPAStar``, ``DStarLite``, ``PlanningError``;
+* corridors: ``bubble_bath``, ``box_polytope``;
+* dynamics and MPC: ``zeta``, ``discretize``, ``mpc_step``, ``hover_prev``, ``MPCOutput``, ``solve_qp``,
+  ``LQProblem``, ``QPSolution``.
+
+Everything but the parameters is imported lazily on first use (``import jaxguide`` stays cheap).
 """
+
+import importlib
 
 from jaxguide.params import (
     RECKLESS,
@@ -16,6 +29,44 @@ from jaxguide.params import (
 )
 from jaxguide.status import Status
 
+_LAZY = {
+    "VoxelMap": ("jaxguide.voxels", "VoxelMap"),
+    "make_map": ("jaxguide.voxels", "make_map"),
+    "distance_transform": ("jaxguide.voxels", "distance_transform"),
+    "ray_cast": ("jaxguide.voxels", "ray_cast"),
+    "partition": ("jaxguide.goals", "partition"),
+    "select_goal": ("jaxguide.goals", "select_goal"),
+    "astar": ("jaxguide.planning", "astar"),
+    "lpastar": ("jaxguide.planning", "lpastar"),
+    "LPAStar": ("jaxguide.planning", "LPAStar"),
+    "DStarLite": ("jaxguide.planning", "DStarLite"),
+    "PlanningError": ("jaxguide.planning", "PlanningError"),
+    "bubble_bath": ("jaxguide.corridors", "bubble_bath"),
+    "box_polytope": ("jaxguide.corridors", "box_polytope"),
+    "zeta": ("jaxguide.linearization", "zeta"),
+    "discretize": ("jaxguide.linearization", "discretize"),
+    "mpc_step": ("jaxguide.mpc", "mpc_step"),
+    "hover_prev": ("jaxguide.mpc", "hover_prev"),
+    "MPCOutput": ("jaxguide.mpc", "MPCOutput"),
+    "solve_qp": ("jaxguide.qp", "solve"),
+    "LQProblem": ("jaxguide.qp", "LQProblem"),
+    "QPSolution": ("jaxguide.qp", "QPSolution"),
+}
+
+
+def __getattr__(name):
+    if name in _LAZY:
+        module, attr = _LAZY[name]
+        value = getattr(importlib.import_module(module), attr)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'jaxguide' has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_LAZY))
+
+
 __all__ = [
     "Guidance",
     "ParameterError",
@@ -27,5 +78,6 @@ __all__ = [
     "clearance",
     "preset",
     "validate",
+    *_LAZY,
 ]
 __version__ = "0.1.0"

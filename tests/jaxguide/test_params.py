@@ -124,3 +124,12 @@ def test_cli_params():
     bad = subprocess.run([sys.executable, "-m", "jaxguide.cli", "params", "--preset", "x"], capture_output=True,
                          text=True)
     assert bad.returncode != 0
+
+
+def test_public_api_resolves():
+    import jaxguide
+
+    for name in jaxguide.__all__:
+        assert getattr(jaxguide, name) is not None, name
+    with pytest.raises(AttributeError):
+        jaxguide.not_a_thing  # noqa: B018
