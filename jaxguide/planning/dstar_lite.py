@@ -193,8 +193,9 @@ class DStarLite(_IncrementalBase):
             nodes = np.unique(np.concatenate([preds, changed[member]]))
             _ds_update_nodes(gr.w, gr.danger, gr.offs, gr.L, gr.LD, self.g, self.rhs, self.k1, self.k2,
                              self.heap, self.pos, self.hn, nodes, self.start, self.goal, self.km, *self._geo)
-        if not np.isfinite(self.grid.w[self.start]):
-            self._move_to(self._snap_start())
+        s_eff = self._effective_start()  # re-snap from the UAV's voxel, not the previous snap
+        if s_eff != self.start:
+            self._move_to(s_eff)
         return self._compute()
 
     def _move_to(self, s_new: int):
@@ -230,6 +231,7 @@ class DStarLite(_IncrementalBase):
         s = gr.lin(si)
         if not gr.free[s]:
             raise StartInObstacleError(f"new_start {np.asarray(new_start).tolist()} m (voxel {si}) lies in O")
+        self.anchor = int(s)
         self.status &= ~int(Status.START_SNAPPED)
         if not np.isfinite(gr.w[s]):
             s2 = int(_snap(gr.free, gr.w, gr.offs, gr.L, s))

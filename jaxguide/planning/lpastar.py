@@ -30,7 +30,9 @@ from jaxguide.planning._core import (
     GoalInObstacleError,
     GoalOffGraphError,
     Path,
+    StartInObstacleError,
     UnreachableGoalError,
+    _snap,
     build_grid,
     hdist,
     heap_pop,
@@ -143,6 +145,9 @@ class _IncrementalBase:
         self.status = 0
         s, t, self.status = resolve_endpoints(gr, start, goal)
         self.start, self.goal = int(s), int(t)
+        # the UAV's own voxel (before any snapping): every repair re-snaps from here, never from a
+        # previously snapped start, so the effective start equals a fresh search's on the new map
+        self.anchor = int(gr.lin(gr.to_index(start, "start")))
         N = gr.w.size
         self.g = np.full(N, INF)
         self.rhs = np.full(N, INF)
@@ -233,12 +238,27 @@ class _IncrementalBase:
             return np.zeros(0, np.int64), np.zeros(0, bool)
         return np.concatenate(chs), np.concatenate(mems)
 
-    def _snap_start(self) -> int:
-        from jaxguide.planning._core import _snap
+    def _effective_start(self) -> int:
+        """The start a fresh search would use on the current map: the anchor, or its snap.
 
-        s2 = int(_snap(self.grid.free, self.grid.w, self.grid.offs, self.grid.L, self.start))
+        Sets or clears Status.START_SNAPPED accordingly.
+
+        Raises:
+            StartInObstacleError: the UAV's voxel now lies in O.
+            UnreachableGoalError: the anchor lost its clearance and no graph voxel is reachable from it.
+        """
+        gr = self.grid
+        a = self.anchor
+        if not gr.free[a]:
+            raise StartInObstacleError(f"start voxel {_fmt(gr.unlin(a))} now lies in an obstacle (O)")
+        self.status &= ~int(Status.START_SNAPPED)
+        if np.isfinite(gr.w[a]):
+            return a
+        s2 = int(_snap(gr.free, gr.w, gr.offs, gr.L, a))
         if s2 < 0:
-            raise UnreachableGoalError("the start lost its clearance and no graph voxel is reachable from it")
+            raise UnreachableGoalError(
+                f"start voxel {_fmt(gr.unlin(a))} lost its clearance and no graph voxel is reachable from it"
+            )
         self.status |= int(Status.START_SNAPPED)
         return s2
 
@@ -440,9 +460,11 @@ class LPAStar(_IncrementalBase):
         self._queue(self.start)
 
     def _repair(self, changed, member) -> int:
-        if not np.isfinite(self.grid.w[self.start]):
-            # the start lost its clearance: snap it to the nearest graph voxel and restart
-            self._reset(self._snap_start())
+        s_eff = self._effective_start()
+        if s_eff != self.start:
+            # the effective start moved (the UAV's voxel lost or regained its clearance, or its
+            # nearest graph voxel changed): LPA*'s start is fixed, so restart from the new one
+            self._reset(s_eff)
             return self._compute()
         if changed.size:
             gr = self.grid

@@ -317,7 +317,7 @@ def _fresh_cost(O, vox, s, t, p, conn):
         return np.inf, d2
 
 
-# derandomize: a random CI run must not flip on the known LPA* counterexample below (a strict xfail)
+# derandomize: a random CI run must not flip on a rare counterexample (issue 5's is pinned below)
 @settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.too_slow], derandomize=True)
 @given(
     seed=st.integers(0, 10_000),
@@ -329,10 +329,31 @@ def test_incremental_repairs_equal_fresh_astar(seed, preset, conn, dstar):
     _incremental_case(seed, preset, conn, dstar)
 
 
-@pytest.mark.xfail(strict=True, reason="known LPA* repair bug found by hypothesis: after an exploration update the "
-                   "repaired search returns cost 0.89 where a fresh A* finds the goal unreachable (open, issue 5)")
 def test_incremental_repair_counterexample_seed38():
+    """Regression (issue 5): the start snaps twice; the second snap must start from the UAV's voxel.
+
+    Snapping from the previously snapped start walked the start away from the UAV into a
+    component that still reached the goal (cost 0.89) while a fresh A* found it unreachable.
+    """
     _incremental_case(38, "reckless", 18, False)
+
+
+def test_incremental_start_resnaps_from_uav_voxel():
+    """A snapped start follows the map: when the UAV's voxel regains its clearance the start returns there."""
+    p = jaxguide.TACTICAL
+    vox = np.full(3, 0.2)
+    s, t = np.array([3, 4, 3]), np.array([10, 4, 3])
+    O = np.zeros(SHAPE, bool)
+    O[5, 4, 3] = True  # 0.4 m from the start (< clearance), 1.0 m from the goal
+    d2 = ndimage.distance_transform_edt(~O, sampling=vox)
+    for cls in (LPAStar, DStarLite):
+        planner = cls(d2, s * vox, t * vox, p, voxel=vox)
+        first = planner.plan()
+        assert has(first.status, Status.START_SNAPPED) and not np.array_equal(first.indices[0], s)
+        path = planner.update(np.zeros(SHAPE, bool))
+        assert not has(path.status, Status.START_SNAPPED)
+        _check_path(path, np.full(SHAPE, np.inf), vox, p, s, t, 26)
+        assert path.cost == pytest.approx(_fresh_cost(np.zeros(SHAPE, bool), vox, s, t, p, 26)[0], rel=COST_RTOL)
 
 
 def _incremental_case(seed, preset, conn, dstar):
