@@ -1,0 +1,95 @@
+"""Batched MPC-QP throughput on a GPU (issue 3's GPU target: >= 1e5 solves/s at batch 16,384, N = 40).
+
+Realistic instances: the MPC step's own QP (``jaxguide.mpc.build_qp``) for a straight 0.2 m waypoint
+window with a box polytope, at random measured states near hover (random position offsets and
+velocities) and random horizon positions i.  Times the vmapped ``jaxguide.qp.solve`` after warm-up and
+prints one JSON line per (dtype, batch).  Without a GPU it prints a skip line and exits 0.
+
+    python benchmarks/gpu_mpc_qp.py [--quick]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+def instances(P, B, dtype, seed=0):
+    from jaxguide import dynamics, mpc
+    from jaxguide.linearization import chi_of_state
+
+    g = P.guidance
+    nu = g.nu_s
+    rng = np.random.default_rng(seed)
+    wps = jnp.asarray([[0.2 * k, 0.0, 1.0] for k in range(nu + 2)], dtype)
+    mask = jnp.ones(nu + 2, bool)
+    n_p = g.n_az * g.n_el
+    eye = jnp.eye(3, dtype=dtype)
+    F = jnp.zeros((n_p, 3), dtype).at[:6].set(jnp.concatenate([eye, -eye]))
+    f = jnp.ones(n_p, dtype).at[:6].set(jnp.array([3.0, 1.0, 2.0, 1.0, 1.0, 0.5], dtype))
+    pm = jnp.arange(n_p) < 6
+    rO = jnp.asarray([[0.2 * k, -1.0, 1.0] for k in range(nu)], dtype)
+    rOm = jnp.ones(nu, bool)
+    hover = chi_of_state(dynamics.hover_state([0.0, 0.0, 1.0], 0.0, P.vehicle), P.vehicle).astype(dtype)
+    chi0 = jnp.tile(hover, (B, 1))
+    chi0 = chi0.at[:, 0:3].add(jnp.asarray(rng.uniform(-0.1, 0.1, (B, 3)), dtype))
+    chi0 = chi0.at[:, 3:6].add(jnp.asarray(rng.uniform(-0.3, 0.3, (B, 3)), dtype))
+    i = jnp.asarray(rng.integers(0, g.n_t, B), jnp.int32)
+    prev = mpc.hover_prev(P, dtype)
+
+    def one(c, ii):
+        prob, _ = mpc.build_qp(c, ii, wps, mask, F, f, pm, rO, rOm, jnp.asarray(1.0, dtype),
+                               jnp.asarray(0.0, dtype), prev, P)
+        return prob
+
+    return jax.jit(jax.vmap(one))(chi0, i)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--quick", action="store_true")
+    args = ap.parse_args(argv)
+    dev = jax.devices()[0]
+    if dev.platform != "gpu":
+        print(json.dumps({"bench": "gpu_mpc_qp", "skipped": f"no GPU (platform {dev.platform})"}))
+        return 0
+    jax.config.update("jax_enable_x64", True)
+    from jaxguide import TACTICAL, qp
+
+    batches = [1024] if args.quick else [1, 1024, 4096, 16384]
+    for dtype, tol in ((jnp.float32, 1e-4), (jnp.float64, 1e-7)):
+        for B in batches:
+            probs = instances(TACTICAL, B, dtype)
+            solve = jax.jit(jax.vmap(lambda p, tol=tol: qp.solve(p, max_iter=40, tol=tol)))
+            t0 = time.perf_counter()
+            sol = solve(probs)
+            jax.block_until_ready(sol.x)
+            compile_s = time.perf_counter() - t0
+            times = []
+            for _ in range(3 if args.quick else 5):
+                t0 = time.perf_counter()
+                sol = solve(probs)
+                jax.block_until_ready(sol.x)
+                times.append(time.perf_counter() - t0)
+            med = float(np.median(times))
+            st = np.asarray(sol.status)
+            print(json.dumps({
+                "bench": "gpu_mpc_qp", "case": {"N": TACTICAL.guidance.horizon, "batch": B,
+                                                "dtype": jnp.dtype(dtype).name, "tol": tol},
+                "batch_ms": med * 1e3, "us_per_solve": med / B * 1e6, "solves_per_s": B / med,
+                "iterations_max": int(np.max(np.asarray(sol.iterations))),
+                "iterations_median": float(np.median(np.asarray(sol.iterations))),
+                "solved_fraction": float(np.mean((st & 1) != 0)),
+                "finite": bool(np.all(np.isfinite(np.asarray(sol.x)))), "compile_s": compile_s,
+                "machine": f"{dev.device_kind}, jax {jax.__version__}",
+            }), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
