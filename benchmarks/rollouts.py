@@ -1,27 +1,33 @@
 """Closed-loop rollout throughput: MPC at 20 Hz, physics (MJX) at 500 Hz, the box polytope.
 
 For each batch size B (1, 64, 1024; ``--quick``: 4, linear controller only) and controller (the MPC of jaxguide.mpc,
-and the linear pole-placement controller), in one process on the same inputs, after warm-up:
+and the linear pole-placement controller), in one process on the same inputs, after an ahead-of-time compile:
 
 * ``mjx_raw``: the raw MJX step of the same model and batch (hover thrusts, one jitted scan over
   n_sub steps of ``vmap(mjx.step)``): the ceiling;
-* ``mpc_solve``: one batched ``mpc_step`` (vmap) on the rollout's first MPC inputs;
+* ``mpc_solve``: one batched ``mpc_step`` (vmap) on the rollout's first MPC inputs (from hover);
 * ``closed``: the closed loop, ``n_mpc`` MPC steps x n_sub physics steps in one jitted scan.
 
 The implied rate is B n_sub / (t_mpc + n_sub t_mjx) physics steps per second (per MPC interval: one
-solve and n_sub MJX steps, measured separately); the target is closed >= 2/3 implied.  The split of
-time between controller and physics is t_mpc / t_interval (separate measurements) and, measured in
-the loop, (t_closed(mpc) - t_closed(linear)) / t_closed(mpc).  Compile times (first call minus a
-warm call) and the cost of one gradient (value_and_grad of a tracking loss w.r.t. mu13 at B = 1)
-are reported separately.  Times are medians over repeats; one JSON line per case on stdout; the full
-run also writes benchmarks/results/rollouts.jsonl.
+solve and n_sub MJX steps, measured separately); the target is closed >= 2/3 implied.  Under vmap
+the interior-point while_loop runs until the batch's slowest member converges, so the MPC iteration
+counts (median and batch max, separate and in the loop) are reported, and an implied rate with the
+solve time scaled by the ratio of batch-max iterations.  The split of time between controller and
+physics is t_mpc / t_interval (separate measurements) and, measured in the loop,
+(t_closed(mpc) - t_closed(linear)) / t_closed(mpc).  Compile times (``jit(f).lower().compile()``) and
+the cost of one gradient (value_and_grad of a tracking loss w.r.t. mu13 along a wall at B = 1) are
+reported separately.  Times are medians over ``reps`` timed runs; at B > 64 the MPC closed loop runs
+``--n-mpc-large`` MPC steps once and the separate solve twice (each case says its n_mpc and reps).
+One JSON line per case on stdout, with the 1-minute load average (the machine may be shared); a full
+run also writes benchmarks/results/rollouts.jsonl (``--out``), a line as each case ends.
 
-Usage: python benchmarks/rollouts.py [--quick] [--dtype float64|float32]
+Usage: python benchmarks/rollouts.py [--quick] [--dtype float64|float32] [--batches B ...] [--no-grad]
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -46,7 +52,8 @@ PATH = np.array([[0.2 * j, 0.0, 1.0] for j in range(8)])  # a straight 1.4 m pat
 
 def machine() -> str:
     dev = jax.devices()[0]
-    return f"{os.cpu_count()}-core {platform.machine()}, jax {jax.__version__}, {dev.platform}"
+    kind = "" if dev.platform == "cpu" else f" ({dev.device_kind})"
+    return f"{os.cpu_count()}-core {platform.machine()}, jax {jax.__version__}, {dev.platform}{kind}"
 
 
 def _block(x):
@@ -54,17 +61,20 @@ def _block(x):
 
 
 def timed(fn, *args, reps=3):
-    """(compile_s, median_s): the first call (compile + run) minus the median warm call."""
+    """(compile_s, median_s, last output): ahead-of-time trace + compile, then ``reps`` timed runs.
+
+    Compiling ahead of time (``jit(fn).lower(*args).compile()``) measures the compile exactly and saves
+    the extra run a "first call minus warm call" estimate needs (the batch-1024 MPC cases run once).
+    """
     t0 = time.perf_counter()
-    _block(fn(*args))
-    first = time.perf_counter() - t0
-    ts = []
-    for _ in range(reps):
+    compiled = jax.jit(fn).lower(*args).compile()
+    comp = time.perf_counter() - t0
+    ts, out = [], None
+    for _ in range(max(reps, 1)):
         t0 = time.perf_counter()
-        _block(fn(*args))
+        out = _block(compiled(*args))
         ts.append(time.perf_counter() - t0)
-    med = float(np.median(ts))
-    return max(first - med, 0.0), med
+    return comp, float(np.median(ts)), out
 
 
 def setup(B, dtype, params):
@@ -84,14 +94,18 @@ def raw_mjx(plant, X0, n_sub):
     d0 = d0.replace(ctrl=jnp.full((B, 4), hover, d0.ctrl.dtype))
     step = jax.vmap(mjx.step, in_axes=(None, 0))
 
-    @jax.jit
     def run(model, d):
         return jax.lax.scan(lambda dd, _: (step(model, dd), None), d, None, length=n_sub)[0].qpos
 
-    return timed(run, plant.model, d0)
+    return timed(run, plant.model, d0)[:2]
 
 
-def mpc_solve(params, path, X0, plant):
+def mpc_solve(params, path, X0, plant, reps=3):
+    """(compile_s, median_s, median and max iterations): one batched MPC step from hover at s = 0.
+
+    Under ``vmap`` the interior-point ``while_loop`` runs until its slowest member converges, so the
+    batch's time follows the max iteration count, which is reported next to the median.
+    """
     from jaxguide import linearization, mpc
 
     problem = ro.make_problem(params, path, len(PATH), goal_hold=math.inf)
@@ -105,48 +119,62 @@ def mpc_solve(params, path, X0, plant):
         out = mpc.mpc_step(*inp[:11], prev, params, max_iter=60)
         return out.lam0, out.iterations
 
-    fn = jax.jit(jax.vmap(one))
-    c, t = timed(fn, X0)
-    iters = np.asarray(fn(X0)[1])
-    return c, t, float(np.median(iters))
+    c, t, out = timed(jax.vmap(one), X0, reps=reps)
+    iters = np.asarray(out[1])
+    return c, t, float(np.median(iters)), int(iters.max())
 
 
 def closed_loop(params, path, X0, plant, controller, n_mpc, reps=2):
-    """(compile_s, median_s, median MPC iterations per step in the loop)."""
+    """(compile_s, median_s, median MPC iterations per member and step, mean over steps of the batch max).
+
+    The batch max per MPC step is what the vmapped interior-point loop runs for.
+    """
     problem = ro.make_problem(params, path, len(PATH), goal_hold=math.inf)
     carry = jax.vmap(lambda x: ro.init_carry(problem, x, plant, controller))(X0)
-    chunk = ro.make_chunk(plant, problem, controller, batched=True, problem_axis=None)
-    fn = lambda c: chunk(c, n_mpc)[1]
-    c, t = timed(fn, carry, reps=reps)
-    iters = float(np.median(np.asarray(fn(carry).ctrl_iterations))) if reps else 0.0
-    return c, t, iters
+    # the jitted batched chunk of ro.make_chunk(..., batched=True, problem_axis=None), with the plant and the
+    # problem as arguments (traced, as in a sweep), not as compile-time constants
+    chunk = ro._batched_chunk(controller, ro.substeps(params, plant), False, None)
+    c, t, rec = timed(lambda pl, pr, ca: chunk(pl, pr, ca, n_mpc)[1], plant, problem, carry, reps=reps)
+    it = np.asarray(rec.ctrl_iterations)  # [B, n_mpc]
+    return c, t, float(np.median(it)), float(it.max(axis=0).mean())
+
+
+def wall_world(dtype):
+    """A wall of O voxels at y = 1 m along the path (so r_O is unmasked on every segment and mu13 acts)."""
+    from jaxguide.voxels import make_map
+
+    occ = np.zeros((30, 15, 12), bool)
+    occ[:, 10, :] = True  # y = -1 + 10 * 0.2 = 1.0 m
+    w = ro.world_of_map(make_map(occ, np.ones_like(occ), origin=(-1.0, -1.0, 0.0), voxel=0.2))
+    return jax.tree_util.tree_map(lambda a: a.astype(dtype) if jnp.issubdtype(a.dtype, jnp.floating) else a, w)
 
 
 def gradient_cost(params, path, X0, plant, controller, n_mpc):
-    problem0 = ro.make_problem(params, path, len(PATH), goal_hold=math.inf)
+    """The cost of one gradient (B = 1): value_and_grad of a tracking loss through n_mpc MPC steps.
+
+    With the MPC the parameter is mu13 (3.40), along the wall world (without a world r_O is masked and
+    mu13 has no effect: the gradient would be exactly 0); the linear controller ignores mu13, so its
+    gradient is taken w.r.t. the controller model's mass instead.
+    """
+    is_mpc = controller.name.startswith("mpc")
+    world = wall_world(path.dtype) if is_mpc else None
+    problem0 = ro.make_problem(params, path, len(PATH), world=world, goal_hold=math.inf)
     n_sub = ro.substeps(params, plant)
     x0 = X0[0]
-
-    # the MPC's mu13 (3.40); the linear controller ignores mu13, so its gradient is taken w.r.t. the
-    # controller model's mass instead (a zero gradient would let XLA prune the backward pass)
-    pname = "mu13" if controller.name.startswith("mpc") else "m"
+    pname = "mu13" if is_mpc else "m"
 
     def loss(val):
         p = params.replace(**{pname: val})
-        problem = ro.Problem(p, problem0.path, problem0.path_len, problem0.F, problem0.f, problem0.plane_mask,
-                             problem0.goal_hold)
+        problem = dataclasses.replace(problem0, params=p)
         carry = ro.init_carry(problem, x0, plant, controller)
         _, rec = ro.run_chunk(plant, problem, carry, n_mpc, controller=controller, n_sub=n_sub)
         return jnp.sum((rec.x[:, 0:3] - jnp.asarray(PATH[-1], x0.dtype)) ** 2)
 
-    fwd = jax.jit(loss)
-    vg = jax.jit(jax.value_and_grad(loss))
     obj = params.guidance if pname == "mu13" else params.vehicle
     mu = jnp.asarray(float(getattr(obj, pname)), x0.dtype)
-    cf, tf = timed(fwd, mu, reps=2)
-    cg, tg = timed(vg, mu, reps=2)
-    g = float(vg(mu)[1])
-    return cf, tf, cg, tg, pname, g
+    cf, tf, _ = timed(loss, mu, reps=2)
+    cg, tg, (_, g) = timed(jax.value_and_grad(loss), mu, reps=2)
+    return cf, tf, cg, tg, pname, float(g)
 
 
 def main(argv=None):
@@ -158,7 +186,11 @@ def main(argv=None):
     ap.add_argument("--controllers", nargs="*", choices=["mpc", "linear"], help="override the controllers")
     ap.add_argument("--grad-controller", choices=["mpc", "linear"], help="controller of the gradient case")
     ap.add_argument("--grad-only", action="store_true", help="only the gradient case")
+    ap.add_argument("--no-grad", action="store_true", help="skip the gradient case")
     ap.add_argument("--append", action="store_true", help="append to the results file instead of replacing it")
+    ap.add_argument("--out", type=Path, default=RESULTS, help="results file of a full run (default %(default)s)")
+    ap.add_argument("--n-mpc-large", type=int, default=4,
+                    help="MPC steps of the closed-loop MPC case at batch > 64 (run once; default %(default)s)")
     args = ap.parse_args(argv)
     dtype = jnp.dtype(args.dtype)
     params = TACTICAL
@@ -177,20 +209,37 @@ def main(argv=None):
     run_ctrl = [c for c in controllers if not args.controllers or c[0] in args.controllers]
     lines = []
     mach = machine()
+    out = None
+    if not args.quick:  # one line per case as it finishes (a run cut short keeps what it measured)
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        out = args.out.open("a" if args.append else "w")
+
+    def emit(line):
+        line["load_avg_1min"] = os.getloadavg()[0]  # the machine is shared: the load when the case ended
+        lines.append(line)
+        print(json.dumps(line), flush=True)
+        if out is not None:
+            out.write(json.dumps(line) + "\n")
+            out.flush()
+
     for B in [] if args.grad_only else batches:
-        n_mpc = 2 if args.quick else (10 if B <= 64 else 4)  # batch 1024 x MPC: ~seconds per MPC step on 2 cores
+        large = B > 64
         plant, path, X0 = setup(B, dtype, params)
         c_raw, t_raw = raw_mjx(plant, X0, n_sub)  # n_sub steps at batch B
         t_mjx = t_raw / n_sub
         res = {}
         for name, ctrl in run_ctrl:
-            res[name] = closed_loop(params, path, X0, plant, ctrl, n_mpc, reps=2 if B <= 64 else 1)
-        t_lin = res["linear"][1] / n_mpc if "linear" in res else float("nan")  # per MPC interval
+            # MPC steps per closed-loop call and timed repeats: batch 1024 x MPC costs seconds per MPC step
+            # on 2 cores, so the large MPC case runs --n-mpc-large steps once (said in its case)
+            n_mpc = 2 if args.quick else (10 if not large else (args.n_mpc_large if name == "mpc" else 4))
+            reps = 1 if large else 2
+            res[name] = (n_mpc, reps) + closed_loop(params, path, X0, plant, ctrl, n_mpc, reps=reps)
+        t_lin = res["linear"][3] / res["linear"][0] if "linear" in res else float("nan")  # per MPC interval
         for name, _ in run_ctrl:
-            c_cl, t_cl, it_loop = res[name]
+            n_mpc, reps, c_cl, t_cl, it_med, it_max = res[name]
             t_int = t_cl / n_mpc  # closed loop, per MPC interval (n_sub physics steps)
             case = {"batch": B, "controller": name, "dtype": args.dtype, "n_sub": n_sub, "n_mpc": n_mpc,
-                    "polytope": "box", "plant": "mjx"}
+                    "reps": reps, "polytope": "box", "plant": "mjx"}
             line = {
                 "bench": "rollouts",
                 "case": case,
@@ -203,16 +252,20 @@ def main(argv=None):
                 "machine": mach,
             }
             if name == "mpc":
-                c_m, t_m, iters = mpc_solve(params, path, X0, plant)
+                m_reps = 2 if large else 3
+                c_m, t_m, iters, iters_max = mpc_solve(params, path, X0, plant, reps=m_reps)
+                case["mpc_solve_reps"] = m_reps
                 implied = t_m + n_sub * t_mjx
                 line["peers_ms"]["mpc_solve"] = 1e3 * t_m
                 line["peers_ms"]["implied"] = 1e3 * implied
                 line["ratio"]["implied"] = t_int / implied
                 line["rate_vs_implied"] = implied / t_int  # target >= 2/3
-                line["mpc_iterations_median"] = {"separate": iters, "in_loop": it_loop}
-                # the separate solve starts from hover; the loop's problems need more iterations: scale the
-                # solve time by the iteration ratio for a like-for-like implied rate
-                implied_adj = t_m * it_loop / max(iters, 1.0) + n_sub * t_mjx
+                line["mpc_iterations"] = {"separate_median": iters, "separate_max": iters_max,
+                                          "in_loop_median": it_med, "in_loop_batch_max_mean": it_max}
+                # the separate solve starts from hover; under vmap a batch runs for its slowest member's
+                # iterations: scale the solve time by the ratio of batch-max iterations (loop / separate)
+                # for a like-for-like implied rate
+                implied_adj = t_m * it_max / max(iters_max, 1) + n_sub * t_mjx
                 line["peers_ms"]["implied_iteration_adjusted"] = 1e3 * implied_adj
                 line["rate_vs_implied_iteration_adjusted"] = implied_adj / t_int
                 line["split"] = {
@@ -220,35 +273,33 @@ def main(argv=None):
                     "controller_share_in_loop": max(t_int - t_lin, 0.0) / t_int,
                 }
                 line["compile_s"]["mpc_solve"] = c_m
-            lines.append(line)
-            print(json.dumps(line), flush=True)
-    # the cost of one gradient (B = 1, the first controller)
-    name, ctrl = controllers[0]
-    if args.grad_controller:
-        name, ctrl = next(c for c in controllers if c[0] == args.grad_controller)
-    plant, path, X0 = setup(1, dtype, params)
-    plant_kind = "mjx"
-    if args.quick:  # the MJX gradient alone compiles for ~1 min on a 2-core CPU
-        plant, plant_kind = quad.rigid_plant(params.vehicle, dtype=dtype), "rigid"
-    n_mpc = 2 if args.quick else 10
-    cf, tf, cg, tg, pname, gval = gradient_cost(params, path, X0, plant, ctrl, n_mpc)
-    line = {
-        "bench": "rollouts",
-        "case": {"batch": 1, "controller": name, "dtype": args.dtype, "n_sub": n_sub, "n_mpc": n_mpc,
-                 "what": f"value_and_grad wrt {pname} of a tracking loss", "plant": plant_kind},
-        "grad": gval,
-        "ours_ms": 1e3 * tg,
-        "peers_ms": {"forward": 1e3 * tf},
-        "ratio": {"forward": tg / tf},
-        "compile_s": {"grad": cg, "forward": cf},
-        "machine": mach,
-    }
-    lines.append(line)
-    print(json.dumps(line), flush=True)
-    if not args.quick:
-        RESULTS.parent.mkdir(parents=True, exist_ok=True)
-        with RESULTS.open("a" if args.append else "w") as fh:
-            fh.write("".join(json.dumps(x) + "\n" for x in lines))
+            emit(line)
+    if not args.no_grad:
+        # the cost of one gradient (B = 1, the first controller)
+        name, ctrl = controllers[0]
+        if args.grad_controller:
+            name, ctrl = next(c for c in controllers if c[0] == args.grad_controller)
+        plant, path, X0 = setup(1, dtype, params)
+        plant_kind = "mjx"
+        if args.quick:  # the MJX gradient alone compiles for ~1 min on a 2-core CPU
+            plant, plant_kind = quad.rigid_plant(params.vehicle, dtype=dtype), "rigid"
+        n_mpc = 2 if args.quick else 10
+        cf, tf, cg, tg, pname, gval = gradient_cost(params, path, X0, plant, ctrl, n_mpc)
+        line = {
+            "bench": "rollouts",
+            "case": {"batch": 1, "controller": name, "dtype": args.dtype, "n_sub": n_sub, "n_mpc": n_mpc,
+                     "what": f"value_and_grad wrt {pname} of a tracking loss", "plant": plant_kind,
+                     "world": "wall at y = 1 m" if pname == "mu13" else None},
+            "grad": gval,
+            "ours_ms": 1e3 * tg,
+            "peers_ms": {"forward": 1e3 * tf},
+            "ratio": {"forward": tg / tf},
+            "compile_s": {"grad": cg, "forward": cf},
+            "machine": mach,
+        }
+        emit(line)
+    if out is not None:
+        out.close()
     if not have_mpc:
         print(json.dumps({"bench": "rollouts", "note": "jaxguide.mpc not available: linear controller only"}))
 
