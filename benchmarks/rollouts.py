@@ -16,8 +16,9 @@ solve time scaled by the ratio of batch-max iterations.  The split of time betwe
 physics is t_mpc / t_interval (separate measurements) and, measured in the loop,
 (t_closed(mpc) - t_closed(linear)) / t_closed(mpc).  Compile times (``jit(f).lower().compile()``) and
 the cost of one gradient (value_and_grad of a tracking loss w.r.t. mu13 along a wall at B = 1) are
-reported separately.  Times are medians over ``reps`` timed runs; at B > 64 the MPC closed loop runs
-``--n-mpc-large`` MPC steps once and the separate solve twice (each case says its n_mpc and reps).
+reported separately.  Times are medians over timed runs (at least 2-3, more until they total 1 s); at
+B > 64 the MPC closed loop runs ``--n-mpc-large`` MPC steps once and the separate solve twice (each
+case says its n_mpc and its numbers of runs).
 One JSON line per case on stdout, with the 1-minute load average (the machine may be shared); a full
 run also writes benchmarks/results/rollouts.jsonl (``--out``), a line as each case ends.
 
@@ -60,21 +61,23 @@ def _block(x):
     return jax.block_until_ready(x)
 
 
-def timed(fn, *args, reps=3):
-    """(compile_s, median_s, last output): ahead-of-time trace + compile, then ``reps`` timed runs.
+def timed(fn, *args, reps=3, min_total=1.0, max_reps=50):
+    """(compile_s, median_s, last output, runs): ahead-of-time trace + compile, then timed runs.
 
     Compiling ahead of time (``jit(fn).lower(*args).compile()``) measures the compile exactly and saves
     the extra run a "first call minus warm call" estimate needs (the batch-1024 MPC cases run once).
+    At least ``reps`` runs, and more (up to ``max_reps``) until they total ``min_total`` seconds, so that
+    millisecond cases are medians over many runs on a shared machine.
     """
     t0 = time.perf_counter()
     compiled = jax.jit(fn).lower(*args).compile()
     comp = time.perf_counter() - t0
     ts, out = [], None
-    for _ in range(max(reps, 1)):
+    while len(ts) < max(reps, 1) or (sum(ts) < min_total and len(ts) < max_reps):
         t0 = time.perf_counter()
         out = _block(compiled(*args))
         ts.append(time.perf_counter() - t0)
-    return comp, float(np.median(ts)), out
+    return comp, float(np.median(ts)), out, len(ts)
 
 
 def setup(B, dtype, params):
@@ -97,7 +100,8 @@ def raw_mjx(plant, X0, n_sub):
     def run(model, d):
         return jax.lax.scan(lambda dd, _: (step(model, dd), None), d, None, length=n_sub)[0].qpos
 
-    return timed(run, plant.model, d0)[:2]
+    c, t, _, n = timed(run, plant.model, d0)
+    return c, t, n
 
 
 def mpc_solve(params, path, X0, plant, reps=3):
@@ -119,9 +123,9 @@ def mpc_solve(params, path, X0, plant, reps=3):
         out = mpc.mpc_step(*inp[:11], prev, params, max_iter=60)
         return out.lam0, out.iterations
 
-    c, t, out = timed(jax.vmap(one), X0, reps=reps)
+    c, t, out, n = timed(jax.vmap(one), X0, reps=reps)
     iters = np.asarray(out[1])
-    return c, t, float(np.median(iters)), int(iters.max())
+    return c, t, float(np.median(iters)), int(iters.max()), n
 
 
 def closed_loop(params, path, X0, plant, controller, n_mpc, reps=2):
@@ -134,9 +138,9 @@ def closed_loop(params, path, X0, plant, controller, n_mpc, reps=2):
     # the jitted batched chunk of ro.make_chunk(..., batched=True, problem_axis=None), with the plant and the
     # problem as arguments (traced, as in a sweep), not as compile-time constants
     chunk = ro._batched_chunk(controller, ro.substeps(params, plant), False, None)
-    c, t, rec = timed(lambda pl, pr, ca: chunk(pl, pr, ca, n_mpc)[1], plant, problem, carry, reps=reps)
+    c, t, rec, n = timed(lambda pl, pr, ca: chunk(pl, pr, ca, n_mpc)[1], plant, problem, carry, reps=reps)
     it = np.asarray(rec.ctrl_iterations)  # [B, n_mpc]
-    return c, t, float(np.median(it)), float(it.max(axis=0).mean())
+    return c, t, float(np.median(it)), float(it.max(axis=0).mean()), n
 
 
 def wall_world(dtype):
@@ -172,8 +176,8 @@ def gradient_cost(params, path, X0, plant, controller, n_mpc):
 
     obj = params.guidance if pname == "mu13" else params.vehicle
     mu = jnp.asarray(float(getattr(obj, pname)), x0.dtype)
-    cf, tf, _ = timed(loss, mu, reps=2)
-    cg, tg, (_, g) = timed(jax.value_and_grad(loss), mu, reps=2)
+    cf, tf, _, _ = timed(loss, mu, reps=2)
+    cg, tg, (_, g), _ = timed(jax.value_and_grad(loss), mu, reps=2)
     return cf, tf, cg, tg, pname, float(g)
 
 
@@ -225,7 +229,7 @@ def main(argv=None):
     for B in [] if args.grad_only else batches:
         large = B > 64
         plant, path, X0 = setup(B, dtype, params)
-        c_raw, t_raw = raw_mjx(plant, X0, n_sub)  # n_sub steps at batch B
+        c_raw, t_raw, n_raw = raw_mjx(plant, X0, n_sub)  # n_sub steps at batch B
         t_mjx = t_raw / n_sub
         res = {}
         for name, ctrl in run_ctrl:
@@ -233,13 +237,13 @@ def main(argv=None):
             # on 2 cores, so the large MPC case runs --n-mpc-large steps once (said in its case)
             n_mpc = 2 if args.quick else (10 if not large else (args.n_mpc_large if name == "mpc" else 4))
             reps = 1 if large else 2
-            res[name] = (n_mpc, reps) + closed_loop(params, path, X0, plant, ctrl, n_mpc, reps=reps)
-        t_lin = res["linear"][3] / res["linear"][0] if "linear" in res else float("nan")  # per MPC interval
+            res[name] = (n_mpc,) + closed_loop(params, path, X0, plant, ctrl, n_mpc, reps=reps)
+        t_lin = res["linear"][2] / res["linear"][0] if "linear" in res else float("nan")  # per MPC interval
         for name, _ in run_ctrl:
-            n_mpc, reps, c_cl, t_cl, it_med, it_max = res[name]
+            n_mpc, c_cl, t_cl, it_med, it_max, reps = res[name]
             t_int = t_cl / n_mpc  # closed loop, per MPC interval (n_sub physics steps)
             case = {"batch": B, "controller": name, "dtype": args.dtype, "n_sub": n_sub, "n_mpc": n_mpc,
-                    "reps": reps, "polytope": "box", "plant": "mjx"}
+                    "reps": reps, "mjx_raw_reps": n_raw, "polytope": "box", "plant": "mjx"}
             line = {
                 "bench": "rollouts",
                 "case": case,
@@ -253,8 +257,8 @@ def main(argv=None):
             }
             if name == "mpc":
                 m_reps = 2 if large else 3
-                c_m, t_m, iters, iters_max = mpc_solve(params, path, X0, plant, reps=m_reps)
-                case["mpc_solve_reps"] = m_reps
+                c_m, t_m, iters, iters_max, m_n = mpc_solve(params, path, X0, plant, reps=m_reps)
+                case["mpc_solve_reps"] = m_n
                 implied = t_m + n_sub * t_mjx
                 line["peers_ms"]["mpc_solve"] = 1e3 * t_m
                 line["peers_ms"]["implied"] = 1e3 * implied
