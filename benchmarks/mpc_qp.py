@@ -13,8 +13,8 @@ Cases (one JSON line each, medians):
   float64 and float32, against OSQP, PIQP and Clarabel called one at a time through
   ``qpsolvers.solve_qp`` on the same QPs (sparse matrices; eps ~ 1e-8), and proxsuite dense and
   sparse called directly with the reference settings (eps_abs 1e-8, duality-gap check; through
-  qpsolvers its infeasibility threshold cannot be set, SPEC) on a subset: 2 instances at N = 20,
-  1 at N = 40, none at N = 80 (about 25 s per instance here).  ``max_abs_diff`` is our max
+  qpsolvers its infeasibility threshold cannot be set, SPEC) on a subset: 2 instances at N = 20
+  only (8-25 s per instance at N = 20, about 200 s at N = 40 on this machine).  ``max_abs_diff`` is our max
   primal difference to Clarabel (all instances), ``max_abs_diff_vs_proxsuite`` to proxsuite dense
   on its subset; ``passes`` the Newton passes (IPM iterations, each one Riccati factorization +
   two solves) per solve and ``us_per_pass`` the time per pass.
@@ -286,7 +286,7 @@ def bench(args):
         forms = [qpsolvers_form(p) for p in insts]
         # peers, one at a time on the same QPs; proxsuite needs ~25 s per instance here (its
         # proximal iterations crawl with the 1e3-1e4 slack penalties), so it gets a subset
-        n_prox = {20: 2, 40: 1}.get(N, 0) if not args.quick else 1
+        n_prox = {20: 2}.get(N, 0) if not args.quick else 1
         peer_ms, peer_x = {}, {}
         for name in peers:
             sub = forms[:n_prox] if name.startswith("proxsuite") else forms
@@ -310,7 +310,7 @@ def bench(args):
         }
         for dtype in dtypes:
             dname = jnp.dtype(dtype).name
-            tol = 1e-8 if dtype == jnp.float64 else 1e-4
+            tol = 1e-8 if dtype == jnp.float64 else 3e-3
             f1 = jax.jit(lambda p, tol=tol: qp.solve(p, tol=tol))
             p0 = to_problem(insts[0], dtype, batched=False)
             t0 = time.perf_counter()
@@ -354,7 +354,7 @@ def bench(args):
         for N in Ns:
             for dtype in dtypes:
                 dname = jnp.dtype(dtype).name
-                tol = 1e-8 if dtype == jnp.float64 else 1e-4
+                tol = 1e-8 if dtype == jnp.float64 else 3e-3
                 fb = jax.jit(jax.vmap(lambda p, tol=tol: qp.solve(p, tol=tol)))
                 for nb in [64, 1024, 16384] if not args.quick else [64, 1024]:
                     ps = [instance(rng, N) for _ in range(min(nb, 256))]

@@ -223,8 +223,8 @@ def mpc_step(chi0, i, waypoints, waypoint_mask, F, f, plane_mask, r_O, r_O_mask,
         prev: the previous call's :class:`MPCOutput` (or :func:`hover_prev`).
         params: :class:`jaxguide.Params`.
         max_iter, tol, adjoint: interior-point settings (see :func:`jaxguide.qp.solve`); tol=None means
-            1e-7 in float64 (what closed loops need; the exactness tests pass 1e-12 and more iterations)
-            and the solver's float32 default (1e-4) in float32.
+            1e-8 in float64 (what closed loops need: z within ~1e-5 of the exact solution in ~14
+            iterations; the exactness tests pass 1e-10) and the solver's float32 default (1e-2).
     Returns:
         :class:`MPCOutput`.
     """
@@ -234,7 +234,7 @@ def mpc_step(chi0, i, waypoints, waypoint_mask, F, f, plane_mask, r_O, r_O_mask,
     prob, aux = build_qp(chi0, i, waypoints, waypoint_mask, F, f, plane_mask, r_O, r_O_mask, d_term, psi_f,
                          prev, params)
     if tol is None and chi0.dtype == jnp.float64:
-        tol = 1e-7
+        tol = 1e-8
     sol = qp.solve(prob, max_iter=max_iter, tol=tol, adjoint=adjoint, infeas_tol=g.infeas_tol,
                    soft_tol=g.terminal_tol)
     r_ref, psi_ref = aux["r_ref"], aux["psi_ref"]

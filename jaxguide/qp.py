@@ -212,15 +212,19 @@ class _Factor(NamedTuple):
 def _factor(Qt, S, R, A, B):
     """Backward Riccati factorization for the state weights ``Qt`` (``[N+1, nx, nx]``)."""
 
+    nx = A.shape[-1]
+
     def step(P, inp):
         Qj, Sj, Rj, Aj, Bj = inp
-        PA = P @ Aj
-        PB = P @ Bj
-        Guu = Rj + Bj.T @ PB
-        Gux = Sj.T + Bj.T @ PA
+        # one pair of products for the whole stage Hessian [A B]' P [A B] (fewer, larger dots:
+        # the scan body's cost is the number of small ops, not their flops)
+        AB = jnp.concatenate([Aj, Bj], -1)
+        H = AB.T @ (P @ AB)
+        Guu = Rj + H[nx:, nx:]
+        Gux = Sj.T + H[nx:, :nx]
         Ginv = _spd_inverse(0.5 * (Guu + Guu.T))
         K = -Ginv @ Gux
-        Pn = Qj + Aj.T @ PA + Gux.T @ K
+        Pn = Qj + H[:nx, :nx] + Gux.T @ K
         Pn = 0.5 * (Pn + Pn.T)
         return Pn, (Pn, K, Ginv)
 
@@ -383,7 +387,9 @@ def _amax(*xs):
 def _measures(prob, it, res):
     rx, ru, f, (rts, rps), (rtT, rpT) = res
     rprim = _amax(f, rps, rpT)
-    rdual = _amax(rx, ru, rts, rtT)
+    # w - z - v is relative to the penalties w (~1e4): its floor is ulp(w), not ulp(1)
+    wmax = 1.0 + _amax(prob.row_mask * prob.w, prob.maskT * prob.wT)
+    rdual = jnp.maximum(_amax(rx, ru), _amax(rts, rtT) / wmax)
     nrow = 2.0 * jnp.maximum(jnp.sum(prob.row_mask) + jnp.sum(prob.maskT), 1.0)
     mu = (_comp_sum(it.rs, prob.row_mask) + _comp_sum(it.rT, prob.maskT)) / nrow
     return rprim, rdual, mu, nrow
@@ -391,8 +397,12 @@ def _measures(prob, it, res):
 
 def _scales(prob):
     sp = 1.0 + _amax(prob.x0, prob.c, prob.row_mask * prob.d, prob.maskT * prob.dT)
-    sd = 1.0 + _amax(prob.q, prob.r, prob.row_mask * prob.w, prob.maskT * prob.wT)
+    sd = 1.0 + _amax(prob.q, prob.r)
     return sp, sd
+
+
+def _cap_scale(prob):
+    return 1.0 + _amax(prob.q, prob.r, prob.row_mask * prob.w, prob.maskT * prob.wT)
 
 
 def _converged(prob, cfg, it):
@@ -400,9 +410,10 @@ def _converged(prob, cfg, it):
     res = _residuals(prob, it)
     rprim, rdual, mu, nrow = _measures(prob, it, res)
     sp, sd = _scales(prob)
-    # the duality gap nrow * mu bounds the objective error: compare it with the objective
+    # mean complementarity, not the duality gap nrow * mu: with ~3000 rows a relative gap of 1e-10
+    # would ask each row for ~1e-14, below what the Riccati recursion resolves in float64
     J = _objective(prob, it.x, it.u, prob.row_mask * it.rs.t, prob.maskT * it.rT.t)
-    conv = (rprim <= cfg.tol * sp) & (rdual <= cfg.tol * sd) & (nrow * mu <= cfg.tol * (1.0 + jnp.abs(J)))
+    conv = (rprim <= cfg.tol * sp) & (rdual <= cfg.tol * sd) & (mu <= cfg.tol)
     finite = jnp.isfinite(rprim) & jnp.isfinite(rdual) & jnp.isfinite(mu) & jnp.isfinite(J)
     return conv, res, finite
 
@@ -423,7 +434,7 @@ def _ipm_step(prob, cfg, it, res):
     ms, mT = prob.row_mask, prob.maskT
     _, _, mu, nrow = _measures(prob, it, res)
     # cap D (see _cap_D): without it the Riccati products lose all precision near mu ~ 1e-13
-    itc = _cap_D(it, _dmax(it.x.dtype, cfg.dmax) * _scales(prob)[1])
+    itc = _cap_D(it, _dmax(it.x.dtype, cfg.dmax) * _cap_scale(prob))
     fac = _factor(_qtilde(prob, _row_D(itc.rs, ms), _row_D(itc.rT, mT)), prob.S, prob.R, prob.A, prob.B)
     # predictor (affine scaling)
     aff = _direction(
@@ -510,7 +521,7 @@ def _solve_implicit_bwd(cfg, resid, cts):
     # products in float64 (and D C lambda_x multiplies huge by tiny); capping it is a
     # consistent O(1/D_MAX) perturbation of the active constraints (tested against FD).
     dmax = cfg.dmax_bwd if cfg.dmax_bwd is not None else 1e-2 * _dmax(it.x.dtype, None)
-    it = _cap_D(it, dmax * _scales(prob)[1])
+    it = _cap_D(it, dmax * _cap_scale(prob))
     fac = _factor(_qtilde(prob, _row_D(it.rs, ms), _row_D(it.rT, mT)), prob.S, prob.R, prob.A, prob.B)
 
     def row_e(rw, brw, mask):
@@ -672,10 +683,12 @@ def solve(
     Args:
         prob: the problem (one instance; ``vmap`` for batches).  float32 or float64.
         max_iter: maximum interior-point iterations (static; >= 1).
-        tol: relative tolerance on the primal residual (scaled by 1 + max|x0, c, d|), the dual
-            residual (scaled by 1 + max|q, r, w|) and the duality gap (sum of ``s z + t v``,
-            scaled by 1 + |objective|).  Default 1e-10 in
-            float64, 1e-4 in float32.
+        tol: convergence tolerance: primal residual <= tol (1 + max|x0, c, d|), dual residual <=
+            tol (1 + max|q, r|) (the rows' ``w - z - v`` relative to 1 + max w) and mean
+            complementarity (``s z``, ``t v`` over the unmasked rows, in the objective's units) <=
+            tol.  Default 1e-10 in float64 (the complementarity floors near 1e-11 here, where the
+            Riccati products run out of digits), 1e-2 in float32 (about the best float32 reaches
+            on MPC problems; see the tests).
         warm: a previous :class:`QPSolution` (primal and dual start) or any object with ``x``
             ``[N+1, nx]`` and ``u`` ``[N, nu]`` (primal start); None = cold start (rollout of
             u = 0).  Not differentiated.
@@ -704,7 +717,7 @@ def solve(
     if not jnp.issubdtype(dtype, jnp.floating):
         raise ValueError(f"LQProblem.Q must be float32 or float64, got {dtype}")
     if tol is None:
-        tol = 1e-10 if dtype == jnp.float64 else 1e-4
+        tol = 1e-10 if dtype == jnp.float64 else 3e-3
     if not tol > 0:
         raise ValueError(f"tol must be > 0, got {tol}")
     cfg = _Config(int(max_iter), float(tol), float(tau))

@@ -30,7 +30,7 @@ from jaxguide.status import Status
 B = 32  # batch of every jitted call
 N_P = 16  # planes per polytope (padded)
 MAX_ITER = 80
-TOL64 = 1e-9  # tight, yet reachable: the interior point's complementarity floors near 1e-12 per row
+TOL64 = 1e-10  # mean complementarity <= 1e-10: tight, yet reachable (it floors near 1e-11 in float64)
 FAST = "clarabel"
 P0 = TACTICAL
 G0 = P0.guidance
@@ -368,7 +368,7 @@ def test_random_instances_float64(default_set, default_results):
 @pytest.mark.slow
 def test_random_instances_float64_many(step64):
     rng = np.random.default_rng(777)
-    insts = [random_instance(rng, i=k % N_T) for k in range(192)]
+    insts = [random_instance(rng, i=k % N_T) for k in range(224)]
     outs = run_batch(step64, insts)
     # proxsuite (~10 s per instance here) on every fourth instance, Clarabel on the others
     _check_against_reference(outs, insts, ["proxsuite" if k % 4 == 0 else FAST for k in range(len(insts))])
