@@ -4,7 +4,9 @@ The scenario's map is taken as fully explored (the camera and online replanning 
 mission); LPA* plans a tactical path from start to goal; the closed loop of :mod:`sims.rollout`
 flies it with the MPC, a Bubble Bath polytope built at every MPC step from the measured position
 and velocity, the attitude and thrust limits, and holds at the goal.  The flight runs in jitted
-chunks under a progress bar and writes ``trajectory.npz``, ``metrics.json`` and plots.
+chunks under a progress bar and writes ``trajectory.npz``, ``metrics.json`` and plots.  On the full
+office the default route is :data:`sims.scenarios.OFFICE_BAY_ROUTE` (a hop across the high bay where the
+tactical and reckless presets plan differently, issue 8); elsewhere the scenario's suggested start/goal.
 
 Metrics (SPEC, Simulation): distance to O = exact distance from the position to the nearest O voxel
 centre, sampled at every physics step (time-weighted mean and std); min clearance = distance to the
@@ -91,11 +93,22 @@ def plan(vm: voxels.VoxelMap, start, goal, params: Params):
         raise FlightError(str(e)) from e
 
 
+@jax.jit
+def _mpc_inputs(problem, xa, s, psi_prev):
+    return ro.mpc_arguments(problem, chi_of_state(xa, problem.params.vehicle), s, psi_prev)[0]
+
+
+_mpc_step_jit = jax.jit(mpc_mod.mpc_step)
+
+
 def resolve_mpc_inputs(problem, records, params: Params, max_steps: int = 300):
-    """Re-solve the recorded MPC inputs in sequence (same prev chain); returns (iterations, times_ms)."""
+    """Re-solve the recorded MPC inputs in sequence (same prev chain); returns (iterations, times_ms).
+
+    ``problem.params`` builds the inputs (as in the flight), ``params`` solves them.  Module-level jits:
+    flights with equal shapes (e.g. both presets on one map) compile once.
+    """
     n = min(len(records["t"]), max_steps)
-    step = jax.jit(mpc_mod.mpc_step)
-    args_fn = jax.jit(lambda pr, xa, s, psi: ro.mpc_arguments(pr, chi_of_state(xa, params.vehicle), s, psi)[0])
+    step, args_fn = _mpc_step_jit, _mpc_inputs
     prev = mpc_mod.hover_prev(params)
     iters, times = [], []
     for s in range(n):
@@ -115,22 +128,46 @@ def resolve_mpc_inputs(problem, records, params: Params, max_steps: int = 300):
     return np.array(iters), np.array(times[1:] if len(times) > 1 else times)
 
 
-def fly(scenario: str = "office", preset_name: str = "tactical", start=None, goal=None, out_dir="jaxguide_out",
+def default_route(scenario: str, small: bool = False, sc: scenarios.Scenario | None = None):
+    """The default (start, goal) of ``jaxguide fly`` (m): the office's bay route, else the scenario's own.
+
+    On the full office the default is :data:`sims.scenarios.OFFICE_BAY_ROUTE`, a 7 m hop across the high
+    bay at mid-height, where the chapter's presets differ (the tactical planner dives to the floor, the
+    reckless one flies straight); the small office and the other scenarios use their suggested start/goal.
+    """
+    if scenario == "office" and not small:
+        return tuple(np.array(p, float) for p in scenarios.OFFICE_BAY_ROUTE)
+    sc = scenarios.get(scenario, small=small) if sc is None else sc
+    return np.asarray(sc.start, float), np.asarray(sc.goal, float)
+
+
+def _pad_path(wps, multiple: int = 64):
+    """Pad waypoints to a multiple of rows (the last one repeated; masked by path_len): equal shapes, one compile."""
+    n = len(wps)
+    L = multiple * math.ceil(n / multiple)
+    return np.concatenate([wps, np.repeat(wps[-1:], L - n, axis=0)]), n
+
+
+def fly(scenario="office", preset_name: str = "tactical", start=None, goal=None, out_dir="jaxguide_out",
         small: bool = False, max_steps: int | None = None, chunk: int = 40, progress: bool = True,
         polytopes: str = "bubble_bath", params: Params | None = None, plots: bool = True,
         resolve_steps: int = 300) -> Flight:
     """Fly a tactical path on a built-in scenario closed-loop in MJX with the MPC.
 
     Args:
-        scenario: "office" (default), "building", "house" or "random".
+        scenario: "office" (default), "building", "house" or "random", or a
+            :class:`sims.scenarios.Scenario` (e.g. :func:`sims.scenarios.high_bay`).
         preset_name: "tactical" or "reckless" (ignored when ``params`` is given).
-        start, goal: f[3] (m); default the scenario's.
+        start, goal: f[3] (m); default :func:`default_route` (full office: the bay route
+            :data:`sims.scenarios.OFFICE_BAY_ROUTE`; otherwise the scenario's own).
         out_dir: output folder (None: write nothing).
         small: the scenario's small variant (tests, quick looks).
-        max_steps: MPC steps before the time limit (default: nominal schedule + 12 s).
+        max_steps: MPC steps before the time limit (default: nominal schedule + 12 s), rounded up to
+            whole chunks (every chunk has the same static length: one compile).
         chunk: MPC steps per jitted chunk (progress granularity).
         polytopes: "bubble_bath" (built at every MPC step from the measured r, v) or "box".
-        resolve_steps: MPC steps re-solved after the flight for the solve-time statistics.
+        resolve_steps: MPC steps re-solved after the flight for the solve-time statistics (0: none;
+            then the iteration statistics come from the flight and the solve times are None).
     Returns:
         :class:`Flight`.
     Raises:
@@ -138,18 +175,26 @@ def fly(scenario: str = "office", preset_name: str = "tactical", start=None, goa
     """
     from tqdm.auto import tqdm
 
-    if scenario not in ("office", "building", "house", "random"):
+    if isinstance(scenario, scenarios.Scenario):
+        sc, scenario = scenario, scenario.name
+    elif scenario not in ("office", "building", "house", "random"):
         raise FlightError(f"unknown scenario {scenario!r}; choose one of office, building, house, random")
+    else:
+        sc = None
     if polytopes not in ("bubble_bath", "box"):
         raise FlightError(f"polytopes must be 'bubble_bath' or 'box', got {polytopes!r}")
     try:
         params = validate(params if params is not None else preset(preset_name))
     except ParameterError as e:
         raise FlightError(str(e)) from e
-    sc = scenarios.get(scenario, small=small)
+    if sc is None:
+        sc = scenarios.get(scenario, small=small)
+        d_start, d_goal = default_route(scenario, small, sc)
+    else:
+        d_start, d_goal = np.asarray(sc.start, float), np.asarray(sc.goal, float)
     vm = sc.map.replace(explored=np.ones_like(np.asarray(sc.map.occupied)))  # taken as fully explored
-    start = np.asarray(sc.start if start is None else start, float)
-    goal = np.asarray(sc.goal if goal is None else goal, float)
+    start = np.asarray(d_start if start is None else start, float)
+    goal = np.asarray(d_goal if goal is None else goal, float)
     for name, p in (("start", start), ("goal", goal)):
         if p.shape != (3,) or not np.all(np.isfinite(p)):
             raise FlightError(f"{name} must be 3 finite coordinates (m), got {p}")
@@ -157,19 +202,21 @@ def fly(scenario: str = "office", preset_name: str = "tactical", start=None, goa
     wps = np.asarray(path.waypoints, float)
     world = ro.world_of_map(vm)
     poly = ro.bubble_bath_source(vm, params) if polytopes == "bubble_bath" else None
-    problem = ro.make_problem(params, wps, world=world, goal_hold=2.0, polytope_source=poly)
+    padded, n_wps = _pad_path(wps)
+    problem = ro.make_problem(params, padded, n_wps, world=world, goal_hold=2.0, polytope_source=poly)
     plant = quad.mjx_plant(params.vehicle)
     ctrl = ro.mpc_controller()
-    x0 = ro.initial_state(params, wps, r0=start)
+    x0 = ro.initial_state(params, padded, n_wps, r0=start)
     carry = ro.init_carry(problem, x0, plant, ctrl)
     chunk_fn = ro.make_chunk(plant, problem, ctrl, record_physics=True)
     n_total = int(max_steps or _default_steps(params, len(wps)))
+    n_total = chunk * math.ceil(n_total / chunk)
     recs = []
     t_wall = time.perf_counter()
     done_steps = 0
     with tqdm(total=n_total, desc=f"fly {scenario} ({preset_name})", unit="MPC step", disable=not progress) as bar:
         while done_steps < n_total:
-            n = min(chunk, n_total - done_steps)
+            n = chunk
             carry, rec = chunk_fn(carry, n)
             rec = jax.tree_util.tree_map(np.asarray, rec)
             recs.append(rec)
@@ -179,15 +226,23 @@ def fly(scenario: str = "office", preset_name: str = "tactical", start=None, goa
                 break
     wall = time.perf_counter() - t_wall
     rec = {k: np.concatenate([getattr(r, k) for r in recs]) for k in recs[0]._fields if getattr(recs[0], k) is not None}
+    if rec["done"].any():  # drop the frozen steps after the member is done (end of the hold at the goal)
+        n_keep = int(np.argmax(rec["done"])) + 1
+        rec = {k: v[:n_keep] for k, v in rec.items()}
     rec["psi_f_prev"] = np.concatenate([[float(x0[5])], rec["psi_f"][:-1]]) if len(rec["psi_f"]) else rec["psi_f"]
     traj = _trajectory(rec, plant, wps, start, goal)
     metrics = _metrics(traj, rec, vm, params, carry, wall, path)
-    iters, times = resolve_mpc_inputs(problem, rec, params, max_steps=resolve_steps)
-    metrics.update(
-        mpc_iterations_mean=float(iters.mean()), mpc_iterations_max=int(iters.max()),
-        mpc_solve_ms_median=float(np.median(times)), mpc_solve_ms_p95=float(np.percentile(times, 95)),
-        mpc_resolved_steps=int(len(iters)),
-    )
+    if resolve_steps > 0:
+        iters, times = resolve_mpc_inputs(problem, rec, params, max_steps=resolve_steps)
+        metrics.update(
+            mpc_iterations_mean=float(iters.mean()), mpc_iterations_max=int(iters.max()),
+            mpc_solve_ms_median=float(np.median(times)), mpc_solve_ms_p95=float(np.percentile(times, 95)),
+            mpc_resolved_steps=int(len(iters)),
+        )
+    else:  # no re-solve: the in-flight iteration counts only
+        it = rec["ctrl_iterations"]
+        metrics.update(mpc_iterations_mean=float(it.mean()), mpc_iterations_max=int(it.max()),
+                       mpc_solve_ms_median=None, mpc_solve_ms_p95=None, mpc_resolved_steps=0)
     metrics.update(scenario=scenario, preset=preset_name, small=small, polytopes=polytopes,
                    explored="fully explored (camera and online replanning come with the mission)")
     if out_dir is not None:

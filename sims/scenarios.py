@@ -24,6 +24,8 @@ and an occupied one-voxel shell (outer walls, floor, ceiling).
 - :func:`building` (Fig. 3.12): footprint [10, 24]^2 m, floor slab z in [2.8, 3.2] m, one 2 m door per
   floor in the west wall, start (17, 17, 1.4), goal (17, 17, 4.6); explored sets ``all`` and
   ``all_but_disc`` (all but the slab voxels within R of (17, 17)).
+- :func:`high_bay`: a small empty 8 x 4.6 x 4.4 m hall for the reckless-vs-tactical test (issue 8),
+  not one of the four ``get`` names; :data:`OFFICE_BAY_ROUTE` is ``jaxguide fly``'s default office route.
 
 Doors and stairs are at least 2 m wide (>= 2 clearance + 0.4 m = 1.51 m).  ``small=True`` gives a
 reduced variant of each (<= ~55k voxels) for tests.
@@ -55,6 +57,8 @@ __all__ = [
     "plot_slices",
     "free_graph_voxels",
     "plan_path_csgraph",
+    "OFFICE_BAY_ROUTE",
+    "high_bay",
 ]
 
 
@@ -247,6 +251,34 @@ def office(small: bool = False) -> Scenario:
     info = dict(small=small, size=[W, D, H], ceiling_offices=h_off, y_offices=y_off, y_corridor=y_cor,
                 y_north=y_north, targets=targets, capsule=[a.tolist(), b.tolist()])
     return Scenario("office", m, start, goal, explored, [], info)
+
+
+#: The default route of ``jaxguide fly`` on the full office (start, goal), m: a 7 m hop along the
+#: high bay's middle (y = 11 m, 3 m from the wall at y = 8 m and from the north obstacles) at
+#: mid-height (z = 2.8 m: 2.8 m above the floor, 3.0 m below the ceiling), so the straight route lies
+#: outside both presets' kappa bands.  LPA* on the fully explored map: the tactical preset (minimum
+#: 0.45 at 1.2 m) dives to the floor and back (8.33 m, mean distance to O 1.64 m), the reckless one
+#: (minimum 0.75 at 1.0 m) flies straight (7.0 m, 2.80 m); the ordering holds for hops of 5.6-8.8 m
+#: at y = 11 m (shorter: both straight; longer than ~9 m at z = 2.6-3 m: both dive).
+OFFICE_BAY_ROUTE = ((11.0, 11.0, 2.8), (18.0, 11.0, 2.8))
+
+
+def high_bay() -> Scenario:
+    """A small empty high bay for the reckless-vs-tactical test: 8 x 4.6 x 4.4 m (40 x 23 x 22 voxels).
+
+    Only the shell (floor, ceiling, four walls).  The suggested route (2.2, 2.2, 2.0) -> (5.8, 2.2, 2.0)
+    runs 2.0 m above the floor and 2.2 m from the ceiling and the side walls, outside both presets'
+    kappa bands: the weighing function rewards hugging the floor only through a detour (down 0.8 m
+    and back for the tactical minimum at 1.2 m).  LPA* (fully explored): the tactical path dives to
+    the floor (4.26 m, mean distance to O 1.41 m), the reckless one flies straight (3.6 m, 2.0 m); the
+    ordering holds for centred hops of 2.4-4.4 m here (4.8 m: both dive).
+    """
+    g = _Grid((8.0, 4.6, 4.4))
+    g.shell()
+    m = make_map(g.occ, np.ones(g.shape, bool), origin=g.origin, voxel=VOXEL)
+    start, goal = np.array([2.2, 2.2, 2.0]), np.array([5.8, 2.2, 2.0])
+    info = dict(size=[8.0, 4.6, 4.4], route=[start.tolist(), goal.tolist()])
+    return Scenario("high_bay", m, start, goal, {"all": np.asarray(m.explored)}, [], info)
 
 
 # ----------------------------------------------------------------------------------------------

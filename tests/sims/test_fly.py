@@ -78,3 +78,39 @@ def test_cli_start_in_obstacle(tmp_path):
     res = subprocess.run([sys.executable, "-m", "jaxguide.cli", "fly", "--small", "--no-progress", "--out",
                           str(tmp_path), "--start", *map(str, p)], capture_output=True, text=True)
     assert res.returncode != 0 and "obstacle" in res.stderr.lower(), res.stderr
+
+
+@pytest.fixture(scope="module")
+def bay_flights():
+    """Both presets on the small high bay, in one process (padded paths, whole chunks: one compile for both)."""
+    sc = scenarios.high_bay()
+    return sc, {p: flymod.fly(sc, p, out_dir=None, progress=False, plots=False, resolve_steps=0)
+                for p in ("tactical", "reckless")}
+
+
+@pytest.mark.slow
+def test_tactical_hugs_closer_than_reckless_in_the_bay(bay_flights):
+    """Issue 8, reckless vs tactical: the straight route crosses open space 2 m above the floor; only the
+    tactical preset's strong pull (kappa minimum 0.45 at 1.2 m) pays for the detour down to the floor
+    (the reckless minimum 0.75 at 1.0 m does not), so the tactical flight keeps closer to O."""
+    sc, fl = bay_flights
+    tac, rec = fl["tactical"], fl["reckless"]
+    # the mechanism, on the planned paths: the tactical path dives to the floor, the reckless one is straight
+    zt, zr = tac.trajectory["path"][:, 2], rec.trajectory["path"][:, 2]
+    assert zt.min() < 1.3 and np.allclose(zr, sc.start[2])
+    for m in (tac.metrics, rec.metrics):
+        assert m["reached_goal"] and not m["diverged"], m
+        assert not m["collision"] and m["min_clearance_m"] > m["uav_radius_m"]
+        assert m["max_roll_deg"] < m["roll_limit_deg"] and m["max_pitch_deg"] < m["pitch_limit_deg"]
+        assert m["infeasible_mpc_steps"] == 0
+    assert tac.metrics["mean_distance_to_O_m"] + 0.2 < rec.metrics["mean_distance_to_O_m"], (
+        tac.metrics["mean_distance_to_O_m"], rec.metrics["mean_distance_to_O_m"])
+
+
+def test_office_default_route_is_the_bay_route():
+    """The full office's default route is the bay hop (the small office and the others keep their own)."""
+    s, g = flymod.default_route("office")
+    np.testing.assert_allclose([s, g], scenarios.OFFICE_BAY_ROUTE)
+    sc = scenarios.get("office", small=True)
+    s, g = flymod.default_route("office", small=True, sc=sc)
+    np.testing.assert_allclose([s, g], [sc.start, sc.goal])
