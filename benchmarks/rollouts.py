@@ -4,7 +4,8 @@ For each batch size B (1, 64, 1024; ``--quick``: 4, linear controller only) and 
 and the linear pole-placement controller), in one process on the same inputs, after an ahead-of-time compile:
 
 * ``mjx_raw``: the raw MJX step of the same model and batch (hover thrusts, one jitted scan over
-  n_sub steps of ``vmap(mjx.step)``): the ceiling;
+  10 n_sub steps of ``vmap(mjx.step)`` returning the whole final Data; reported per n_sub steps): the
+  ceiling;
 * ``mpc_solve``: one batched ``mpc_step`` (vmap) on the rollout's first MPC inputs (from hover);
 * ``closed``: the closed loop, ``n_mpc`` MPC steps x n_sub physics steps in one jitted scan.
 
@@ -90,15 +91,16 @@ def setup(B, dtype, params):
     return plant, path, jnp.asarray(X0, dtype)
 
 
-def raw_mjx(plant, X0, n_sub):
+def raw_mjx(plant, X0, n_steps):
+    """(compile_s, seconds per call of n_steps steps, runs): the raw batched MJX step at hover thrusts."""
     B = X0.shape[0]
     hover = float(TACTICAL.vehicle.m * TACTICAL.vehicle.g / 4)
     d0 = jax.vmap(lambda x: quad.make_data(plant.model, x))(X0)
     d0 = d0.replace(ctrl=jnp.full((B, 4), hover, d0.ctrl.dtype))
     step = jax.vmap(mjx.step, in_axes=(None, 0))
 
-    def run(model, d):
-        return jax.lax.scan(lambda dd, _: (step(model, dd), None), d, None, length=n_sub)[0].qpos
+    def run(model, d):  # the whole final Data is returned: XLA may not drop any part of mjx.step
+        return jax.lax.scan(lambda dd, _: (step(model, dd), None), d, None, length=n_steps)[0]
 
     c, t, _, n = timed(run, plant.model, d0)
     return c, t, n
@@ -138,7 +140,9 @@ def closed_loop(params, path, X0, plant, controller, n_mpc, reps=2):
     # the jitted batched chunk of ro.make_chunk(..., batched=True, problem_axis=None), with the plant and the
     # problem as arguments (traced, as in a sweep), not as compile-time constants
     chunk = ro._batched_chunk(controller, ro.substeps(params, plant), False, None)
-    c, t, rec, n = timed(lambda pl, pr, ca: chunk(pl, pr, ca, n_mpc)[1], plant, problem, carry, reps=reps)
+    # the carry is returned too, as a chunk does: discarding it would let XLA drop the parts of mjx.step
+    # that only the carry reads (the closed loop then ran faster than the raw MJX step)
+    c, t, (_, rec), n = timed(lambda pl, pr, ca: chunk(pl, pr, ca, n_mpc), plant, problem, carry, reps=reps)
     it = np.asarray(rec.ctrl_iterations)  # [B, n_mpc]
     return c, t, float(np.median(it)), float(it.max(axis=0).mean()), n
 
@@ -229,8 +233,12 @@ def main(argv=None):
     for B in [] if args.grad_only else batches:
         large = B > 64
         plant, path, X0 = setup(B, dtype, params)
-        c_raw, t_raw, n_raw = raw_mjx(plant, X0, n_sub)  # n_sub steps at batch B
-        t_mjx = t_raw / n_sub
+        # as many raw steps per call as the closed loop's 10 MPC intervals, so that the per-call cost of
+        # returning the batch's mjx.Data is amortized alike (it dominates 25 steps at batch 1)
+        n_raw_steps = n_sub * (2 if args.quick else 10)
+        c_raw, t_call, n_raw = raw_mjx(plant, X0, n_raw_steps)
+        t_mjx = t_call / n_raw_steps  # one batched MJX step
+        t_raw = n_sub * t_mjx  # per MPC interval
         res = {}
         for name, ctrl in run_ctrl:
             # MPC steps per closed-loop call and timed repeats: batch 1024 x MPC costs seconds per MPC step
@@ -243,7 +251,8 @@ def main(argv=None):
             n_mpc, c_cl, t_cl, it_med, it_max, reps = res[name]
             t_int = t_cl / n_mpc  # closed loop, per MPC interval (n_sub physics steps)
             case = {"batch": B, "controller": name, "dtype": args.dtype, "n_sub": n_sub, "n_mpc": n_mpc,
-                    "reps": reps, "mjx_raw_reps": n_raw, "polytope": "box", "plant": "mjx"}
+                    "reps": reps, "mjx_raw_steps": n_raw_steps, "mjx_raw_reps": n_raw, "polytope": "box",
+                    "plant": "mjx"}
             line = {
                 "bench": "rollouts",
                 "case": case,
