@@ -412,8 +412,11 @@ def test_special_statuses(default_results, default_set):
     assert not int(sp["base"].status) & Status.TERMINAL_SOFTENED
 
 
-@pytest.mark.xfail(strict=True, reason="jaxguide.qp stops on a numerical breakdown (MAX_ITERATIONS after ~14 "
-                   "iterations, dual residual ~1e-4) when the terminal waypoint is 30 m out of reach")
+@pytest.mark.xfail(strict=True, reason="jaxguide.qp stops on a numerical breakdown after 13 iterations when the "
+                   "terminal waypoint is 30 m out of reach: D reaches ~4e13 on active rows, the Riccati recursion "
+                   "loses definiteness in rounding and overflows (P ~ 1e29); the last finite iterate is accurate "
+                   "(z err 5.5e-7) but reported MAX_ITERATIONS, not SOLVED. The Joseph form keeps P finite but "
+                   "then the dual residual stalls near 1e-3 (tried, not kept)")
 def test_far_terminal_solved_accurately(default_results, default_set):
     o = default_results[1]["far"]
     ez, eJ, viol = compare(o, solve_ref(default_set[1]["far"], FAST))
