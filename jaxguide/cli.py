@@ -44,8 +44,10 @@ def _cmd_fly(args) -> int:
     print(f"max roll {m['max_roll_deg']:.2f} deg, max pitch {m['max_pitch_deg']:.2f} deg; rotor thrust "
           f"[{m['rotor_thrust_min_N']:.2f}, {m['rotor_thrust_max_N']:.2f}] N, "
           f"clamped steps {m['clamped_physics_steps']}")
-    print(f"MPC: {m['mpc_steps']} steps, {m['mpc_iterations_mean']:.1f} iterations mean, solve median "
-          f"{m['mpc_solve_ms_median']:.2f} ms (p95 {m['mpc_solve_ms_p95']:.2f} ms), infeasible steps "
+    ms = lambda v: "n/a" if v is None else f"{v:.2f} ms"  # None: --resolve-steps 0
+    it = m["mpc_iterations_mean"]
+    print(f"MPC: {m['mpc_steps']} steps, {'n/a' if it is None else f'{it:.1f}'} iterations mean, solve median "
+          f"{ms(m['mpc_solve_ms_median'])} (p95 {ms(m['mpc_solve_ms_p95'])}), infeasible steps "
           f"{m['infeasible_mpc_steps']}; wall {m['wall_time_s']:.1f} s")
     if fl.out_dir is not None:
         print(f"wrote {fl.out_dir}/trajectory.npz, metrics.json, flight_3d.png, flight_time.png")
@@ -61,14 +63,16 @@ def build_parser() -> argparse.ArgumentParser:
     fp = sub.add_parser("fly", help="plan and fly a tactical path on a built-in scenario")
     fp.add_argument("--scenario", default="office", help="office (default), building, house or random")
     fp.add_argument("--preset", choices=["tactical", "reckless"], default="tactical")
-    fp.add_argument("--start", type=float, nargs=3, metavar=("X", "Y", "Z"), default=None)
-    fp.add_argument("--goal", type=float, nargs=3, metavar=("X", "Y", "Z"), default=None)
+    fp.add_argument("--start", type=float, nargs=3, metavar=("X", "Y", "Z"), default=None,
+                    help="start (m); default the scenario's (full office: the high-bay hop (11, 11, 2.8))")
+    fp.add_argument("--goal", type=float, nargs=3, metavar=("X", "Y", "Z"), default=None,
+                    help="goal (m); default the scenario's (full office: (18, 11, 2.8))")
     fp.add_argument("--out", default="jaxguide_out", help="output folder (default ./jaxguide_out)")
     fp.add_argument("--small", action="store_true", help="the scenario's small variant")
     fp.add_argument("--max-steps", type=int, default=None, help="MPC steps before the time limit")
     fp.add_argument("--polytopes", choices=["bubble_bath", "box"], default="bubble_bath")
     fp.add_argument("--resolve-steps", type=int, default=300,
-                    help="MPC steps re-solved after the flight for the solve-time statistics")
+                    help="MPC steps re-solved after the flight for the solve-time statistics (0: skip)")
     fp.add_argument("--no-progress", action="store_true")
     fp.set_defaults(func=_cmd_fly)
     return ap
