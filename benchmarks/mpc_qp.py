@@ -139,11 +139,14 @@ def instance(rng, N):
 
 
 def to_problem(ps, dtype, batched=True):
+    # the rows are the same at every stage (as in jaxguide.mpc): pass C as [m, nx]
+    shared = lambda k, a: a[..., 0, :, :] if k == "C" else a
     if batched:
-        return qp.LQProblem(
-            **{k: jnp.asarray(np.stack([p[k] for p in ps]), None if ps[0][k].dtype == bool else dtype) for k in ps[0]}
-        )
-    return qp.LQProblem(**{k: jnp.asarray(v, None if v.dtype == bool else dtype) for k, v in ps.items()})
+        return qp.LQProblem(**{
+            k: jnp.asarray(shared(k, np.stack([p[k] for p in ps])), None if ps[0][k].dtype == bool else dtype)
+            for k in ps[0]
+        })
+    return qp.LQProblem(**{k: jnp.asarray(shared(k, v), None if v.dtype == bool else dtype) for k, v in ps.items()})
 
 
 def qpsolvers_form(p):

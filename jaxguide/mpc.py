@@ -157,7 +157,7 @@ def build_qp(chi0, i, waypoints, waypoint_mask, F, f, plane_mask, r_O, r_O_mask,
     C1, d1, m1 = jnp.concatenate(rows_C), jnp.concatenate(rows_d), jnp.concatenate(rows_m)
     m = C1.shape[0]
     stage_on = jnp.arange(N + 1) > i
-    C = jnp.broadcast_to(C1, (N + 1, m, NX))
+    C = C1  # the same rows at every stage ([m, nx]: see jaxguide.qp.LQProblem)
     d = jnp.broadcast_to(d1, (N + 1, m))
     row_mask = stage_on[:, None] & m1[None, :]
     wrow = jnp.full((N + 1, m), g.elastic_penalty, dt)

@@ -76,7 +76,8 @@ class LQProblem:
         q: ``[N+1, nx]`` linear state costs.
         r: ``[N, nu]`` linear input costs.
         x0: ``[nx]`` the fixed initial state.
-        C: ``[N+1, m, nx]`` stage inequality rows ``C_j x_j - t_j <= d_j``.
+        C: ``[N+1, m, nx]`` stage inequality rows ``C_j x_j - t_j <= d_j``, or ``[m, nx]``: the
+            same rows at every stage (cheaper; masks and offsets stay per stage).
         d: ``[N+1, m]`` their offsets.
         w: ``[N+1, m]`` L1 penalties (> 0) of their elastic slacks.
         row_mask: ``[N+1, m]`` bool, False = the row is absent.
@@ -212,19 +213,15 @@ class _Factor(NamedTuple):
 def _factor(Qt, S, R, A, B):
     """Backward Riccati factorization for the state weights ``Qt`` (``[N+1, nx, nx]``)."""
 
-    nx = A.shape[-1]
-
     def step(P, inp):
         Qj, Sj, Rj, Aj, Bj = inp
-        # one pair of products for the whole stage Hessian [A B]' P [A B] (fewer, larger dots:
-        # the scan body's cost is the number of small ops, not their flops)
-        AB = jnp.concatenate([Aj, Bj], -1)
-        H = AB.T @ (P @ AB)
-        Guu = Rj + H[nx:, nx:]
-        Gux = Sj.T + H[nx:, :nx]
+        PA = P @ Aj
+        PB = P @ Bj
+        Guu = Rj + Bj.T @ PB
+        Gux = Sj.T + Bj.T @ PA
         Ginv = _spd_inverse(0.5 * (Guu + Guu.T))
         K = -Ginv @ Gux
-        Pn = Qj + H[:nx, :nx] + Gux.T @ K
+        Pn = Qj + Aj.T @ PA + Gux.T @ K
         Pn = 0.5 * (Pn + Pn.T)
         return Pn, (Pn, K, Ginv)
 
@@ -272,7 +269,25 @@ def _lq_solve(fac, A, B, gx, gu, f):
 
 
 def _stage_Cx(prob, x):
-    return jnp.einsum("jmi,ji->jm", prob.C, x), prob.CT @ x[-1]
+    return _Cx(prob.C, x), prob.CT @ x[-1]
+
+
+# C is [N+1, m, nx] (stage-varying rows) or [m, nx] (the same rows at every stage, as in the MPC):
+# the shared form turns the row products into one matrix product per call instead of N+1 small ones
+
+
+def _Cx(C, x):
+    return x @ C.T if C.ndim == 2 else jnp.einsum("jmi,ji->jm", C, x)
+
+
+def _CTz(C, z):
+    return z @ C if C.ndim == 2 else _mtv(C, z)
+
+
+def _CDC(C, D):
+    if C.ndim == 2:
+        return jnp.einsum("jmi,mk->jik", D[:, :, None] * C[None], C)
+    return jnp.einsum("jmi,jm,jmk->jik", C, D, C)
 
 
 def _residuals(prob, it):
@@ -281,7 +296,7 @@ def _residuals(prob, it):
     ms, mT = prob.row_mask, prob.maskT
     zs, zT = ms * rs.z, mT * rT.z
     Qx = _mv(prob.Q, x)
-    rx = Qx + prob.q + _mtv(prob.C, zs)
+    rx = Qx + prob.q + _CTz(prob.C, zs)
     rx = rx.at[:-1].add(_mv(prob.S, u) + _mtv(prob.A, y[1:]))
     rx = rx - y
     rx = rx.at[-1].add(prob.CT.T @ zT)
@@ -322,7 +337,7 @@ def _row_back(rw, mask, Cdx, g, rp, rt, rtv):
 
 
 def _qtilde(prob, Ds, DT):
-    Qt = prob.Q + jnp.einsum("jmi,jm,jmk->jik", prob.C, Ds, prob.C)
+    Qt = prob.Q + _CDC(prob.C, Ds)
     return Qt.at[-1].add(jnp.einsum("mi,m,mk->ik", prob.CT, DT, prob.CT))
 
 
@@ -332,7 +347,7 @@ def _direction(prob, fac, it, res, comp_s, comp_T):
     ms, mT = prob.row_mask, prob.maskT
     es, gs = _row_e(it.rs, ms, rts, rps, *comp_s)
     eT, gT = _row_e(it.rT, mT, rtT, rpT, *comp_T)
-    gx = rx + _mtv(prob.C, es)
+    gx = rx + _CTz(prob.C, es)
     gx = gx.at[-1].add(prob.CT.T @ eT)
     dx, du, dy = _lq_solve(fac, prob.A, prob.B, gx, ru, f)
     Cdxs, CdxT = _stage_Cx(prob, dx)
@@ -412,9 +427,9 @@ def _converged(prob, cfg, it):
     sp, sd = _scales(prob)
     # mean complementarity, not the duality gap nrow * mu: with ~3000 rows a relative gap of 1e-10
     # would ask each row for ~1e-14, below what the Riccati recursion resolves in float64
-    J = _objective(prob, it.x, it.u, prob.row_mask * it.rs.t, prob.maskT * it.rT.t)
     conv = (rprim <= cfg.tol * sp) & (rdual <= cfg.tol * sd) & (mu <= cfg.tol)
-    finite = jnp.isfinite(rprim) & jnp.isfinite(rdual) & jnp.isfinite(mu) & jnp.isfinite(J)
+    # a NaN/inf anywhere in the iterate reaches one of the three measures
+    finite = jnp.isfinite(rprim) & jnp.isfinite(rdual) & jnp.isfinite(mu)
     return conv, res, finite
 
 
@@ -532,7 +547,7 @@ def _solve_implicit_bwd(cfg, resid, cts):
 
     es = row_e(it.rs, bar.rs, ms)
     eT = row_e(it.rT, bar.rT, mT)
-    gx = bar.x + _mtv(prob.C, es)
+    gx = bar.x + _CTz(prob.C, es)
     gx = gx.at[-1].add(prob.CT.T @ eT)
     lx, lu, ly = _lq_solve(fac, prob.A, prob.B, gx, bar.u, bar.y)
     Cls, ClT = _stage_Cx(prob, lx)
@@ -642,11 +657,12 @@ def _safe_problem(prob):
 
 def _check_shapes(prob):
     N, nx, nu = prob.B.shape
-    m = prob.C.shape[1]
+    m = prob.d.shape[-1]
     mT = prob.CT.shape[0]
     want = dict(
         A=(N, nx, nx), B=(N, nx, nu), c=(N, nx), Q=(N + 1, nx, nx), S=(N, nx, nu), R=(N, nu, nu),
-        q=(N + 1, nx), r=(N, nu), x0=(nx,), C=(N + 1, m, nx), d=(N + 1, m), w=(N + 1, m),
+        q=(N + 1, nx), r=(N, nu), x0=(nx,), C=(N + 1, m, nx) if jnp.ndim(prob.C) == 3 else (m, nx),
+        d=(N + 1, m), w=(N + 1, m),
         row_mask=(N + 1, m), CT=(mT, nx), dT=(mT,), wT=(mT,), maskT=(mT,), hard=(N + 1, m), hardT=(mT,),
     )  # fmt: skip
     for name, shape in want.items():
