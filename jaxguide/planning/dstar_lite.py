@@ -24,7 +24,6 @@ from jaxguide.planning._core import (
     heap_remove,
     heap_set,
     make_path,
-    pad,
 )
 from jaxguide.planning.lpastar import _fmt, _IncrementalBase
 from jaxguide.status import Status
@@ -220,10 +219,6 @@ class DStarLite(_IncrementalBase):
             raise UnreachableGoalError("path extraction failed: the goal is unreachable on the current graph")
         return make_path(gr, lins, min(self.g[self.start], self.rhs[self.start]), self.status, expanded)
 
-    def plan(self) -> Path:
-        """Run (or finish) the search and return the optimal path."""
-        return self.path(self._compute())
-
     def move_start(self, new_start) -> Path:
         """Move the UAV to world position new_start float[3] (m); return the path from there."""
         gr = self.grid
@@ -241,24 +236,3 @@ class DStarLite(_IncrementalBase):
             self.status |= int(Status.START_SNAPPED)
         self._move_to(s)
         return self.path(self._compute())
-
-    def add_obstacles(self, idx) -> Path:
-        """Add O voxels int[K, 3] (indices), update the distance locally, repair; return the path."""
-        ch, mem = self._local_add(idx)
-        return self.path(self._repair(ch, mem))
-
-    def update(self, O_new) -> Path:
-        """Replace O by the mask O_new bool[nx, ny, nz] (additions and removals); repair; return the path."""
-        ch, mem = self._map_update(O_new)
-        return self.path(self._repair(ch, mem))
-
-    def set_danger(self, danger) -> Path:
-        """Replace Algorithm 3.3's danger set (bool[nx, ny, nz] or None); repair; return the path."""
-        gr = self.grid
-        new = np.zeros(gr.w.size, bool) if danger is None else pad(np.asarray(danger, bool), False).ravel()
-        if new.shape != gr.danger.shape:
-            raise ValueError(f"danger must be a bool mask of the map's shape {gr.shape}")
-        diff = np.flatnonzero(new != gr.danger).astype(np.int64)
-        gr.danger[:] = new
-        return self.path(self._repair(diff, np.ones(diff.size, bool)))
-

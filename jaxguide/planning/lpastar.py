@@ -271,6 +271,33 @@ class _IncrementalBase:
                 f"goal voxel {_fmt(gr.unlin(self.goal))} is now within the planner clearance {gr.clearance:.3f} m of O"
             )
 
+    # -- the public repair API, shared by LPA* and D* Lite (subclasses give path, _compute, _repair)
+
+    def plan(self) -> Path:
+        """Run (or finish) the search and return the optimal path."""
+        return self.path(self._compute())
+
+    def add_obstacles(self, idx) -> Path:
+        """Add O voxels int[K, 3] (indices), update the distance locally, repair; return the path."""
+        ch, mem = self._local_add(idx)
+        return self.path(self._repair(ch, mem))
+
+    def update(self, O_new) -> Path:
+        """Replace O by the mask O_new bool[nx, ny, nz] (additions and removals); repair; return the path."""
+        ch, mem = self._map_update(O_new)
+        return self.path(self._repair(ch, mem))
+
+    def set_danger(self, danger) -> Path:
+        """Replace Algorithm 3.3's danger set (bool[nx, ny, nz] or None); repair; return the path."""
+        gr = self.grid
+        new = np.zeros(gr.w.size, bool) if danger is None else pad(np.asarray(danger, bool), False).ravel()
+        if new.shape != gr.danger.shape:
+            raise ValueError(f"danger must be a bool mask of the map's shape {gr.shape}")
+        diff = np.flatnonzero(new != gr.danger).astype(np.int64)
+        gr.danger[:] = new
+        # a flag change alters the node's in- and out-edges: treat it like a membership change
+        return self.path(self._repair(diff, np.ones(diff.size, bool)))
+
 
 def _fmt(idx):
     return tuple(int(i) for i in idx)
@@ -487,31 +514,6 @@ class LPAStar(_IncrementalBase):
         if lins.size == 0:
             raise UnreachableGoalError("path extraction failed: the goal is unreachable on the current graph")
         return make_path(gr, lins, self.g[self.goal], self.status, expanded)
-
-    def plan(self) -> Path:
-        """Run (or finish) the search and return the optimal path."""
-        return self.path(self._compute())
-
-    def add_obstacles(self, idx) -> Path:
-        """Add O voxels int[K, 3] (indices), update the distance locally, repair; return the path."""
-        ch, mem = self._local_add(idx)
-        return self.path(self._repair(ch, mem))
-
-    def update(self, O_new) -> Path:
-        """Replace O by the mask O_new bool[nx, ny, nz] (additions and removals); repair; return the path."""
-        ch, mem = self._map_update(O_new)
-        return self.path(self._repair(ch, mem))
-
-    def set_danger(self, danger) -> Path:
-        """Replace Algorithm 3.3's danger set (bool[nx, ny, nz] or None); repair; return the path."""
-        gr = self.grid
-        new = np.zeros(gr.w.size, bool) if danger is None else pad(np.asarray(danger, bool), False).ravel()
-        if new.shape != gr.danger.shape:
-            raise ValueError(f"danger must be a bool mask of the map's shape {gr.shape}")
-        diff = np.flatnonzero(new != gr.danger)
-        gr.danger[:] = new
-        # a flag change alters the node's in- and out-edges: treat it like a membership change
-        return self.path(self._repair(diff.astype(np.int64), np.ones(diff.size, bool)))
 
 
 def lpastar(world, start, goal, params: Params, **kw) -> Path:
