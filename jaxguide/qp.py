@@ -44,6 +44,7 @@ row's slack exceeds ``infeas_tol``; TERMINAL_SOFTENED when a soft row's slack ex
 from __future__ import annotations
 
 import dataclasses
+import functools
 from functools import partial
 from typing import Any, NamedTuple
 
@@ -59,6 +60,18 @@ __all__ = ["LQProblem", "QPSolution", "solve", "kkt_residual"]
 def _register(cls):
     names = [f.name for f in dataclasses.fields(cls)]
     return jax.tree_util.register_dataclass(cls, data_fields=names, meta_fields=[])
+
+
+def _full_precision(fn):
+    """Trace ``fn`` with full-precision matmuls: on GPUs JAX's default float32 dot is TF32 (~1e-3
+    relative), which stalls the interior point (0% SOLVED on an H100 before this)."""
+
+    @functools.wraps(fn)
+    def wrapped(*args, **kwargs):
+        with jax.default_matmul_precision("highest"):
+            return fn(*args, **kwargs)
+
+    return wrapped
 
 
 @_register
@@ -485,6 +498,7 @@ def _body(prob, cfg, st):
     return jax.tree_util.tree_map(lambda a, b: jnp.where(finite, a, b), new, stop)
 
 
+@_full_precision
 def _run_while(prob, cfg, it0, ok):
     st = lax.while_loop(
         lambda st: (~st.done) & (st.k < cfg.max_iter), partial(_body, prob, cfg), _init_state(prob, cfg, it0, ok)
@@ -492,6 +506,7 @@ def _run_while(prob, cfg, it0, ok):
     return st.it, st.k, st.conv
 
 
+@_full_precision
 def _run_scan(prob, cfg, it0, ok):
     def body(st, _):
         new = _body(prob, cfg, st)
@@ -528,6 +543,7 @@ def _solve_implicit_fwd(cfg, prob, it0, ok):
     return out, (prob, out[0])
 
 
+@_full_precision
 def _solve_implicit_bwd(cfg, resid, cts):
     prob, it = resid
     bar = cts[0]  # cotangent of the iterate; those of k, conv are float0
@@ -682,6 +698,7 @@ def _objective(prob, x, u, t, tT):
     return J
 
 
+@_full_precision
 def solve(
     prob: LQProblem,
     *,
