@@ -277,6 +277,26 @@ def _lq_solve(fac, A, B, gx, gu, f):
     return dx, du, dy
 
 
+def _lq_residual(Qt, S, R, A, B, gx, gu, f, dx, du, dy):
+    """Residual of the LQ KKT system that :func:`_lq_solve` solves, at (dx, du, dy)."""
+    rx = _mv(Qt, dx) + gx - dy
+    rx = rx.at[:-1].add(_mv(S, du) + _mtv(A, dy[1:]))
+    ru = _mtv(S, dx[:-1]) + _mv(R, du) + _mtv(B, dy[1:]) + gu
+    rf = jnp.concatenate([(f[0] - dx[0])[None], _mv(A, dx[:-1]) + _mv(B, du) + f[1:] - dx[1:]], 0)
+    return rx, ru, rf
+
+
+def _lq_solve_refined(fac, Qt, S, R, A, B, gx, gu, f, n_refine):
+    """:func:`_lq_solve` plus ``n_refine`` steps of iterative refinement with the same factorization
+    (float32: with D ~ 1e9 on active rows one solve keeps only a few digits)."""
+    dx, du, dy = _lq_solve(fac, A, B, gx, gu, f)
+    for _ in range(n_refine):
+        rx, ru, rf = _lq_residual(Qt, S, R, A, B, gx, gu, f, dx, du, dy)
+        cx, cu, cy = _lq_solve(fac, A, B, rx, ru, rf)
+        dx, du, dy = dx + cx, du + cu, dy + cy
+    return dx, du, dy
+
+
 # --------------------------------------------------------------------------------------------
 # KKT residuals and the Newton step
 
@@ -354,7 +374,7 @@ def _qtilde(prob, Ds, DT):
     return Qt.at[-1].add(jnp.einsum("mi,m,mk->ik", prob.CT, DT, prob.CT))
 
 
-def _direction(prob, fac, it, res, comp_s, comp_T):
+def _direction(prob, fac, Qt, n_refine, it, res, comp_s, comp_T):
     """Newton direction for complementarity targets ``comp = (rsz, rtv)`` per block."""
     rx, ru, f, (rts, rps), (rtT, rpT) = res
     ms, mT = prob.row_mask, prob.maskT
@@ -362,7 +382,7 @@ def _direction(prob, fac, it, res, comp_s, comp_T):
     eT, gT = _row_e(it.rT, mT, rtT, rpT, *comp_T)
     gx = rx + _CTz(prob.C, es)
     gx = gx.at[-1].add(prob.CT.T @ eT)
-    dx, du, dy = _lq_solve(fac, prob.A, prob.B, gx, ru, f)
+    dx, du, dy = _lq_solve_refined(fac, Qt, prob.S, prob.R, prob.A, prob.B, gx, ru, f, n_refine)
     Cdxs, CdxT = _stage_Cx(prob, dx)
     ds_ = _row_back(it.rs, ms, Cdxs, gs, rps, rts, comp_s[1])
     dT_ = _row_back(it.rT, mT, CdxT, gT, rpT, rtT, comp_T[1])
@@ -392,6 +412,13 @@ class _Config(NamedTuple):
     tau: float
     dmax: float | None = None  # cap of D in the iterations, relative to 1 + max|q, r, w|
     dmax_bwd: float | None = None  # cap of D in the adjoint
+
+
+def _n_refine(dtype):
+    return int(_REFINE[jnp.dtype(dtype) == jnp.float64])
+
+
+_REFINE = {True: 0, False: 1}  # iterative-refinement steps per Newton solve: float64, float32
 
 
 def _dmax(dtype, value):
@@ -463,10 +490,12 @@ def _ipm_step(prob, cfg, it, res):
     _, _, mu, nrow = _measures(prob, it, res)
     # cap D (see _cap_D): without it the Riccati products lose all precision near mu ~ 1e-13
     itc = _cap_D(it, _dmax(it.x.dtype, cfg.dmax) * _cap_scale(prob))
-    fac = _factor(_qtilde(prob, _row_D(itc.rs, ms), _row_D(itc.rT, mT)), prob.S, prob.R, prob.A, prob.B)
+    Qt = _qtilde(prob, _row_D(itc.rs, ms), _row_D(itc.rT, mT))
+    fac = _factor(Qt, prob.S, prob.R, prob.A, prob.B)
+    nref = _n_refine(it.x.dtype)
     # predictor (affine scaling)
     aff = _direction(
-        prob, fac, itc, res, (it.rs.s * it.rs.z, it.rs.t * it.rs.v), (it.rT.s * it.rT.z, it.rT.t * it.rT.v)
+        prob, fac, Qt, nref, itc, res, (it.rs.s * it.rs.z, it.rs.t * it.rs.v), (it.rT.s * it.rT.z, it.rT.t * it.rT.v)
     )
     a_aff = jnp.minimum(_max_step(it.rs, aff.rs, ms), _max_step(it.rT, aff.rT, mT))
     trial = _axpy(a_aff, aff, it)
@@ -477,7 +506,7 @@ def _ipm_step(prob, cfg, it, res):
     def target(rw, drw):
         return (rw.s * rw.z + drw.s * drw.z - smu, rw.t * rw.v + drw.t * drw.v - smu)
 
-    d = _direction(prob, fac, itc, res, target(it.rs, aff.rs), target(it.rT, aff.rT))
+    d = _direction(prob, fac, Qt, nref, itc, res, target(it.rs, aff.rs), target(it.rT, aff.rT))
     alpha = jnp.minimum(_max_step(it.rs, d.rs, ms), _max_step(it.rT, d.rT, mT))
     alpha = jnp.minimum(1.0, cfg.tau * alpha)
     return _axpy(alpha, d, it)
