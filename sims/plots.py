@@ -44,7 +44,8 @@ def flight_plots(vm: voxels.VoxelMap, traj: dict, out_dir) -> list[pathlib.Path]
     ax = fig.add_subplot(projection="3d")
     obs = obstacle_points_near(vm, np.concatenate([path, x[:, 0:3]]))
     if len(obs):
-        ax.scatter(obs[:, 0], obs[:, 1], obs[:, 2], s=1, c=obs[:, 2], cmap="Greys", alpha=0.25, label="obstacles (O)")
+        # one mid grey: a colormap on z made the floor (z = 0) white, i.e. invisible
+        ax.scatter(obs[:, 0], obs[:, 1], obs[:, 2], s=2, color="0.45", alpha=0.3, label="obstacles (O)")
     ax.plot(path[:, 0], path[:, 1], path[:, 2], "b.-", ms=2, lw=0.8, label="LPA* path")
     ax.plot(x[:, 0], x[:, 1], x[:, 2], "r-", lw=1.5, label="MJX trajectory")
     ax.scatter(*traj["start"], c="g", s=40, label="start")
