@@ -88,9 +88,13 @@ def pad_window(waypoints, waypoint_mask):
 
 def build_qp(chi0, i, waypoints, waypoint_mask, F, f, plane_mask, r_O, r_O_mask, d_term, psi_f, prev, params):
     """Assemble the LQ problem of one MPC step. Returns (LQProblem, aux dict). See :func:`mpc_step`."""
+    dt = chi0.dtype
+    # the parameters in the state's precision (float32 runs would otherwise scatter float64 into float32)
+    params = jax.tree_util.tree_map(
+        lambda a: jnp.asarray(a, dt) if jnp.issubdtype(jnp.result_type(a), jnp.floating) else a, params
+    )
     g = params.guidance
     N, nu_s = g.horizon, g.nu_s
-    dt = chi0.dtype
     wp, n_valid = pad_window(waypoints, waypoint_mask)
     hold = n_valid <= nu_s + 1  # the path's last waypoint is in the window: hold there
     r_ref = wp[nu_s]
@@ -151,7 +155,7 @@ def build_qp(chi0, i, waypoints, waypoint_mask, F, f, plane_mask, r_O, r_O_mask,
     rows_m = [plane_mask, jnp.ones(2, bool)]
     if g.attitude_constraints:
         Ct, dtilt = cost.tilt_rows(params)
-        rows_C.append(jnp.zeros((Ct.shape[0], NX), dt).at[:, 6:9].set(Ct))
+        rows_C.append(jnp.zeros((Ct.shape[0], NX), dt).at[:, 6:9].set(jnp.asarray(Ct, dt)))
         rows_d.append(dtilt.astype(dt))
         rows_m.append(jnp.ones(Ct.shape[0], bool))
     C1, d1, m1 = jnp.concatenate(rows_C), jnp.concatenate(rows_d), jnp.concatenate(rows_m)
