@@ -45,12 +45,12 @@ os.environ.setdefault("JAX_ENABLE_X64", "1")
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-import scipy.linalg as sla  # noqa: E402
 import scipy.sparse as sp  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 
-from jaxguide import qp  # noqa: E402
+from jaxguide import TACTICAL, qp  # noqa: E402
+from jaxguide.linearization import discretize  # noqa: E402
 
 NX, NU, M, MT, NPL = 14, 4, 76, 24, 64
 OUT = Path(__file__).parent / "results" / "mpc_qp.jsonl"
@@ -65,27 +65,9 @@ def machine() -> str:
     )
 
 
-def system(dt=0.05, pole=2.0):
-    Ac, Bc = np.zeros((NX, NX)), np.zeros((NX, NU))
-    k4 = np.array([pole**4, 4 * pole**3, 6 * pole**2, 4 * pole])
-    for a in range(3):
-        idx = [a, 3 + a, 6 + a, 9 + a]
-        for i in range(3):
-            Ac[idx[i], idx[i + 1]] = 1.0
-        Ac[idx[3], idx] = -k4
-        Bc[idx[3], a] = 1.0
-    Ac[12, 13] = 1.0
-    Ac[13, 12:14] = -np.array([pole**2, 2 * pole])
-    Bc[13, 3] = 1.0
-    Mx = np.zeros((NX + NU, NX + NU))
-    Mx[:NX, :NX], Mx[:NX, NX:] = Ac, Bc
-    E = sla.expm(Mx * dt)
-    return E[:NX, :NX], E[:NX, NX:]
-
-
 def instance(rng, N):
     """One realistic MPC QP (dict of NumPy arrays, LQProblem fields)."""
-    Ad, Bd = system()
+    Ad, Bd = (np.asarray(m) for m in discretize(TACTICAL.guidance))  # ZOH, dT 0.05 s, poles -2
     A, B = np.repeat(Ad[None], N, 0), np.repeat(Bd[None], N, 0)
     c = np.zeros((N, NX))
     x0 = np.zeros(NX)

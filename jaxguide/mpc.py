@@ -228,7 +228,7 @@ def mpc_step(chi0, i, waypoints, waypoint_mask, F, f, plane_mask, r_O, r_O_mask,
         params: :class:`jaxguide.Params`.
         max_iter, tol, adjoint: interior-point settings (see :func:`jaxguide.qp.solve`); tol=None means
             1e-8 in float64 (what closed loops need: z within ~1e-5 of the exact solution in ~14
-            iterations; the exactness tests pass 1e-10) and the solver's float32 default (1e-2).
+            iterations; the exactness tests pass 1e-10) and the solver's float32 default (3e-3).
     Returns:
         :class:`MPCOutput`.
     """

@@ -64,7 +64,8 @@ def _register(cls):
 
 def _full_precision(fn):
     """Trace ``fn`` with full-precision matmuls: on GPUs JAX's default float32 dot is TF32 (~1e-3
-    relative), which stalls the interior point (0% SOLVED on an H100 before this)."""
+    relative), which stalls the interior point (0% SOLVED on an H100 before this).  Applied to
+    :func:`solve` and to the VJP's backward pass, which is traced at differentiation time."""
 
     @functools.wraps(fn)
     def wrapped(*args, **kwargs):
@@ -415,10 +416,8 @@ class _Config(NamedTuple):
 
 
 def _n_refine(dtype):
-    return int(_REFINE[jnp.dtype(dtype) == jnp.float64])
-
-
-_REFINE = {True: 0, False: 1}  # iterative-refinement steps per Newton solve: float64, float32
+    """Iterative-refinement steps per Newton solve: none in float64, one in float32."""
+    return 0 if jnp.dtype(dtype) == jnp.float64 else 1
 
 
 def _dmax(dtype, value):
@@ -527,7 +526,6 @@ def _body(prob, cfg, st):
     return jax.tree_util.tree_map(lambda a, b: jnp.where(finite, a, b), new, stop)
 
 
-@_full_precision
 def _run_while(prob, cfg, it0, ok):
     st = lax.while_loop(
         lambda st: (~st.done) & (st.k < cfg.max_iter), partial(_body, prob, cfg), _init_state(prob, cfg, it0, ok)
@@ -535,7 +533,6 @@ def _run_while(prob, cfg, it0, ok):
     return st.it, st.k, st.conv
 
 
-@_full_precision
 def _run_scan(prob, cfg, it0, ok):
     def body(st, _):
         new = _body(prob, cfg, st)
@@ -749,7 +746,7 @@ def solve(
             tol (1 + max|q, r|) (the rows' ``w - z - v`` relative to 1 + max w) and mean
             complementarity (``s z``, ``t v`` over the unmasked rows, in the objective's units) <=
             tol.  Default 1e-10 in float64 (the complementarity floors near 1e-11 here, where the
-            Riccati products run out of digits), 1e-2 in float32 (about the best float32 reaches
+            Riccati products run out of digits), 3e-3 in float32 (about the best float32 reaches
             on MPC problems; see the tests).
         warm: a previous :class:`QPSolution` (primal and dual start) or any object with ``x``
             ``[N+1, nx]`` and ``u`` ``[N, nu]`` (primal start); None = cold start (rollout of
