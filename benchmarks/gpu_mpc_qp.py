@@ -62,10 +62,10 @@ def main(argv=None):
     from jaxguide import TACTICAL, qp
 
     batches = [1024] if args.quick else [1, 1024, 4096, 16384]
-    for dtype, tol in ((jnp.float32, 3e-3), (jnp.float64, 1e-8)):
-        for B in batches:
+    for dtype, tol in ((jnp.float32, 1e-5), (jnp.float64, 1e-8)):
+        for B, products in ((b, pr) for b in batches for pr in ("fused", "dot")):
             probs = instances(TACTICAL, B, dtype)
-            solve = jax.jit(jax.vmap(lambda p, tol=tol: qp.solve(p, max_iter=40, tol=tol)))
+            solve = jax.jit(jax.vmap(lambda p, tol=tol, pr=products: qp.solve(p, max_iter=40, tol=tol, products=pr)))
             t0 = time.perf_counter()
             sol = solve(probs)
             jax.block_until_ready(sol.x)
@@ -80,7 +80,7 @@ def main(argv=None):
             st = np.asarray(sol.status)
             print(json.dumps({
                 "bench": "gpu_mpc_qp", "case": {"N": TACTICAL.guidance.horizon, "batch": B,
-                                                "dtype": jnp.dtype(dtype).name, "tol": tol},
+                                                "dtype": jnp.dtype(dtype).name, "tol": tol, "products": products},
                 "batch_ms": med * 1e3, "us_per_solve": med / B * 1e6, "solves_per_s": B / med,
                 "iterations_max": int(np.max(np.asarray(sol.iterations))),
                 "iterations_median": float(np.median(np.asarray(sol.iterations))),

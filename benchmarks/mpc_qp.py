@@ -295,7 +295,7 @@ def bench(args):
         }
         for dtype in dtypes:
             dname = jnp.dtype(dtype).name
-            tol = 1e-8 if dtype == jnp.float64 else 3e-3
+            tol = 1e-8 if dtype == jnp.float64 else 1e-5
             f1 = jax.jit(lambda p, tol=tol: qp.solve(p, tol=tol))
             p0 = to_problem(insts[0], dtype, batched=False)
             t0 = time.perf_counter()
@@ -311,7 +311,8 @@ def bench(args):
                     dprox = max(dprox, float(np.abs(primal(sol) - prox[i][: forms[i]["nz"]]).max()))
             ours = 1e3 * statistics.median(ts)
             single_ms[(N, dname)] = ours
-            emit(rows, bench="mpc_qp", case=dict(mode="single", N=N, batch=1, dtype=dname, m=M, mT=MT, tol=tol),
+            emit(rows, bench="mpc_qp", case=dict(mode="single", N=N, batch=1, dtype=dname, m=M, mT=MT, tol=tol,
+                                                 products="fused"),
                  ours_ms=ours, compile_s=compile_s, peers_ms=peer_ms,
                  ratio={k: v / ours for k, v in peer_ms.items()}, max_abs_diff=diff, diff_reference=ref_name,
                  max_abs_diff_vs_proxsuite=dprox if prox else None, n_proxsuite=len(prox),
@@ -319,7 +320,7 @@ def bench(args):
                  passes=float(np.mean(its)), us_per_pass=1e3 * ours / float(np.mean(its)))  # fmt: skip
             for nb in batches:
                 ps = [insts[k % n_inst] if k < n_inst else instance(rng, N) for k in range(nb)]
-                fb = jax.jit(jax.vmap(lambda p, tol=tol: qp.solve(p, tol=tol)))
+                fb = jax.jit(jax.vmap(lambda p, tol=tol: qp.solve(p, tol=tol, products="dot")))
                 P = to_problem(ps, dtype)
                 t0 = time.perf_counter()
                 jax.block_until_ready(fb(P))
@@ -328,7 +329,8 @@ def bench(args):
                 per = 1e3 * t / nb
                 diff = max(float(np.abs(primal(sol, i) - ref[i][: forms[i]["nz"]]).max()) for i in range(n_inst))
                 passes = int(np.max(np.asarray(sol.iterations)))
-                emit(rows, bench="mpc_qp", case=dict(mode="batch", N=N, batch=nb, dtype=dname, m=M, mT=MT, tol=tol),
+                emit(rows, bench="mpc_qp", case=dict(mode="batch", N=N, batch=nb, dtype=dname, m=M, mT=MT, tol=tol,
+                                                     products="dot"),
                      ours_ms=per, compile_s=compile_s, peers_ms=peer_ms,
                      ratio={k: v / per for k, v in peer_ms.items()}, max_abs_diff=diff, passes=passes,
                      passes_mean=float(np.mean(np.asarray(sol.iterations))), us_per_pass=1e3 * per / passes,
@@ -339,19 +341,22 @@ def bench(args):
         for N in Ns:
             for dtype in dtypes:
                 dname = jnp.dtype(dtype).name
-                tol = 1e-8 if dtype == jnp.float64 else 3e-3
-                fb = jax.jit(jax.vmap(lambda p, tol=tol: qp.solve(p, tol=tol)))
+                tol = 1e-8 if dtype == jnp.float64 else 1e-5
                 for nb in [64, 1024, 16384] if not args.quick else [64, 1024]:
                     ps = [instance(rng, N) for _ in range(min(nb, 256))]
                     ps = [ps[k % len(ps)] for k in range(nb)]
                     P = to_problem(ps, dtype)
-                    t0 = time.perf_counter()
-                    jax.block_until_ready(fb(P))
-                    compile_s = time.perf_counter() - t0
-                    t, sol = timeit(fb, P, reps=3)
-                    emit(rows, bench="mpc_qp", case=dict(mode="gpu", N=N, batch=nb, dtype=dname, tol=tol),
-                         ours_ms=1e3 * t / nb, total_ms=1e3 * t, compile_s=compile_s,
-                         passes=int(np.max(np.asarray(sol.iterations))))  # fmt: skip
+                    for products in ("fused", "dot"):
+                        fb = jax.jit(jax.vmap(lambda p, tol=tol, pr=products: qp.solve(p, tol=tol, products=pr)))
+                        t0 = time.perf_counter()
+                        jax.block_until_ready(fb(P))
+                        compile_s = time.perf_counter() - t0
+                        t, sol = timeit(fb, P, reps=3)
+                        emit(rows, bench="mpc_qp",
+                             case=dict(mode="gpu", N=N, batch=nb, dtype=dname, tol=tol, products=products),
+                             ours_ms=1e3 * t / nb, total_ms=1e3 * t, solves_per_s=nb / t, compile_s=compile_s,
+                             passes=int(np.max(np.asarray(sol.iterations))),
+                             solved=float(np.mean(np.asarray(sol.status) & 1)))  # fmt: skip
     if not args.quick:
         tg = {}
         s40 = single_ms.get((40, "float64"))

@@ -211,7 +211,8 @@ def predictions(chi_pred, lam, r_ref, psi_ref, params: Params):
 
 
 def mpc_step(chi0, i, waypoints, waypoint_mask, F, f, plane_mask, r_O, r_O_mask, d_term, psi_f, prev,
-             params: Params, *, max_iter: int = 40, tol=None, adjoint: str = "implicit") -> MPCOutput:
+             params: Params, *, max_iter: int = 40, tol=None, adjoint: str = "implicit",
+             products: str = "fused") -> MPCOutput:
     """One MPC step of (3.43) in world-frame inputs and outputs (error coordinates inside).
 
     Args:
@@ -226,9 +227,10 @@ def mpc_step(chi0, i, waypoints, waypoint_mask, F, f, plane_mask, r_O, r_O_mask,
         psi_f: final yaw from (3.12) on the window (rad).
         prev: the previous call's :class:`MPCOutput` (or :func:`hover_prev`).
         params: :class:`jaxguide.Params`.
-        max_iter, tol, adjoint: interior-point settings (see :func:`jaxguide.qp.solve`); tol=None means
-            1e-8 in float64 (what closed loops need: z within ~1e-5 of the exact solution in ~14
-            iterations; the exactness tests pass 1e-10) and the solver's float32 default (3e-3).
+        max_iter, tol, adjoint, products: interior-point settings (see :func:`jaxguide.qp.solve`);
+            tol=None is the solver's default: 1e-10 in float64 (z within ~5e-8 of the exact solution in ~15
+            iterations on random MPC instances; the exactness tests pass 1e-12, ~16 iterations) and
+            1e-5 in float32 (z within ~2e-3).
     Returns:
         :class:`MPCOutput`.
     """
@@ -237,10 +239,8 @@ def mpc_step(chi0, i, waypoints, waypoint_mask, F, f, plane_mask, r_O, r_O_mask,
     i = jnp.asarray(i, jnp.int32)
     prob, aux = build_qp(chi0, i, waypoints, waypoint_mask, F, f, plane_mask, r_O, r_O_mask, d_term, psi_f,
                          prev, params)
-    if tol is None and chi0.dtype == jnp.float64:
-        tol = 1e-8
     sol = qp.solve(prob, max_iter=max_iter, tol=tol, adjoint=adjoint, infeas_tol=g.infeas_tol,
-                   soft_tol=g.terminal_tol)
+                   soft_tol=g.terminal_tol, products=products)
     r_ref, psi_ref = aux["r_ref"], aux["psi_ref"]
     j = jnp.arange(N + 1)
     xi = jnp.clip(i + j, 0, N)

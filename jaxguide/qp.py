@@ -218,24 +218,59 @@ def _spd_inverse(G):
 # Riccati solver of the equality-constrained LQ Newton system
 
 
+# Products inside the scan bodies.  "fused": broadcast multiplies and sums, which XLA fuses into a
+# few loops per step, where each 14 x 14 dot is a library call (a single N = 40 solve on the 2-core
+# CPU: ~1.5x faster); "dot": matrix products, which batch into efficient batched GEMMs under vmap
+# (~1.3x faster than "fused" at batch 64 there).
+
+
+class _Ops(NamedTuple):
+    mm: Any  # a @ b
+    mtm: Any  # a' @ b
+    mv: Any  # a @ v
+    mtv: Any  # a' @ v
+
+
+_FUSED = _Ops(
+    lambda a, b: jnp.sum(a[:, :, None] * b[None, :, :], axis=1),
+    lambda a, b: jnp.sum(a[:, :, None] * b[:, None, :], axis=0),
+    lambda a, v: jnp.sum(a * v[None, :], axis=1),
+    lambda a, v: jnp.sum(a * v[:, None], axis=0),
+)
+_DOT = _Ops(lambda a, b: a @ b, lambda a, b: a.T @ b, lambda a, v: a @ v, lambda a, v: a.T @ v)
+
+
+def _ops(products):
+    return _FUSED if products == "fused" else _DOT
+
+
 class _Factor(NamedTuple):
     P: Any  # [N+1, nx, nx] cost-to-go Hessians
     K: Any  # [N, nu, nx] feedback gains
     Ginv: Any  # [N, nu, nu] inverse of R + B' P B
 
 
-def _factor(Qt, S, R, A, B):
-    """Backward Riccati factorization for the state weights ``Qt`` (``[N+1, nx, nx]``)."""
+def _factor(Qt, S, R, A, B, ops=_FUSED):
+    """Backward Riccati factorization for the state weights ``Qt`` (``[N+1, nx, nx]``).
+
+    The cost-to-go update is the Joseph form ``[I; K]' [Q S; S' R] [I; K] + (A + B K)' P (A + B K)``,
+    a sum of PSD terms whatever the rounding in K: the textbook ``Q + A'PA - Gux' Guu^-1 Gux``
+    subtracts two ~D-sized terms (D ~ 1e9 on active terminal rows) and in float32 lost definiteness,
+    then overflowed, on 13 of 64 MPC instances.
+    """
 
     def step(P, inp):
         Qj, Sj, Rj, Aj, Bj = inp
-        PA = P @ Aj
-        PB = P @ Bj
-        Guu = Rj + Bj.T @ PB
-        Gux = Sj.T + Bj.T @ PA
+        mm, mtm = ops.mm, ops.mtm
+        PA = mm(P, Aj)
+        PB = mm(P, Bj)
+        Guu = Rj + mtm(Bj, PB)
+        Gux = Sj.T + mtm(Bj, PA)
         Ginv = _spd_inverse(0.5 * (Guu + Guu.T))
-        K = -Ginv @ Gux
-        Pn = Qj + Aj.T @ PA + Gux.T @ K
+        K = -mm(Ginv, Gux)
+        Acl = Aj + mm(Bj, K)
+        SK = mm(Sj, K)
+        Pn = Qj + SK + SK.T + mtm(K, mm(Rj, K)) + mtm(Acl, mm(P, Acl))
         Pn = 0.5 * (Pn + Pn.T)
         return Pn, (Pn, K, Ginv)
 
@@ -244,7 +279,7 @@ def _factor(Qt, S, R, A, B):
     return _Factor(jnp.concatenate([P, PN[None]], 0), K, Ginv)
 
 
-def _lq_solve(fac, A, B, gx, gu, f):
+def _lq_solve(fac, A, B, gx, gu, f, ops=_FUSED):
     """Solve the LQ KKT system with linear terms ``gx [N+1,nx]``, ``gu [N,nu]``.
 
     Solves, for (dx, du, dy)::
@@ -257,10 +292,11 @@ def _lq_solve(fac, A, B, gx, gu, f):
 
     def bwd(p, inp):
         Pn, Aj, Bj, Kj, Gj, gxj, guj, fn = inp
-        b = Pn @ fn + p
-        hu = guj + Bj.T @ b
-        k = -Gj @ hu
-        pj = gxj + Aj.T @ b + Kj.T @ hu
+        mv, mtv = ops.mv, ops.mtv
+        b = mv(Pn, fn) + p
+        hu = guj + mtv(Bj, b)
+        k = -mv(Gj, hu)
+        pj = gxj + mtv(Aj, b) + mtv(Kj, hu)
         return pj, (pj, k)
 
     pN = gx[-1]
@@ -269,8 +305,8 @@ def _lq_solve(fac, A, B, gx, gu, f):
 
     def fwd(dx, inp):
         Kj, kj, Aj, Bj, fn = inp
-        du = Kj @ dx + kj
-        return Aj @ dx + Bj @ du + fn, (dx, du)
+        du = ops.mv(Kj, dx) + kj
+        return ops.mv(Aj, dx) + ops.mv(Bj, du) + fn, (dx, du)
 
     dxN, (dx, du) = lax.scan(fwd, f[0], (fac.K, k, A, B, f[1:]))
     dx = jnp.concatenate([dx, dxN[None]], 0)
@@ -287,13 +323,13 @@ def _lq_residual(Qt, S, R, A, B, gx, gu, f, dx, du, dy):
     return rx, ru, rf
 
 
-def _lq_solve_refined(fac, Qt, S, R, A, B, gx, gu, f, n_refine):
+def _lq_solve_refined(fac, Qt, S, R, A, B, gx, gu, f, n_refine, ops=_FUSED):
     """:func:`_lq_solve` plus ``n_refine`` steps of iterative refinement with the same factorization
     (float32: with D ~ 1e9 on active rows one solve keeps only a few digits)."""
-    dx, du, dy = _lq_solve(fac, A, B, gx, gu, f)
+    dx, du, dy = _lq_solve(fac, A, B, gx, gu, f, ops)
     for _ in range(n_refine):
         rx, ru, rf = _lq_residual(Qt, S, R, A, B, gx, gu, f, dx, du, dy)
-        cx, cu, cy = _lq_solve(fac, A, B, rx, ru, rf)
+        cx, cu, cy = _lq_solve(fac, A, B, rx, ru, rf, ops)
         dx, du, dy = dx + cx, du + cu, dy + cy
     return dx, du, dy
 
@@ -320,7 +356,10 @@ def _CTz(C, z):
 
 def _CDC(C, D):
     if C.ndim == 2:
-        return jnp.einsum("jmi,mk->jik", D[:, :, None] * C[None], C)
+        # one [(N+1) nx, m] x [m, nx] matrix product instead of N+1 batched ones
+        n1, nx = D.shape[0], C.shape[1]
+        W = (D[:, None, :] * C.T[None]).reshape(n1 * nx, -1)
+        return (W @ C).reshape(n1, nx, nx)
     return jnp.einsum("jmi,jm,jmk->jik", C, D, C)
 
 
@@ -356,17 +395,26 @@ def _row_D(rw, mask):
 
 
 def _row_e(rw, mask, rt, rp, rsz, rtv):
-    den, t = _pos(rw.t * rw.z + rw.s * rw.v), _pos(rw.t)
-    g = rw.z * rp - rsz - rw.s * rt - rw.s * rtv / t
-    return mask * (rw.v * g / den + rt + rtv / t), g
+    """Eliminate one row block's (t, s, z, v): ``dz = D C dx + e``; returns (e, g) for :func:`_row_back`.
+
+    Written without dividing by t: on an inactive row t ~ mu / w, and the textbook form's
+    ``rtv / t ~ w`` terms cancel to ulp(w) ~ 1e-12 (w ~ 1e4), which is the size of z there; that
+    noise blocked the steps and floored the complementarity near 1e-11 in float64 (it now reaches
+    1e-14) and near 1e-3 in float32.
+    """
+    den = _pos(rw.t * rw.z + rw.s * rw.v)
+    a = rw.z * rp - rsz
+    b = rw.t * rt + rtv
+    return mask * (rw.v * a + rw.z * b) / den, rw.t * a - rw.s * b
 
 
-def _row_back(rw, mask, Cdx, g, rp, rt, rtv):
-    den, t = _pos(rw.t * rw.z + rw.s * rw.v), _pos(rw.t)
-    dt = mask * rw.t * (rw.z * Cdx + g) / den
-    dz = mask * (rw.z * rw.v * Cdx / den + rw.v * g / den + rt + rtv / t)
+def _row_back(rw, mask, Cdx, e, g, rp, rtv):
+    den = _pos(rw.t * rw.z + rw.s * rw.v)
+    dt = mask * (rw.t * rw.z * Cdx + g) / den
+    dz = mask * (rw.z * rw.v * Cdx / den + e)
     ds = mask * (-rp - Cdx + dt)
-    dv = mask * (-rtv - rw.v * dt) / t
+    # ~ulp(v) absolute where t is tiny (v ~ w there), relative to v where t is not
+    dv = mask * (-rtv - rw.v * dt) / _pos(rw.t)
     return _Rows(dt, ds, dz, dv)
 
 
@@ -375,7 +423,7 @@ def _qtilde(prob, Ds, DT):
     return Qt.at[-1].add(jnp.einsum("mi,m,mk->ik", prob.CT, DT, prob.CT))
 
 
-def _direction(prob, fac, Qt, n_refine, it, res, comp_s, comp_T):
+def _direction(prob, fac, Qt, n_refine, ops, it, res, comp_s, comp_T):
     """Newton direction for complementarity targets ``comp = (rsz, rtv)`` per block."""
     rx, ru, f, (rts, rps), (rtT, rpT) = res
     ms, mT = prob.row_mask, prob.maskT
@@ -383,10 +431,10 @@ def _direction(prob, fac, Qt, n_refine, it, res, comp_s, comp_T):
     eT, gT = _row_e(it.rT, mT, rtT, rpT, *comp_T)
     gx = rx + _CTz(prob.C, es)
     gx = gx.at[-1].add(prob.CT.T @ eT)
-    dx, du, dy = _lq_solve_refined(fac, Qt, prob.S, prob.R, prob.A, prob.B, gx, ru, f, n_refine)
+    dx, du, dy = _lq_solve_refined(fac, Qt, prob.S, prob.R, prob.A, prob.B, gx, ru, f, n_refine, ops)
     Cdxs, CdxT = _stage_Cx(prob, dx)
-    ds_ = _row_back(it.rs, ms, Cdxs, gs, rps, rts, comp_s[1])
-    dT_ = _row_back(it.rT, mT, CdxT, gT, rpT, rtT, comp_T[1])
+    ds_ = _row_back(it.rs, ms, Cdxs, es, gs, rps, comp_s[1])
+    dT_ = _row_back(it.rT, mT, CdxT, eT, gT, rpT, comp_T[1])
     return _Iterate(dx, du, dy, ds_, dT_)
 
 
@@ -413,17 +461,24 @@ class _Config(NamedTuple):
     tau: float
     dmax: float | None = None  # cap of D in the iterations, relative to 1 + max|q, r, w|
     dmax_bwd: float | None = None  # cap of D in the adjoint
+    products: str = "fused"  # see _Ops
 
 
 def _n_refine(dtype):
-    """Iterative-refinement steps per Newton solve: none in float64, one in float32."""
-    return 0 if jnp.dtype(dtype) == jnp.float64 else 1
+    """Iterative-refinement steps per Newton solve (one, in both precisions): with D capped at
+    ``_dmax`` the Newton systems have condition ~1e12 (float64), and one refinement step with the
+    same factorization takes their error from ~1e-4 to ~1e-8 relative; without it the dual residual
+    stalled near 1e-7 on softened terminals (3 of 1024 random QPs, and the 30 m unreachable terminal)."""
+    del dtype
+    return 1
 
 
 def _dmax(dtype, value):
+    """Cap of D relative to 1 + max|q, r, w| (see :func:`_cap_D`): 1e10 stalled the dual residual on
+    softened terminals; 1e6 stalls the complementarity on ordinary instances."""
     if value is not None:
         return value
-    return 1e10 if dtype == jnp.float64 else 1e5
+    return 1e8 if dtype == jnp.float64 else 1e5
 
 
 class _State(NamedTuple):
@@ -449,9 +504,11 @@ def _measures(prob, it, res):
     return rprim, rdual, mu, nrow
 
 
-def _scales(prob):
+def _scales(prob, it):
+    """Scales of the primal and dual residuals: the data's magnitudes, and for the dual residual also
+    the multipliers it sums (y ~ 1e5 on active constraints: its floor is ulp(max|y|), not ulp(1))."""
     sp = 1.0 + _amax(prob.x0, prob.c, prob.row_mask * prob.d, prob.maskT * prob.dT)
-    sd = 1.0 + _amax(prob.q, prob.r)
+    sd = 1.0 + _amax(prob.q, prob.r, it.y, prob.row_mask * it.rs.z, prob.maskT * it.rT.z)
     return sp, sd
 
 
@@ -463,9 +520,8 @@ def _converged(prob, cfg, it):
     """Convergence test; returns (converged, residuals at it)."""
     res = _residuals(prob, it)
     rprim, rdual, mu, nrow = _measures(prob, it, res)
-    sp, sd = _scales(prob)
-    # mean complementarity, not the duality gap nrow * mu: with ~3000 rows a relative gap of 1e-10
-    # would ask each row for ~1e-14, below what the Riccati recursion resolves in float64
+    sp, sd = _scales(prob, it)
+    # mean complementarity (the duality gap over the row count), in the objective's units
     conv = (rprim <= cfg.tol * sp) & (rdual <= cfg.tol * sd) & (mu <= cfg.tol)
     # a NaN/inf anywhere in the iterate reaches one of the three measures
     finite = jnp.isfinite(rprim) & jnp.isfinite(rdual) & jnp.isfinite(mu)
@@ -490,12 +546,12 @@ def _ipm_step(prob, cfg, it, res):
     # cap D (see _cap_D): without it the Riccati products lose all precision near mu ~ 1e-13
     itc = _cap_D(it, _dmax(it.x.dtype, cfg.dmax) * _cap_scale(prob))
     Qt = _qtilde(prob, _row_D(itc.rs, ms), _row_D(itc.rT, mT))
-    fac = _factor(Qt, prob.S, prob.R, prob.A, prob.B)
+    ops = _ops(cfg.products)
+    fac = _factor(Qt, prob.S, prob.R, prob.A, prob.B, ops)
     nref = _n_refine(it.x.dtype)
     # predictor (affine scaling)
-    aff = _direction(
-        prob, fac, Qt, nref, itc, res, (it.rs.s * it.rs.z, it.rs.t * it.rs.v), (it.rT.s * it.rT.z, it.rT.t * it.rT.v)
-    )
+    comp_s, comp_T = (it.rs.s * it.rs.z, it.rs.t * it.rs.v), (it.rT.s * it.rT.z, it.rT.t * it.rT.v)
+    aff = _direction(prob, fac, Qt, nref, ops, itc, res, comp_s, comp_T)
     a_aff = jnp.minimum(_max_step(it.rs, aff.rs, ms), _max_step(it.rT, aff.rT, mT))
     trial = _axpy(a_aff, aff, it)
     mu_aff = (_comp_sum(trial.rs, ms) + _comp_sum(trial.rT, mT)) / nrow
@@ -505,7 +561,7 @@ def _ipm_step(prob, cfg, it, res):
     def target(rw, drw):
         return (rw.s * rw.z + drw.s * drw.z - smu, rw.t * rw.v + drw.t * drw.v - smu)
 
-    d = _direction(prob, fac, Qt, nref, itc, res, target(it.rs, aff.rs), target(it.rT, aff.rT))
+    d = _direction(prob, fac, Qt, nref, ops, itc, res, target(it.rs, aff.rs), target(it.rT, aff.rT))
     alpha = jnp.minimum(_max_step(it.rs, d.rs, ms), _max_step(it.rT, d.rT, mT))
     alpha = jnp.minimum(1.0, cfg.tau * alpha)
     return _axpy(alpha, d, it)
@@ -577,9 +633,10 @@ def _solve_implicit_bwd(cfg, resid, cts):
     # D ~ z^2 / mu reaches 1e18 on active rows at mu ~ 1e-12, which wipes out the Riccati
     # products in float64 (and D C lambda_x multiplies huge by tiny); capping it is a
     # consistent O(1/D_MAX) perturbation of the active constraints (tested against FD).
-    dmax = cfg.dmax_bwd if cfg.dmax_bwd is not None else 1e-2 * _dmax(it.x.dtype, None)
+    dmax = cfg.dmax_bwd if cfg.dmax_bwd is not None else (1e8 if it.x.dtype == jnp.float64 else 1e3)
     it = _cap_D(it, dmax * _cap_scale(prob))
-    fac = _factor(_qtilde(prob, _row_D(it.rs, ms), _row_D(it.rT, mT)), prob.S, prob.R, prob.A, prob.B)
+    ops = _ops(cfg.products)
+    fac = _factor(_qtilde(prob, _row_D(it.rs, ms), _row_D(it.rT, mT)), prob.S, prob.R, prob.A, prob.B, ops)
 
     def row_e(rw, brw, mask):
         # transposed row elimination with b = -bar (b_s, b_v are 0: s and v are internal)
@@ -591,7 +648,7 @@ def _solve_implicit_bwd(cfg, resid, cts):
     eT = row_e(it.rT, bar.rT, mT)
     gx = bar.x + _CTz(prob.C, es)
     gx = gx.at[-1].add(prob.CT.T @ eT)
-    lx, lu, ly = _lq_solve(fac, prob.A, prob.B, gx, bar.u, bar.y)
+    lx, lu, ly = _lq_solve(fac, prob.A, prob.B, gx, bar.u, bar.y, ops)
     Cls, ClT = _stage_Cx(prob, lx)
 
     def row_l(rw, brw, mask, Cl):
@@ -736,6 +793,7 @@ def solve(
     soft_tol: Any = 1e-3,
     warm_floor: float = 1e-2,
     tau: float = 0.995,
+    products: str = "fused",
 ) -> QPSolution:
     """Solve the LQ-MPC QP of the module docstring by a Riccati-based interior-point method.
 
@@ -745,9 +803,8 @@ def solve(
         tol: convergence tolerance: primal residual <= tol (1 + max|x0, c, d|), dual residual <=
             tol (1 + max|q, r|) (the rows' ``w - z - v`` relative to 1 + max w) and mean
             complementarity (``s z``, ``t v`` over the unmasked rows, in the objective's units) <=
-            tol.  Default 1e-10 in float64 (the complementarity floors near 1e-11 here, where the
-            Riccati products run out of digits), 3e-3 in float32 (about the best float32 reaches
-            on MPC problems; see the tests).
+            tol.  Default 1e-10 in float64 (1e-12 is reachable: the MPC tests use it), 1e-5 in
+            float32 (below that, rounding stalls some MPC instances; see the tests).
         warm: a previous :class:`QPSolution` (primal and dual start) or any object with ``x``
             ``[N+1, nx]`` and ``u`` ``[N, nu]`` (primal start); None = cold start (rollout of
             u = 0).  Not differentiated.
@@ -758,6 +815,10 @@ def solve(
         warm_floor: how far a warm start is pushed into the interior (slacks >= floor, duals in
             ``[floor w, (1 - floor) w]``).
         tau: fraction-to-the-boundary factor of the step length.
+        products: how the Riccati recursions multiply their small matrices: "fused" (broadcast
+            multiply-sums that XLA fuses; the fastest single solve on CPU, ~1.5x at N = 40) or
+            "dot" (matrix products; ~1.3x faster than "fused" under ``vmap`` on CPU, where they
+            become batched GEMMs).  Same results to rounding.
 
     Returns:
         :class:`QPSolution`.
@@ -769,6 +830,8 @@ def solve(
     """
     if adjoint not in ("implicit", "unrolled"):
         raise ValueError(f"adjoint must be 'implicit' or 'unrolled', got {adjoint!r}")
+    if products not in ("fused", "dot"):
+        raise ValueError(f"products must be 'fused' or 'dot', got {products!r}")
     if int(max_iter) < 1:
         raise ValueError(f"max_iter must be an integer >= 1, got {max_iter}")
     _check_shapes(prob)
@@ -776,10 +839,10 @@ def solve(
     if not jnp.issubdtype(dtype, jnp.floating):
         raise ValueError(f"LQProblem.Q must be float32 or float64, got {dtype}")
     if tol is None:
-        tol = 1e-10 if dtype == jnp.float64 else 3e-3
+        tol = 1e-10 if dtype == jnp.float64 else 1e-5
     if not tol > 0:
         raise ValueError(f"tol must be > 0, got {tol}")
-    cfg = _Config(int(max_iter), float(tol), float(tau))
+    cfg = _Config(int(max_iter), float(tol), float(tau), products=products)
 
     fl = lambda a: jnp.asarray(a, dtype)
     probf = jax.tree_util.tree_map(fl, prob)

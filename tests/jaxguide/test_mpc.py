@@ -30,7 +30,7 @@ from jaxguide.status import Status
 B = 32  # batch of every jitted call
 N_P = 16  # planes per polytope (padded)
 MAX_ITER = 80
-TOL64 = 1e-10  # mean complementarity <= 1e-10: tight, yet reachable (it floors near 1e-11 in float64)
+TOL64 = 1e-12  # mean complementarity <= 1e-12 (the issue's setting; the solver reaches ~1e-14)
 FAST = "clarabel"
 P0 = TACTICAL
 G0 = P0.guidance
@@ -412,12 +412,10 @@ def test_special_statuses(default_results, default_set):
     assert not int(sp["base"].status) & Status.TERMINAL_SOFTENED
 
 
-@pytest.mark.xfail(strict=True, reason="jaxguide.qp stops on a numerical breakdown after 13 iterations when the "
-                   "terminal waypoint is 30 m out of reach: D reaches ~4e13 on active rows, the Riccati recursion "
-                   "loses definiteness in rounding and overflows (P ~ 1e29); the last finite iterate is accurate "
-                   "(z err 5.5e-7) but reported MAX_ITERATIONS, not SOLVED. The Joseph form keeps P finite but "
-                   "then the dual residual stalls near 1e-3 (tried, not kept)")
 def test_far_terminal_solved_accurately(default_results, default_set):
+    """A terminal waypoint 30 m out of reach: softened, yet solved to the tolerance (this broke down in
+    the Riccati recursion before the Joseph form, and then stalled in the dual residual before the
+    D cap of 1e8 with one refinement step)."""
     o = default_results[1]["far"]
     ez, eJ, viol = compare(o, solve_ref(default_set[1]["far"], FAST))
     print(f"\nfar terminal: status {int(o.status)}, iterations {int(o.iterations)}, z err {ez:.2e}, J err {eJ:.2e}")

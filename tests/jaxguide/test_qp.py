@@ -270,6 +270,15 @@ def test_vmap_equals_loop(batch, batch_sol, solve1):
         assert int(s.status) == int(batch_sol.status[i])
 
 
+def test_products_dot_equals_fused(batch, batch_sol):
+    """The two product forms of the Riccati recursions (a speed choice) give the same solutions."""
+    dot = jax.jit(lambda p: qp.solve(p, products="dot"))
+    for i in range(0, len(batch), 12):
+        s = dot(to_problem(batch[i]))
+        assert np.abs(primal(s) - primal(batch_sol, i)).max() <= 1e-9 * max(1.0, np.abs(primal(s)).max())
+        assert int(s.status) == int(batch_sol.status[i])
+
+
 def test_no_recompile(batch, solve1):
     solve1(to_problem(batch[0]))
     n = TRACES["n"]
@@ -320,6 +329,8 @@ def test_bad_input_raises(batch):
         qp.solve(dataclasses.replace(prob, d=prob.d[:-1]))
     with pytest.raises(ValueError, match="max_iter"):
         qp.solve(prob, max_iter=0)
+    with pytest.raises(ValueError, match="products"):
+        qp.solve(prob, products="blas")
 
 
 # ------------------------------------------------------------------------------------------
