@@ -29,6 +29,16 @@ Iterations run in ``lax.while_loop`` with a fixed maximum; under ``vmap`` conver
 frozen (the batching rule of ``while_loop`` selects on the per-member predicate), so batched
 and unbatched answers agree.
 
+Numerics that decide how far it converges (float64 reaches a mean complementarity of ~1e-14,
+float32 ~1e-6; see the MPC tests):
+
+- the row elimination never divides by the elastic slack t (:func:`_row_e`): on inactive rows
+  t ~ mu / w, and the textbook form's ``r / t ~ w`` terms cancel to ulp(w), the size of z there;
+- the cost-to-go update is the Joseph form (:func:`_factor`), a sum of PSD terms in rounding;
+- D is capped at 1e8 (float64) or 1e5 (float32) times ``1 + max|q, r, w|`` by raising s
+  (:func:`_cap_D`), and the corrector's Newton solve takes one step of iterative refinement with
+  the same factorization, which recovers the accuracy the cap's conditioning (~1e12) costs.
+
 Gradients (``adjoint="implicit"``, the default) come from a ``jax.custom_vjp`` that
 differentiates the KKT conditions at the solution (OptNet style): the transposed KKT system has
 the same structure, so the same row elimination and one Riccati solve give the adjoint, and a
@@ -465,7 +475,7 @@ class _Config(NamedTuple):
 
 
 def _n_refine(dtype):
-    """Iterative-refinement steps per Newton solve (one, in both precisions): with D capped at
+    """Iterative-refinement steps per corrector solve (one, in both precisions): with D capped at
     ``_dmax`` the Newton systems have condition ~1e12 (float64), and one refinement step with the
     same factorization takes their error from ~1e-4 to ~1e-8 relative; without it the dual residual
     stalled near 1e-7 on softened terminals (3 of 1024 random QPs, and the 30 m unreachable terminal)."""
@@ -551,7 +561,8 @@ def _ipm_step(prob, cfg, it, res):
     nref = _n_refine(it.x.dtype)
     # predictor (affine scaling)
     comp_s, comp_T = (it.rs.s * it.rs.z, it.rs.t * it.rs.v), (it.rT.s * it.rT.z, it.rT.t * it.rT.v)
-    aff = _direction(prob, fac, Qt, nref, ops, itc, res, comp_s, comp_T)
+    # the predictor only sets the centring and the second-order term: no refinement needed there
+    aff = _direction(prob, fac, Qt, 0, ops, itc, res, comp_s, comp_T)
     a_aff = jnp.minimum(_max_step(it.rs, aff.rs, ms), _max_step(it.rT, aff.rT, mT))
     trial = _axpy(a_aff, aff, it)
     mu_aff = (_comp_sum(trial.rs, ms) + _comp_sum(trial.rT, mT)) / nrow

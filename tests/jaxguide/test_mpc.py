@@ -377,6 +377,8 @@ def test_random_instances_float64_many(step64):
 @pytest.mark.slow  # its own compilation (~40-90 s on the shared 2-core machine)
 def test_float32(step32, default_set):
     rand, _ = default_set
+    rng = np.random.default_rng(777)  # and the first 64 instances of the slow float64 set
+    rand = rand + [random_instance(rng, i=k % N_T) for k in range(64)]
     r32 = run_batch(step32, [cast(x, np.float32) for x in rand])
     errs = []
     for out, inst in zip(r32, rand, strict=True):
