@@ -62,7 +62,7 @@ def main(argv=None):
     from jaxguide import TACTICAL, qp
 
     batches = [1024] if args.quick else [1, 1024, 4096, 16384]
-    for dtype, tol in ((jnp.float32, 1e-5), (jnp.float64, 1e-8)):
+    for dtype, tol in ((jnp.float32, 1e-4), (jnp.float64, 1e-8)):
         for B, products in ((b, pr) for b in batches for pr in ("fused", "dot")):
             probs = instances(TACTICAL, B, dtype)
             solve = jax.jit(jax.vmap(lambda p, tol=tol, pr=products: qp.solve(p, max_iter=40, tol=tol, products=pr)))

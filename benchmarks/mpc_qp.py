@@ -256,12 +256,13 @@ def bench(args):
     rows = []
     if not args.quick:
         OUT.parent.mkdir(parents=True, exist_ok=True)
-        OUT.write_text("")
+        if not args.append:
+            OUT.write_text("")
         WRITE[0] = True
     rng = np.random.default_rng(0)
     Ns = [20] if args.quick else [20, 40, 80]
     batches = [64] if args.quick else [64, 1024]
-    dtypes = [jnp.float64] if args.quick else [jnp.float64, jnp.float32]
+    dtypes = [jnp.float64] if args.quick else [{"float64": jnp.float64, "float32": jnp.float32}[d] for d in args.dtypes]
     n_inst = 4 if args.quick else args.instances
     peers = ["proxsuite_dense", "osqp", "piqp"] if args.quick else list(PEERS)
     single_ms = {}
@@ -295,7 +296,7 @@ def bench(args):
         }
         for dtype in dtypes:
             dname = jnp.dtype(dtype).name
-            tol = 1e-8 if dtype == jnp.float64 else 1e-5
+            tol = 1e-8 if dtype == jnp.float64 else 1e-4
             f1 = jax.jit(lambda p, tol=tol: qp.solve(p, tol=tol))
             p0 = to_problem(insts[0], dtype, batched=False)
             t0 = time.perf_counter()
@@ -341,7 +342,7 @@ def bench(args):
         for N in Ns:
             for dtype in dtypes:
                 dname = jnp.dtype(dtype).name
-                tol = 1e-8 if dtype == jnp.float64 else 1e-5
+                tol = 1e-8 if dtype == jnp.float64 else 1e-4
                 for nb in [64, 1024, 16384] if not args.quick else [64, 1024]:
                     ps = [instance(rng, N) for _ in range(min(nb, 256))]
                     ps = [ps[k % len(ps)] for k in range(nb)]
@@ -357,7 +358,7 @@ def bench(args):
                              ours_ms=1e3 * t / nb, total_ms=1e3 * t, solves_per_s=nb / t, compile_s=compile_s,
                              passes=int(np.max(np.asarray(sol.iterations))),
                              solved=float(np.mean(np.asarray(sol.status) & 1)))  # fmt: skip
-    if not args.quick:
+    if not args.quick and jnp.float64 in dtypes:
         tg = {}
         s40 = single_ms.get((40, "float64"))
         tg["single_N40_le_1ms"] = dict(value_ms=s40, met=bool(s40 is not None and s40 <= 1.0))
@@ -378,6 +379,8 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="small smoke run (< 60 s), writes nothing")
     ap.add_argument("--instances", type=int, default=10, help="instances per N for the single-solve and peer cases")
+    ap.add_argument("--dtypes", nargs="+", default=["float64", "float32"], choices=["float64", "float32"])
+    ap.add_argument("--append", action="store_true", help="append to the results file instead of replacing it")
     bench(ap.parse_args())
 
 

@@ -230,7 +230,7 @@ def mpc_step(chi0, i, waypoints, waypoint_mask, F, f, plane_mask, r_O, r_O_mask,
         max_iter, tol, adjoint, products: interior-point settings (see :func:`jaxguide.qp.solve`);
             tol=None is the solver's default: 1e-10 in float64 (z within ~5e-8 of the exact solution in ~15
             iterations on random MPC instances; the exactness tests pass 1e-12, ~16 iterations) and
-            1e-5 in float32 (z within ~2e-3).
+            1e-4 in float32 (z within ~5e-3).
     Returns:
         :class:`MPCOutput`.
     """

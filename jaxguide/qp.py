@@ -814,8 +814,9 @@ def solve(
         tol: convergence tolerance: primal residual <= tol (1 + max|x0, c, d|), dual residual <=
             tol (1 + max|q, r|) (the rows' ``w - z - v`` relative to 1 + max w) and mean
             complementarity (``s z``, ``t v`` over the unmasked rows, in the objective's units) <=
-            tol.  Default 1e-10 in float64 (1e-12 is reachable: the MPC tests use it), 1e-5 in
-            float32 (below that, rounding stalls some MPC instances; see the tests).
+            tol.  Default 1e-10 in float64 (1e-12 is reachable: the MPC tests use it), 1e-4 in
+            float32 (at 1e-5, 11 of 256 benchmark QPs at N = 40 stall in rounding, and a batch runs
+            as many iterations as its slowest member).
         warm: a previous :class:`QPSolution` (primal and dual start) or any object with ``x``
             ``[N+1, nx]`` and ``u`` ``[N, nu]`` (primal start); None = cold start (rollout of
             u = 0).  Not differentiated.
@@ -850,7 +851,7 @@ def solve(
     if not jnp.issubdtype(dtype, jnp.floating):
         raise ValueError(f"LQProblem.Q must be float32 or float64, got {dtype}")
     if tol is None:
-        tol = 1e-10 if dtype == jnp.float64 else 1e-5
+        tol = 1e-10 if dtype == jnp.float64 else 1e-4
     if not tol > 0:
         raise ValueError(f"tol must be > 0, got {tol}")
     cfg = _Config(int(max_iter), float(tol), float(tau), products=products)
