@@ -335,7 +335,7 @@ def _lq_residual(Qt, S, R, A, B, gx, gu, f, dx, du, dy):
 
 def _lq_solve_refined(fac, Qt, S, R, A, B, gx, gu, f, n_refine, ops=_FUSED):
     """:func:`_lq_solve` plus ``n_refine`` steps of iterative refinement with the same factorization
-    (float32: with D ~ 1e9 on active rows one solve keeps only a few digits)."""
+    (see ``_N_REFINE``)."""
     dx, du, dy = _lq_solve(fac, A, B, gx, gu, f, ops)
     for _ in range(n_refine):
         rx, ru, rf = _lq_residual(Qt, S, R, A, B, gx, gu, f, dx, du, dy)
@@ -474,13 +474,11 @@ class _Config(NamedTuple):
     products: str = "fused"  # see _Ops
 
 
-def _n_refine(dtype):
-    """Iterative-refinement steps per corrector solve (one, in both precisions): with D capped at
-    ``_dmax`` the Newton systems have condition ~1e12 (float64), and one refinement step with the
-    same factorization takes their error from ~1e-4 to ~1e-8 relative; without it the dual residual
-    stalled near 1e-7 on softened terminals (3 of 1024 random QPs, and the 30 m unreachable terminal)."""
-    del dtype
-    return 1
+#: iterative-refinement steps per corrector solve (both precisions): with D capped at ``_dmax`` the
+#: Newton systems have condition ~1e12 (float64), and one step with the same factorization takes
+#: their error from ~1e-4 to ~1e-8 relative; without it the dual residual stalled near 1e-7 on
+#: softened terminals (3 of 1024 random QPs, and the 30 m unreachable terminal)
+_N_REFINE = 1
 
 
 def _dmax(dtype, value):
@@ -558,7 +556,6 @@ def _ipm_step(prob, cfg, it, res):
     Qt = _qtilde(prob, _row_D(itc.rs, ms), _row_D(itc.rT, mT))
     ops = _ops(cfg.products)
     fac = _factor(Qt, prob.S, prob.R, prob.A, prob.B, ops)
-    nref = _n_refine(it.x.dtype)
     # predictor (affine scaling)
     comp_s, comp_T = (it.rs.s * it.rs.z, it.rs.t * it.rs.v), (it.rT.s * it.rT.z, it.rT.t * it.rT.v)
     # the predictor only sets the centring and the second-order term: no refinement needed there
@@ -572,7 +569,7 @@ def _ipm_step(prob, cfg, it, res):
     def target(rw, drw):
         return (rw.s * rw.z + drw.s * drw.z - smu, rw.t * rw.v + drw.t * drw.v - smu)
 
-    d = _direction(prob, fac, Qt, nref, ops, itc, res, target(it.rs, aff.rs), target(it.rT, aff.rT))
+    d = _direction(prob, fac, Qt, _N_REFINE, ops, itc, res, target(it.rs, aff.rs), target(it.rT, aff.rT))
     alpha = jnp.minimum(_max_step(it.rs, d.rs, ms), _max_step(it.rT, d.rT, mT))
     alpha = jnp.minimum(1.0, cfg.tau * alpha)
     return _axpy(alpha, d, it)
@@ -812,7 +809,7 @@ def solve(
         prob: the problem (one instance; ``vmap`` for batches).  float32 or float64.
         max_iter: maximum interior-point iterations (static; >= 1).
         tol: convergence tolerance: primal residual <= tol (1 + max|x0, c, d|), dual residual <=
-            tol (1 + max|q, r|) (the rows' ``w - z - v`` relative to 1 + max w) and mean
+            tol (1 + max|q, r, y, z|) (the rows' ``w - z - v`` relative to 1 + max w) and mean
             complementarity (``s z``, ``t v`` over the unmasked rows, in the objective's units) <=
             tol.  Default 1e-10 in float64 (1e-12 is reachable: the MPC tests use it), 1e-4 in
             float32 (at 1e-5, 11 of 256 benchmark QPs at N = 40 stall in rounding, and a batch runs
