@@ -3,7 +3,7 @@
 The small public API (``import jaxguide as jg``):
 
 * parameters: ``Params``, ``Vehicle``, ``Guidance``, ``TACTICAL``, ``RECKLESS``, ``preset``, ``validate``,
-  ``clearance``, ``ParameterError``; status bits: ``Status``;
+  ``clearance``, ``ParameterError``; status bits: ``Status`` and the one truth test ``ok(status)``;
 * maps and goals: ``VoxelMap``, ``make_map``, ``distance_transform``, ``ray_cast``, ``partition``,
   ``select_goal``;
 * planning: ``astar``, ``lpastar``, ``LPAStar``, ``DStarLite``, ``PlanningError``;
@@ -27,7 +27,7 @@ from jaxguide.params import (
     preset,
     validate,
 )
-from jaxguide.status import Status
+from jaxguide.status import Status, ok
 
 _LAZY = {
     "VoxelMap": ("jaxguide.voxels", "VoxelMap"),
@@ -78,6 +78,7 @@ __all__ = [
     "clearance",
     "preset",
     "validate",
+    "ok",
     *_LAZY,
 ]
 __version__ = "0.1.0"

@@ -2,6 +2,13 @@
 
 Every result pytree carries one ``int32`` status word.  Bits combine with ``|``; test one
 with ``has(status, Status.SOLVED)`` (works on Python ints and on traced arrays).
+
+The one truth test is :func:`ok`: ``ok(status)`` is True where the result may be used as
+the answer it claims to be -- SOLVED is set and no *failure* bit is.  Every bit is classified
+as either a failure (:data:`FAILURE`, the answer must not be used) or an advisory
+(:data:`ADVISORY`, the answer is usable but the caller may want to know).  Callers should test
+``ok(s)``, never ``has(s, Status.SOLVED)`` alone: SOLVED with PRIMAL_INFEASIBLE, for example,
+means "the elastic relaxation converged but the hard rows are violated".
 """
 
 from __future__ import annotations
@@ -32,6 +39,57 @@ class Status(enum.IntFlag):
     CLAMPED = 1 << 15  #: a rotor command was clamped to the actuator range
     DONE = 1 << 16  #: a rollout member has finished (goal held, diverged or infeasible)
     GOAL_REACHED = 1 << 17  #: ||r - goal|| <= 0.1 m and |v| <= 0.1 m/s was met
+    NONCONVEX = 1 << 18  #: the QP's Hessian is not positive definite on the dynamics' null space
+    BREAKDOWN = 1 << 19  #: a pivot of the Newton factorization was clamped (or the penalty w <= 0)
+    PENALTY_SATURATED = 1 << 20  #: advisory: feasible only after raising the elastic penalty w
+    INVALID_INPUT = 1 << 21  #: an input failed its range/shape check inside jit (a safe answer returned)
+    WARM_START_REJECTED = 1 << 22  #: advisory: a non-finite warm start was replaced by the cold start
+    PATH_BROKEN = 1 << 23  #: path extraction did not reach its end or broke the g-consistency check
+
+
+#: Bits that make a result unusable: ``ok`` is False where any of them is set.
+FAILURE = (
+    Status.MAX_ITERATIONS
+    | Status.PRIMAL_INFEASIBLE
+    | Status.START_OUTSIDE_POLYTOPE
+    | Status.NO_REACHABLE_GOAL
+    | Status.UNREACHABLE
+    | Status.DIVERGED
+    | Status.NONFINITE_INPUT
+    | Status.NONCONVEX
+    | Status.BREAKDOWN
+    | Status.INVALID_INPUT
+    | Status.PATH_BROKEN
+)
+
+#: Bits that inform but do not invalidate a SOLVED result.
+ADVISORY = (
+    Status.TERMINAL_SOFTENED
+    | Status.LIMIT_PREDICTED
+    | Status.FACTOR_CLIPPED
+    | Status.H_TRUNCATED
+    | Status.BELOW_CLEARANCE
+    | Status.START_SNAPPED
+    | Status.MAPPED
+    | Status.CLAMPED
+    | Status.DONE
+    | Status.GOAL_REACHED
+    | Status.PENALTY_SATURATED
+    | Status.WARM_START_REJECTED
+)
+
+
+def ok(status):
+    """The one truth test: SOLVED is set and no :data:`FAILURE` bit is.
+
+    Works on a Python int (returns ``bool``) and on a (traced, batched) int32 array (returns a
+    bool array of the same shape), so ``jnp.where(ok(out.status), ...)`` works inside ``jit``.
+    """
+    good, bad = int(Status.SOLVED), int(FAILURE)
+    if isinstance(status, int):
+        return bool(status & good) and not status & bad
+    s = jnp.asarray(status)
+    return ((s & jnp.int32(good)) != 0) & ((s & jnp.int32(bad)) == 0)
 
 
 def has(status, bit: Status):
@@ -41,8 +99,18 @@ def has(status, bit: Status):
     return (jnp.asarray(status) & jnp.int32(int(bit))) != 0
 
 
+def failures(status: int) -> list[str]:
+    """Names of the failure bits set in a concrete status word (empty when none)."""
+    return [b.name for b in Status if int(status) & int(b) & int(FAILURE)]
+
+
 def describe(status: int) -> str:
     """Human-readable list of the bits set in a concrete status word."""
     status = int(status)
     names = [b.name for b in Status if status & int(b)]
     return "|".join(names) if names else "0"
+
+
+assert int(FAILURE) & int(ADVISORY) == 0 and int(FAILURE | ADVISORY | Status.SOLVED) == sum(int(b) for b in Status), (
+    "every Status bit must be classified as failure or advisory"
+)
