@@ -14,6 +14,9 @@ the QP is always feasible and infeasibility is *reported*):
 
 Stage 0 (the measured state) is checked, not constrained: a start outside the polytope sets
 START_OUTSIDE_POLYTOPE and PRIMAL_INFEASIBLE whatever the QP does.
+
+Inputs are checked in two tiers (:func:`mpc_step`): concrete bad inputs raise :class:`MPCInputError`;
+traced bad inputs set INVALID_INPUT and return a hover command (:func:`invalid_inputs`).
 """
 
 from __future__ import annotations
@@ -33,6 +36,9 @@ from jaxguide.status import Status
 #: tolerance (m) of the start-inside-polytope check
 START_TOL = 1e-6
 N_TERMINAL_ROWS = 24
+#: stand-ins (s, kg) for an invalid dT or m while the QP runs on sanitized data (its answer is discarded)
+_SAFE_DT = 0.05
+_SAFE_M = 1.0
 
 
 @jax.tree_util.register_dataclass
@@ -216,28 +222,58 @@ def mpc_step(chi0, i, waypoints, waypoint_mask, F, f, plane_mask, r_O, r_O_mask,
     """One MPC step of (3.43) in world-frame inputs and outputs (error coordinates inside).
 
     Args:
-        chi0: [14] measured chi = [r, r', r'', r''', psi, psi'] (world frame).
+        chi0: [14] measured chi = [r, r', r'', r''', psi, psi'] (world frame); r''_z > -g (a positive
+            thrust: the map chi -> x of (3.13) is singular at free fall).
         i: int32 step within the current segment k, 0 <= i < n_t (may be traced).
-        waypoints: [nu_s + 2, 3] r_hat_k .. r_hat_{k+nu_s+1} (m); waypoint_mask: [nu_s + 2] bool, a
-            valid prefix (length nu_eff + 2, or nu_eff + 1 at a path's end: hold mode).
+        waypoints: [nu_s + 2, 3] r_hat_k .. r_hat_{k+nu_s+1} (m), consecutive valid ones distinct;
+            waypoint_mask: [nu_s + 2] bool, a non-empty valid prefix (length nu_eff + 2, or nu_eff + 1 at a
+            path's end: hold mode).
         F, f, plane_mask: the collision polytope F r <= f ([n_p, 3], [n_p], [n_p] bool), world frame.
         r_O: [nu_s, 3] nearest obstacle point to r_hat_l for l = k .. k+nu_s-1; r_O_mask: [nu_s] bool
             (a masked segment uses mu13 = 1).
         d_term: distance of r_hat_{k+nu_s} to O (m), for a_hat (3.47a).
         psi_f: final yaw from (3.12) on the window (rad).
         prev: the previous call's :class:`MPCOutput` (or :func:`hover_prev`).
-        params: :class:`jaxguide.Params`.
+        params: :class:`jaxguide.Params` (dT > 0 s and m > 0 kg are checked here too).
         max_iter, tol, adjoint, products: interior-point settings (see :func:`jaxguide.qp.solve`);
             tol=None is the solver's default: 1e-10 in float64 (z within ~5e-8 of the exact solution in ~15
             iterations on random MPC instances; the exactness tests pass 1e-12, ~16 iterations) and
             1e-4 in float32 (z within ~5e-3).
     Returns:
-        :class:`MPCOutput`.
+        :class:`MPCOutput`; use it where ``jaxguide.status.ok(out.status)``.
+
+    Input checks, two tiers.  Shapes are checked at trace time (:class:`MPCInputError`).  The value
+    checks of :func:`check_inputs` (NaN/inf, i in [0, n_t), the waypoint mask a non-empty prefix,
+    distinct consecutive valid waypoints, r''_z > -g, dT > 0, m > 0) run in Python, each one where the
+    arguments it reads are *concrete*, i.e. not a ``jax.core.Tracer``: NumPy arrays and Python numbers,
+    and JAX arrays outside a trace or captured by a closure under ``jit``; a failed check raises
+    :class:`MPCInputError` naming the argument and its allowed range.  The range checks also run as a
+    traced predicate (:func:`invalid_inputs`) on every call: where it holds (only possible for traced
+    inputs), the QP runs on sanitized data (i clipped, r''_z, dT and m replaced by valid stand-ins) and
+    its answer is discarded: the output is a hover command at the measured position (lam = 0,
+    r_ref = chi0[0:3], psi_ref = chi0[12], chi_pred the hover state there, roll = pitch = 0, thrust
+    m g / 4 or 0 where m <= 0) with status INVALID_INPUT (plus NONFINITE_INPUT where the QP saw a
+    NaN/inf elsewhere); no NaN unless chi0's own position or yaw is NaN.
     """
     g = params.guidance
     N = g.horizon
+    check_inputs(chi0, i, waypoints, waypoint_mask, F, f, plane_mask, r_O, r_O_mask, d_term, psi_f, params)
+    # NumPy inputs (e.g. captured by a closure under jit) meet traced indices below: make them JAX arrays
+    chi0, waypoints, waypoint_mask, F, f, plane_mask, r_O, r_O_mask, d_term, psi_f = (
+        jnp.asarray(a) for a in (chi0, waypoints, waypoint_mask, F, f, plane_mask, r_O, r_O_mask, d_term, psi_f))
+    prev, params = jax.tree_util.tree_map(lambda a: jnp.asarray(a) if isinstance(a, np.ndarray | np.generic) else a,
+                                          (prev, params))  # Python numbers stay (weakly typed)
     i = jnp.asarray(i, jnp.int32)
-    prob, aux = build_qp(chi0, i, waypoints, waypoint_mask, F, f, plane_mask, r_O, r_O_mask, d_term, psi_f,
+    dt = chi0.dtype
+    bad = invalid_inputs(chi0, i, waypoints, waypoint_mask, params)
+    invalid = jnp.any(jnp.stack(list(bad.values())))
+    # sanitized data: every branch below stays finite (also its gradient: no NaN * 0 through jnp.where)
+    v0 = params.vehicle
+    params = params.replace(dT=jnp.where(bad["dT"], _SAFE_DT, g.dT), m=jnp.where(bad["m"], _SAFE_M, v0.m))
+    g = params.guidance
+    i = jnp.clip(i, 0, g.n_t - 1)
+    chi0_s = chi0.at[8].set(jnp.where(bad["chi0"], jnp.zeros((), dt), chi0[8]))
+    prob, aux = build_qp(chi0_s, i, waypoints, waypoint_mask, F, f, plane_mask, r_O, r_O_mask, d_term, psi_f,
                          prev, params)
     sol = qp.solve(prob, max_iter=max_iter, tol=tol, adjoint=adjoint, infeas_tol=g.infeas_tol,
                    soft_tol=g.terminal_tol, products=products)
@@ -258,19 +294,62 @@ def mpc_step(chi0, i, waypoints, waypoint_mask, F, f, plane_mask, r_O, r_O_mask,
     status = status | jnp.where(aux["clipped"], jnp.int32(Status.FACTOR_CLIPPED), 0)
     outside = jnp.max(jnp.where(plane_mask, F @ chi0[0:3] - f, -jnp.inf)) > START_TOL
     status = status | jnp.where(outside, jnp.int32(Status.START_OUTSIDE_POLYTOPE | Status.PRIMAL_INFEASIBLE), 0)
+    # invalid input: the hover command at the measured position, and no claim of a solution
+    status_bad = jnp.int32(Status.INVALID_INPUT) | (sol.status & jnp.int32(Status.NONFINITE_INPUT))
+    hover_chi = jnp.zeros((N + 1, NX), dt).at[:, 0:3].set(chi0[0:3]).at[:, 12].set(chi0[12])
+    T_hover = jnp.where(bad["m"], 0.0, v0.m * v0.g / 4.0).astype(thrust.dtype)
+    pick = lambda hover, x: jnp.where(invalid, hover, x)
+    lam = pick(jnp.zeros_like(lam), lam)
     return MPCOutput(
-        lam=lam, chi_pred=chi_pred, roll=roll, pitch=pitch, thrust=thrust, lam0=lam[0], r_ref=r_ref,
-        psi_ref=psi_ref, valid=valid, status=status.astype(jnp.int32), iterations=sol.iterations,
-        objective=sol.objective + aux["J_const"], qp=sol,
+        lam=lam, chi_pred=pick(hover_chi, chi_pred), roll=pick(jnp.zeros_like(roll), roll),
+        pitch=pick(jnp.zeros_like(pitch), pitch), thrust=pick(jnp.full_like(thrust, T_hover), thrust), lam0=lam[0],
+        r_ref=pick(chi0[0:3], r_ref), psi_ref=pick(chi0[12], psi_ref), valid=valid,
+        status=pick(status_bad, status).astype(jnp.int32), iterations=sol.iterations,
+        objective=pick(jnp.zeros((), dt), sol.objective + aux["J_const"]), qp=sol,
     )
 
 
 class MPCInputError(ValueError):
-    """Bad input to :func:`mpc_step` (shape, NaN, out-of-range index)."""
+    """Bad input to :func:`mpc_step` (shape, NaN, out-of-range value); the message names the argument."""
+
+
+def invalid_inputs(chi0, i, waypoints, waypoint_mask, params: Params) -> dict:
+    """The range checks of :func:`check_inputs` as traced predicates (jit- and vmap-safe).
+
+    Returns:
+        dict of bool scalars, True where the input is invalid: "i" (outside [0, n_t)), "waypoint_mask"
+        (empty or not a prefix), "waypoints" (two consecutive valid waypoints exactly equal), "chi0"
+        (r''_z <= -g), "dT" (not > 0), "m" (not > 0).  NaN/inf are left to NONFINITE_INPUT.
+    """
+    g, v = params.guidance, params.vehicle
+    mask = jnp.asarray(waypoint_mask).astype(bool)
+    n = mask.shape[0]
+    nv = jnp.sum(mask.astype(jnp.int32))
+    prefix = jnp.all(mask == (jnp.arange(n) < nv))
+    wp = jnp.asarray(waypoints)
+    same = jnp.all(wp[1:] == wp[:-1], axis=1) & (jnp.arange(1, n) < nv)  # pairs inside the valid prefix
+    return {
+        "i": (i < 0) | (i >= g.n_t),
+        "waypoint_mask": (nv < 1) | ~prefix,
+        "waypoints": jnp.any(same),
+        "chi0": chi0[8] <= -v.g,
+        "dT": ~(jnp.asarray(g.dT) > 0),
+        "m": ~(jnp.asarray(v.m) > 0),
+    }
+
+
+def _concrete(*xs) -> bool:
+    """True where no leaf of xs is a tracer (so its value can be read in Python)."""
+    return not any(isinstance(leaf, jax.core.Tracer) for x in xs for leaf in jax.tree_util.tree_leaves(x))
 
 
 def check_inputs(chi0, i, waypoints, waypoint_mask, F, f, plane_mask, r_O, r_O_mask, d_term, psi_f, params):
-    """Raise :class:`MPCInputError` for concrete bad inputs (shapes, NaN, i range, mask prefix, planes)."""
+    """Raise :class:`MPCInputError` for bad inputs of :func:`mpc_step`.
+
+    Shapes are always checked (they are static); every value check runs where the arguments it reads are
+    concrete (not a ``jax.core.Tracer``) and is skipped for traced ones (:func:`invalid_inputs` covers
+    those inside jit).
+    """
     g = params.guidance
     nu = g.nu_s
 
@@ -289,22 +368,33 @@ def check_inputs(chi0, i, waypoints, waypoint_mask, F, f, plane_mask, r_O, r_O_m
     shape("plane_mask", plane_mask, (np.shape(F)[0],))
     for name, x in (("chi0", chi0), ("waypoints", waypoints), ("F", F), ("f", f), ("d_term", d_term),
                     ("psi_f", psi_f)):
-        if not np.all(np.isfinite(np.asarray(x))):
+        if _concrete(x) and not np.all(np.isfinite(np.asarray(x))):
             raise MPCInputError(f"{name} contains NaN or inf")
-    if not np.all(np.isfinite(np.asarray(r_O)[np.asarray(r_O_mask, bool)])):
+    if _concrete(r_O, r_O_mask) and not np.all(np.isfinite(np.asarray(r_O)[np.asarray(r_O_mask, bool)])):
         raise MPCInputError("r_O contains NaN or inf on a valid segment")
-    if not 0 <= int(i) < g.n_t:
+    if _concrete(i) and not 0 <= int(i) < g.n_t:
         raise MPCInputError(f"i = {int(i)} must lie in [0, n_t) = [0, {g.n_t})")
-    mask = np.asarray(waypoint_mask, bool)
-    nv = int(mask.sum())
-    if nv < 1 or not mask[:nv].all():
-        raise MPCInputError("waypoint_mask must be a non-empty valid prefix")
-    wp = np.asarray(waypoints)[:nv]
-    if nv > 1 and np.any(np.linalg.norm(np.diff(wp, axis=0), axis=1) == 0):
-        raise MPCInputError("two consecutive waypoints are equal (Sect. 3.4.3)")
-    if np.asarray(chi0)[8] <= -params.vehicle.g:
-        raise MPCInputError("chi0 has r''_z <= -g (no positive thrust)")
+    if _concrete(waypoint_mask):
+        mask = np.asarray(waypoint_mask, bool)
+        nv = int(mask.sum())
+        if nv < 1 or not mask[:nv].all():
+            raise MPCInputError(f"waypoint_mask must be a non-empty valid prefix (True^n False^m, n >= 1), got "
+                                f"{mask.astype(int).tolist()}")
+        if _concrete(waypoints):
+            wp = np.asarray(waypoints)[:nv]
+            same = np.flatnonzero(np.all(wp[1:] == wp[:-1], axis=1))
+            if len(same):
+                raise MPCInputError(f"waypoints {same[0]} and {same[0] + 1} are equal: consecutive valid waypoints "
+                                    "must differ (Sect. 3.4.3)")
+    v = params.vehicle
+    if _concrete(chi0, v.g) and not np.asarray(chi0)[8] > -float(v.g):
+        raise MPCInputError(f"chi0[8] = r''_z = {float(np.asarray(chi0)[8])} m/s^2 must be > -g = {-float(v.g)} "
+                            "(a positive thrust)")
+    if _concrete(g.dT) and not np.all(np.asarray(g.dT) > 0):
+        raise MPCInputError(f"params.guidance.dT = {g.dT} s must be > 0")
+    if _concrete(v.m) and not np.all(np.asarray(v.m) > 0):
+        raise MPCInputError(f"params.vehicle.m = {v.m} kg must be > 0")
 
 
-__all__ = ["MPCOutput", "MPCInputError", "build_qp", "check_inputs", "hover_prev", "mpc_step", "pad_window",
-           "predictions"]
+__all__ = ["MPCOutput", "MPCInputError", "build_qp", "check_inputs", "hover_prev", "invalid_inputs", "mpc_step",
+           "pad_window", "predictions"]

@@ -25,7 +25,7 @@ from jaxguide import mpc
 from jaxguide.linearization import discretize
 from jaxguide.params import TACTICAL, Params, validate
 from jaxguide.reference import mpc_numpy as ref
-from jaxguide.status import Status
+from jaxguide.status import Status, describe, ok
 
 B = 32  # batch of every jitted call
 N_P = 16  # planes per polytope (padded)
@@ -334,22 +334,22 @@ PROBLEM_BITS = int(Status.PRIMAL_INFEASIBLE | Status.TERMINAL_SOFTENED | Status.
 def _check_against_reference(outs, insts, solvers):
     errs = []
     active = 0
-    unconverged = 0
+    not_ok = 0
     for out, inst, solver in zip(outs, insts, solvers, strict=True):
         r = solve_ref(inst, solver)
         ez, eJ, viol = compare(out, r)
         errs.append((ez, eJ, viol))
-        if not int(out.status) & Status.SOLVED:
-            print(f"\n  MAX_ITERATIONS instance: z err {ez:.2e}, J err {eJ:.2e}")
+        if not ok(int(out.status)):
+            print(f"\n  not ok ({describe(int(out.status))}): z err {ez:.2e}, J err {eJ:.2e}")
         # an active plane: a polytope row tight (within 1e-7) at some stage of the reference solution
         x = r["x"][int(inst["i"]) + 1:, 0:3] + r["r_ref"]
         pm = inst["plane_mask"]
         active += bool(np.any(x @ inst["F"][pm].T - inst["f"][pm] > -1e-7))
         assert (int(out.status) & PROBLEM_BITS) == (r["status"] & PROBLEM_BITS), (int(out.status), r["status"])
-        unconverged += not int(out.status) & Status.SOLVED
+        not_ok += not ok(int(out.status))
     e = np.array(errs)
-    print(f"\nfloat64 vs reference ({len(insts)} instances, {active} with an active plane, {unconverged} at "
-          f"MAX_ITERATIONS): max z err {e[:, 0].max():.2e}, max J err {e[:, 1].max():.2e}, "
+    print(f"\nfloat64 vs reference ({len(insts)} instances, {active} with an active plane, {not_ok} not "
+          f"ok): max z err {e[:, 0].max():.2e}, max J err {e[:, 1].max():.2e}, "
           f"max violation {e[:, 2].max():.2e}")
     assert e[:, 0].max() <= 1e-6
     assert e[:, 1].max() <= 1e-8
@@ -386,9 +386,9 @@ def test_float32(step32, default_set):
         z_jax = np.concatenate([out.qp.x.ravel(), out.qp.u.ravel()]).astype(float)
         z_ref = np.concatenate([r["x"].ravel(), r["u"].ravel()])
         errs.append(np.max(np.abs(z_jax - z_ref)) / max(1.0, np.max(np.abs(z_ref))))
-    n_solved = sum(bool(int(o.status) & Status.SOLVED) for o in r32)
+    n_ok = sum(ok(int(o.status)) for o in r32)
     print(f"\nfloat32 vs float64 reference: max z err {np.max(errs):.2e}, median {np.median(errs):.2e}, "
-          f"{n_solved}/{len(r32)} SOLVED")
+          f"{n_ok}/{len(r32)} ok")
     assert all(_finite(o) for o in r32)
     assert np.max(errs) <= 1e-2
 
@@ -408,7 +408,7 @@ def test_special_statuses(default_results, default_set):
         r = solve_ref(insts[name], FAST)
         assert r["status"] & Status.TERMINAL_SOFTENED, name
     o = sp["cut"]
-    assert int(o.status) & Status.SOLVED
+    assert ok(int(o.status))  # TERMINAL_SOFTENED is advisory
     ez, eJ, viol = compare(o, solve_ref(insts["cut"], FAST))
     assert ez <= 1e-6 and eJ <= 1e-8 and viol <= 1e-8, (ez, eJ, viol)
     assert not int(sp["base"].status) & Status.TERMINAL_SOFTENED
@@ -421,7 +421,7 @@ def test_far_terminal_solved_accurately(default_results, default_set):
     o = default_results[1]["far"]
     ez, eJ, viol = compare(o, solve_ref(default_set[1]["far"], FAST))
     print(f"\nfar terminal: status {int(o.status)}, iterations {int(o.iterations)}, z err {ez:.2e}, J err {eJ:.2e}")
-    assert int(o.status) & Status.SOLVED
+    assert ok(int(o.status))
     assert ez <= 1e-6 and eJ <= 1e-8 and viol <= 1e-8
 
 
@@ -527,7 +527,9 @@ def _check_grads(grad_fn, inst, solver, wp_index=2, plane=None):
     theta = _theta(inst)
     (val, out), g = grad_fn(theta, inst, c)
     g = jax.device_get(g)
-    assert int(out.status) & Status.SOLVED
+    # converged is what the gradient needs: the grad instance's elastic slack is active (SOLVED |
+    # PRIMAL_INFEASIBLE, slack 0.016 in the reference too), so not ok, and its gradient is the relaxation's
+    assert int(out.status) & Status.SOLVED and not int(out.status) & Status.MAX_ITERATIONS
     if plane is None:  # the most used polytope row at the reference solution
         r = solve_ref(inst, solver)
         x = r["x"][int(inst["i"]) + 1:, 0:3] + r["r_ref"]
@@ -634,3 +636,113 @@ def test_check_inputs_raises():
     rO[0] = np.inf
     with pytest.raises(mpc.MPCInputError, match="r_O"):
         call(r_O=rO, r_O_mask=np.ones(NU_S, bool))
+
+
+# ------------------------------------------------------------------------------------------------
+# input checks of mpc_step itself (issue 14, item 6): MPCInputError on concrete inputs, INVALID_INPUT
+# and a hover command inside jit
+
+
+def _bad_variants(base):
+    """(name, instance) pairs, each invalid in one input, built from a valid non-hold instance."""
+    v = base["params"].vehicle
+    out = []
+    for i in (-1, N_T, N_T + 7):
+        out.append((f"i={i}", dict(base, i=np.int32(i))))
+    out.append(("mask empty", dict(base, waypoint_mask=np.zeros(NU_S + 2, bool))))
+    out.append(("mask not a prefix", dict(base, waypoint_mask=np.array([True, True, False, True, True, True]))))
+    wp = base["waypoints"].copy()
+    wp[3] = wp[2]
+    out.append(("equal waypoints", dict(base, waypoints=wp)))
+    for name, az in (("free fall", -float(v.g)), ("below free fall", -float(v.g) - 3.0)):
+        c = base["chi0"].copy()
+        c[8] = az
+        out.append((name, dict(base, chi0=c)))
+    for name, kw in (("dT=0", dict(dT=np.float64(0.0))), ("dT<0", dict(dT=np.float64(-0.05))),
+                     ("m=0", dict(m=np.float64(0.0))), ("m<0", dict(m=np.float64(-1.3)))):
+        out.append((name, dict(base, params=base["params"].replace(**kw))))
+    return out
+
+
+def _valid_edge_cases(base, hold):
+    """Valid instances next to the invalid ones: repeated waypoints beyond the prefix (as the rollout pads a
+    window), a one-waypoint window (a one-waypoint path), r''_z just above -g, i = n_t - 1."""
+    nv = int(hold["waypoint_mask"].sum())
+    wp = hold["waypoints"].copy()
+    wp[nv:] = wp[nv - 1]
+    one = dict(hold, waypoint_mask=np.arange(NU_S + 2) < 1, waypoints=np.repeat(hold["waypoints"][:1], NU_S + 2, 0))
+    c = base["chi0"].copy()
+    c[8] = -float(base["params"].vehicle.g) + 0.5
+    return [("padded hold window", dict(hold, waypoints=wp)), ("one waypoint", one),
+            ("r''_z = 0.5 - g", dict(base, chi0=c)), ("i = n_t - 1", dict(base, i=np.int32(N_T - 1)))]
+
+
+def test_mpc_step_raises_on_concrete_bad_inputs(default_set):
+    """Concrete (NumPy) inputs: mpc_step raises MPCInputError naming the argument, before any solve (the old
+    step never called check_inputs and solved them, SOLVED)."""
+    base = default_set[1]["base"]
+    expect = {"i=": "i = ", "mask": "waypoint_mask", "equal": "waypoints 2 and 3", "fall": r"chi0\[8\]", "dT": "dT",
+              "m=": "vehicle.m", "m<": "vehicle.m"}
+    variants = _bad_variants(base)
+    assert len(variants) == 12
+    for name, inst in variants:
+        frag = next(v for k, v in expect.items() if k in name)
+        with pytest.raises(mpc.MPCInputError, match=frag):
+            mpc.mpc_step(*(inst[k] for k in KEYS))
+    # the same checks accept the valid edge cases (check_inputs only: no eager solve)
+    for _, inst in _valid_edge_cases(base, default_set[1]["hold"]):
+        mpc.check_inputs(*(inst[k] for k in KEYS if k != "prev"))
+
+
+def test_invalid_inputs_inside_jit_give_hover(step64, default_set, default_results):
+    """Traced inputs (the session's jitted, vmapped step, no new compile): each invalid member gets
+    INVALID_INPUT, not ok, and the hover command (lam = 0, r_ref = chi0[0:3], psi_ref = chi0[12]) with no
+    NaN anywhere (free fall gave NaN roll, pitch and thrust, SOLVED); valid members in the same batch,
+    the edge cases among them, are unaffected."""
+    _, sp = default_set
+    base = sp["base"]
+    bad = _bad_variants(base)
+    good = _valid_edge_cases(base, sp["hold"]) + [("base", base)]
+    outs = run_batch(step64, [x for _, x in bad + good])
+    assert TRACES["f64"] == 1 and step64._cache_size() == 1  # the batch reused the session's compile
+    for (name, inst), o in zip(bad, outs[: len(bad)], strict=True):
+        st = int(o.status)
+        assert st & Status.INVALID_INPUT and not ok(st), (name, describe(st))
+        assert _finite(o), name
+        assert np.all(o.lam == 0) and np.all(o.lam0 == 0), name
+        np.testing.assert_array_equal(o.r_ref, inst["chi0"][0:3], err_msg=name)
+        assert float(o.psi_ref) == float(inst["chi0"][12]), name
+        np.testing.assert_array_equal(o.chi_pred[:, 0:3], np.broadcast_to(inst["chi0"][0:3], (N + 1, 3)))
+        assert np.all(o.roll == 0) and np.all(o.pitch == 0), name
+    for (name, _), o in zip(good, outs[len(bad):], strict=True):
+        st = int(o.status)
+        assert not st & Status.INVALID_INPUT and st & Status.SOLVED and _finite(o), (name, describe(st))
+    # a bad member leaves the others bit-identical; the padding beyond the prefix is ignored
+    for o, ref_o in ((outs[-1], default_results[1]["base"]), (outs[len(bad)], default_results[1]["hold"])):
+        np.testing.assert_array_equal(o.lam, ref_o.lam)
+        assert int(o.status) == int(ref_o.status)
+    assert ok(int(outs[-1].status))
+
+
+def test_mpc_step_traces_over_numpy_closure(default_set):
+    """jit over NumPy arrays captured in a closure traces (it raised TracerArrayConversionError: a NumPy
+    waypoint array indexed by a traced index in pad_window); a concrete bad input captured next to a traced
+    one raises at trace time (each check runs where its arguments are concrete).  Tracing only here (no
+    compile); the slow test below runs it."""
+    inst = default_set[1]["base"]
+    args = [inst[k] for k in KEYS]
+    jax.make_jaxpr(lambda c: mpc.mpc_step(c, *args[1:], max_iter=MAX_ITER, tol=TOL64).lam0)(inst["chi0"])
+    jax.make_jaxpr(lambda: mpc.mpc_step(*args, max_iter=MAX_ITER, tol=TOL64).lam0)()
+    bad = dict(inst, i=np.int32(N_T))
+    with pytest.raises(mpc.MPCInputError, match="i = "):
+        jax.make_jaxpr(lambda c: mpc.mpc_step(c, *(bad[k] for k in KEYS[1:])).lam0)(inst["chi0"])
+
+
+@pytest.mark.slow  # its own (unbatched) compilation
+def test_mpc_step_jit_over_numpy_closure_runs(default_set, default_results):
+    inst = default_set[1]["base"]
+    args = [inst[k] for k in KEYS]
+    out = jax.jit(lambda c: mpc.mpc_step(c, *args[1:], max_iter=MAX_ITER, tol=TOL64))(inst["chi0"])
+    ref_o = default_results[1]["base"]
+    assert int(out.status) == int(ref_o.status)
+    assert np.max(np.abs(np.asarray(out.lam) - ref_o.lam)) <= 1e-10 * max(1.0, np.max(np.abs(ref_o.lam)))
