@@ -28,10 +28,13 @@ n_az n_el planes, under ``stop_gradient``.
 
 Done criteria: a non-finite state, |phi| or |theta| >= pi/2 - eps_att, u1 <= 0 (each sets
 DIVERGED | DONE and the member's plant state and thrust state are frozen with ``jnp.where`` at the last
-good values, so no NaN reaches the carry or the records), primal infeasibility on n_infeas consecutive
-MPC steps (DONE), or the goal held for ``goal_hold`` seconds (DONE).  The goal (the last waypoint) is
-reached when ||r - goal|| <= 0.1 m and ||v|| <= 0.1 m/s (GOAL_REACHED; ``goal_time`` is the first such
-physics step's time).  Rotor commands outside the ctrlrange [0, T_max] are clamped and counted (CLAMPED).
+good values, so no NaN reaches the carry or the records), a controller status that is not ``ok``
+(:func:`jaxguide.status.ok`: PRIMAL_INFEASIBLE, MAX_ITERATIONS, INVALID_INPUT, NONCONVEX, ...) on n_infeas
+consecutive MPC steps (DONE), or the goal held for ``goal_hold`` seconds (DONE).  A single not-ok step is
+applied as the controller returned it (the MPC's elastic solution; its hover command on INVALID_INPUT)
+and counted (``n_not_ok``; ``n_infeas`` counts the PRIMAL_INFEASIBLE ones among them).  The goal (the
+last waypoint) is reached when ||r - goal|| <= 0.1 m and ||v|| <= 0.1 m/s (GOAL_REACHED; ``goal_time`` is
+the first such physics step's time).  Rotor commands outside the ctrlrange [0, T_max] are clamped and counted (CLAMPED).
 
 Signature of the rollout (one member; :func:`batched_rollout` vmaps it)::
 
@@ -60,7 +63,7 @@ import numpy as np
 
 from jaxguide import dynamics, linearization
 from jaxguide.params import ParameterError, Params
-from jaxguide.status import Status
+from jaxguide.status import Status, ok
 from sims import quadcopter as quad
 
 __all__ = [
@@ -357,7 +360,8 @@ class Carry:
         s: int32, MPC steps done; n_phys: int32, physics steps done.
         status: int32, rollout bits (DIVERGED, DONE, GOAL_REACHED, CLAMPED).
         done: bool.
-        infeas_run: int32 consecutive primal-infeasible MPC steps; n_infeas: int32 total.
+        not_ok_run: int32 consecutive MPC steps whose controller status is not ``ok`` (jaxguide.status.ok);
+        n_infeas: int32 total PRIMAL_INFEASIBLE steps; n_not_ok: int32 total not-ok steps (those included).
         n_clamped: int32 physics steps with at least one clamped rotor command.
         goal_time: f, first time (s) the goal criterion held (inf if never).
         thrust: f[4], the last rotor command applied (N, before clamping; hover at time 0).
@@ -374,8 +378,9 @@ class Carry:
     n_phys: Any
     status: Any
     done: Any
-    infeas_run: Any
+    not_ok_run: Any
     n_infeas: Any
+    n_not_ok: Any
     n_clamped: Any
     goal_time: Any
     thrust: Any
@@ -551,8 +556,9 @@ def init_carry(problem: Problem, x0, plant: quad.Plant, controller: Controller =
         n_phys=jnp.int32(0),
         status=jnp.int32(0),
         done=jnp.asarray(False),
-        infeas_run=jnp.int32(0),
+        not_ok_run=jnp.int32(0),
         n_infeas=jnp.int32(0),
+        n_not_ok=jnp.int32(0),
         n_clamped=jnp.int32(0),
         goal_time=z + jnp.inf,
         thrust=jnp.full(4, 0.25, dtype) * (v.m * v.g),
@@ -601,7 +607,8 @@ def _physics_step(problem: Problem, plant: quad.Plant, goal, c: Carry, dtype):
     c = Carry(
         plant=plant_s, delta=delta_s, lam=c.lam, r_ref=c.r_ref, psi_ref=c.psi_ref, psi_f=c.psi_f, ctrl=c.ctrl,
         s=c.s, n_phys=c.n_phys + 1, status=status, done=c.done | diverged | goal_done,
-        infeas_run=c.infeas_run, n_infeas=c.n_infeas, n_clamped=c.n_clamped + any_clamp.astype(jnp.int32),
+        not_ok_run=c.not_ok_run, n_infeas=c.n_infeas, n_not_ok=c.n_not_ok,
+        n_clamped=c.n_clamped + any_clamp.astype(jnp.int32),
         goal_time=goal_time, thrust=T_s,
     )
     tilt = jnp.maximum(jnp.abs(x_s[3]), jnp.abs(x_s[4]))
@@ -633,15 +640,17 @@ def _mpc_step(problem: Problem, plant: quad.Plant, controller: Controller, n_sub
     psi_ref = jnp.where(active, jnp.asarray(psi_ref, dtype), c.psi_ref)
     iters = jnp.asarray(getattr(ctrl, "iterations", 0), jnp.int32)
     ctrl = _tree_where(active, ctrl, c.ctrl)
+    # the one truth test: infeasible, unconverged, invalid-input, nonconvex ... steps all count
+    not_ok = active & ~ok(cstatus)
     infeasible = active & ((cstatus & jnp.int32(int(Status.PRIMAL_INFEASIBLE))) != 0)
-    infeas_run = jnp.where(infeasible, c.infeas_run + 1, jnp.where(active, 0, c.infeas_run))
-    stop = active & (infeas_run >= params.guidance.n_infeas)
+    not_ok_run = jnp.where(not_ok, c.not_ok_run + 1, jnp.where(active, 0, c.not_ok_run))
+    stop = active & (not_ok_run >= params.guidance.n_infeas)
     c = Carry(
         plant=c.plant, delta=c.delta, lam=lam, r_ref=r_ref, psi_ref=psi_ref,
         psi_f=jnp.where(active, inputs.psi_f, c.psi_f), ctrl=ctrl, s=c.s + active.astype(jnp.int32),
         n_phys=c.n_phys, status=c.status | jnp.where(stop, jnp.int32(int(Status.DONE)), 0),
-        done=c.done | stop, infeas_run=infeas_run, n_infeas=c.n_infeas + infeasible.astype(jnp.int32),
-        n_clamped=c.n_clamped, goal_time=c.goal_time, thrust=c.thrust,
+        done=c.done | stop, not_ok_run=not_ok_run, n_infeas=c.n_infeas + infeasible.astype(jnp.int32),
+        n_not_ok=c.n_not_ok + not_ok.astype(jnp.int32), n_clamped=c.n_clamped, goal_time=c.goal_time, thrust=c.thrust,
     )
     start = c
 

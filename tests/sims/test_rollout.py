@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from jaxguide.params import TACTICAL, ParameterError
-from jaxguide.status import Status
+from jaxguide.status import Status, ok
 from jaxguide.voxels import distance_transform_np, make_map
 from sims import quadcopter as quad
 from sims import rollout as ro
@@ -267,29 +267,43 @@ def test_diverging_member_flagged_and_isolated(batch_setup):
     assert np.abs(x2[:, 3:5]).max() < math.pi / 2 - float(P.guidance.eps_att)
 
 
-def _infeasible_init(params):
+def _scripted_init(params):
     return jnp.zeros((), jnp.int32)
 
 
-def _infeasible_step(state, inp):
+#: the scripted controller's status at its calls 0, 1, ...: two invalid-input steps, one ok step (advisory
+#: bits only), two unconverged steps, then primal infeasibility for ever
+_SCRIPT = [Status.INVALID_INPUT] * 2 + [Status.SOLVED | Status.TERMINAL_SOFTENED | Status.LIMIT_PREDICTED] + [
+    Status.SOLVED | Status.MAX_ITERATIONS] * 2 + [Status.SOLVED | Status.PRIMAL_INFEASIBLE]
+
+
+def _scripted_step(state, inp):
     lam, r_ref, psi, _, _ = ro._linear_step(state, inp)
-    return lam, r_ref, psi, jnp.int32(int(Status.PRIMAL_INFEASIBLE)), state + 1
+    st = jnp.asarray([int(b) for b in _SCRIPT], jnp.int32)[jnp.minimum(state, len(_SCRIPT) - 1)]
+    return lam, r_ref, psi, st, state + 1
 
 
-INFEASIBLE = ro.Controller(_infeasible_init, _infeasible_step, "always-infeasible")
+SCRIPTED = ro.Controller(_scripted_init, _scripted_step, "scripted-status")
 
 
-def test_consecutive_infeasibility_ends_member(rigid_plant):
+def test_consecutive_not_ok_steps_end_member(rigid_plant):
+    """n_infeas consecutive MPC steps whose status is not ok (jaxguide.status.ok) end the member: invalid
+    input, MAX_ITERATIONS and PRIMAL_INFEASIBLE all count, an ok step with advisory bits resets the run.
+    (Before, only PRIMAL_INFEASIBLE counted: the member ended two steps later, at step 9.)"""
     pp, L = _pad(GENTLE[:3])
     x0 = ro.initial_state(P, pp, L)
     problem = ro.make_problem(P, pp, L, goal_hold=math.inf)
-    carry = ro.init_carry(problem, x0, rigid_plant, INFEASIBLE)
-    carry, rec = ro.make_chunk(rigid_plant, problem, INFEASIBLE)(carry, 10)
+    carry = ro.init_carry(problem, x0, rigid_plant, SCRIPTED)
+    carry, rec = ro.make_chunk(rigid_plant, problem, SCRIPTED)(carry, 10)
     n = P.guidance.n_infeas
+    assert n == 5
     done = np.asarray(rec.done)
-    assert not done[: n - 1].any() and done[n - 1:].all()
-    assert int(carry.ctrl) == n and int(carry.n_infeas) == n  # the controller was not called once done
+    assert not done[:7].any() and done[7:].all()  # the run: calls 3..7 (the ok call 2 reset it)
+    assert int(carry.ctrl) == 8  # the controller was not called once done
+    assert int(carry.n_not_ok) == 7 and int(carry.n_infeas) == 3
     assert int(carry.status) & int(Status.DONE) and not int(carry.status) & int(Status.DIVERGED)
+    st = np.asarray(rec.ctrl_status)
+    assert [ok(int(x)) for x in st[:8]] == [False, False, True, False, False, False, False, False]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -364,7 +378,7 @@ def test_mpc_gradient_along_wall_matches_fd(kind, request):
         assert abs(float(fd)) > 1e-6
         assert abs(float(g) - float(fd)) <= 1e-3 * abs(float(fd)) + 1e-6, (float(g), float(fd))
     rec = jax.jit(loss)(mu, wl)[1]
-    assert all(int(s) & int(Status.SOLVED) for s in np.asarray(rec.ctrl_status))
+    assert all(ok(int(s)) for s in np.asarray(rec.ctrl_status))
 
 
 @pytest.mark.slow
