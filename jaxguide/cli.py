@@ -47,8 +47,9 @@ def _cmd_fly(args) -> int:
     ms = lambda v: "n/a" if v is None else f"{v:.2f} ms"  # None: --resolve-steps 0
     it = m["mpc_iterations_mean"]
     print(f"MPC: {m['mpc_steps']} steps, {'n/a' if it is None else f'{it:.1f}'} iterations mean, solve median "
-          f"{ms(m['mpc_solve_ms_median'])} (p95 {ms(m['mpc_solve_ms_p95'])}), infeasible steps "
-          f"{m['infeasible_mpc_steps']}; wall {m['wall_time_s']:.1f} s")
+          f"{ms(m['mpc_solve_ms_median'])} (p95 {ms(m['mpc_solve_ms_p95'])}), ok {m['ok_mpc_steps']}, not ok "
+          f"{m['not_ok_mpc_steps']}{''.join(f', {k} {v}' for k, v in m['mpc_failure_bits'].items())}; "
+          f"wall {m['wall_time_s']:.1f} s")
     if fl.out_dir is not None:
         print(f"wrote {fl.out_dir}/trajectory.npz, metrics.json, flight_3d.png, flight_time.png")
     return 0 if m["reached_goal"] and not m["collision"] else 1

@@ -11,7 +11,9 @@ tactical and reckless presets plan differently, issue 8); elsewhere the scenario
 Metrics (SPEC, Simulation): distance to O = exact distance from the position to the nearest O voxel
 centre, sampled at every physics step (time-weighted mean and std); min clearance = distance to the
 nearest O voxel *box*; the goal is reached when ||r - goal|| <= 0.1 m and |v| <= 0.1 m/s (flight time
-= first such time); MPC solve statistics from re-solving the recorded MPC inputs after the flight.
+= first such time); MPC solve statistics from re-solving the recorded MPC inputs after the flight; MPC
+step health by the one truth test :func:`jaxguide.status.ok`: ok and not-ok step counts and the failure
+bits of the not-ok steps by name (``mpc_failure_bits``; ``infeasible_mpc_steps`` counts PRIMAL_INFEASIBLE).
 """
 
 from __future__ import annotations
@@ -33,7 +35,7 @@ from jaxguide import voxels
 from jaxguide.linearization import chi_of_state
 from jaxguide.params import ParameterError, Params, preset, validate
 from jaxguide.planning import lpastar
-from jaxguide.status import Status, describe
+from jaxguide.status import Status, describe, failures, ok
 from sims import quadcopter as quad
 from sims import rollout as ro
 from sims import scenarios
@@ -268,6 +270,19 @@ def _trajectory(rec, plant, wps, start, goal):
     }
 
 
+def mpc_health(ctrl_status) -> dict:
+    """MPC step health from the recorded controller status words: ok / not-ok counts (jaxguide.status.ok)
+    and, for the not-ok steps, how many carry each failure bit (by name)."""
+    st = [int(s) for s in np.asarray(ctrl_status).ravel()]
+    bits: dict[str, int] = {}
+    for s in st:
+        # a word without SOLVED and without a failure bit is not ok either: count it by that name
+        for name in failures(s) or ([] if ok(s) else ["NOT_SOLVED"]):
+            bits[name] = bits.get(name, 0) + 1
+    n_ok = sum(ok(s) for s in st)
+    return {"ok_mpc_steps": n_ok, "not_ok_mpc_steps": len(st) - n_ok, "mpc_failure_bits": dict(sorted(bits.items()))}
+
+
 def _metrics(traj, rec, vm, params, carry, wall, path):
     x, T, t = traj["x"], traj["thrust"], traj["t"]
     h = float(traj["h"])
@@ -278,6 +293,7 @@ def _metrics(traj, rec, vm, params, carry, wall, path):
     status = int(np.asarray(carry.status))
     flown = float(np.linalg.norm(np.diff(np.concatenate([x[:1, 0:3], r]), axis=0), axis=1).sum())
     v = params.vehicle
+    health = mpc_health(rec["ctrl_status"])
     return {
         "reached_goal": bool(np.isfinite(goal_time)),
         "flight_time_s": goal_time if np.isfinite(goal_time) else None,
@@ -301,7 +317,8 @@ def _metrics(traj, rec, vm, params, carry, wall, path):
         "rotor_thrust_max_N": float(T.max()),
         "rotor_thrust_range_allowed_N": [float(v.T_min), float(v.T_max)],
         "clamped_physics_steps": int(np.asarray(carry.n_clamped)),
-        "infeasible_mpc_steps": int(np.asarray(carry.n_infeas)),
+        "infeasible_mpc_steps": int(np.asarray(carry.n_infeas)),  # PRIMAL_INFEASIBLE steps
+        **health,  # ok_mpc_steps, not_ok_mpc_steps, mpc_failure_bits
         "mpc_steps": int(len(rec["t"])),
         "physics_steps": int(len(t)),
         "physics_step_s": h,

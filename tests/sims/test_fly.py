@@ -7,6 +7,8 @@ import sys
 import numpy as np
 import pytest
 
+from jaxguide.status import Status as S
+from jaxguide.status import ok
 from sims import fly as flymod
 from sims import scenarios
 
@@ -55,6 +57,22 @@ def test_metrics_match_trajectory(small_flight):
     goal = tr["goal"]
     reach = (np.linalg.norm(r - goal, axis=1) <= 0.1) & (np.linalg.norm(x[:, 6:9], axis=1) <= 0.1)
     np.testing.assert_allclose(m["flight_time_s"], tr["t"][np.argmax(reach)], atol=1e-9)
+    # MPC step health by the one truth test, recomputed from the recorded status words
+    st = tr["mpc_status"]
+    n_ok = sum(ok(int(x)) for x in st)
+    assert (m["ok_mpc_steps"], m["not_ok_mpc_steps"]) == (n_ok, len(st) - n_ok) and len(st) == m["mpc_steps"]
+    assert sum(m["mpc_failure_bits"].values()) >= m["not_ok_mpc_steps"]
+    assert m["mpc_failure_bits"].get("PRIMAL_INFEASIBLE", 0) == m["infeasible_mpc_steps"]
+
+
+def test_mpc_health_counts_by_ok():
+    """ok / not-ok MPC steps by jaxguide.status.ok (advisory bits are ok; SOLVED | PRIMAL_INFEASIBLE is not),
+    failure bits by name; a word without SOLVED and without a failure bit counts as NOT_SOLVED."""
+    words = [S.SOLVED, S.SOLVED | S.TERMINAL_SOFTENED | S.LIMIT_PREDICTED, S.SOLVED | S.PRIMAL_INFEASIBLE,
+             S.INVALID_INPUT, 0, S.SOLVED | S.MAX_ITERATIONS | S.PRIMAL_INFEASIBLE]
+    h = flymod.mpc_health(np.array([int(w) for w in words], np.int32))
+    assert h == {"ok_mpc_steps": 2, "not_ok_mpc_steps": 4,
+                 "mpc_failure_bits": {"INVALID_INPUT": 1, "MAX_ITERATIONS": 1, "NOT_SOLVED": 1, "PRIMAL_INFEASIBLE": 2}}
 
 
 @pytest.mark.parametrize(
