@@ -39,6 +39,9 @@ N_TERMINAL_ROWS = 24
 #: stand-ins (s, kg) for an invalid dT or m while the QP runs on sanitized data (its answer is discarded)
 _SAFE_DT = 0.05
 _SAFE_M = 1.0
+#: dT and m must be at least this (float32's smallest normal number): XLA flushes subnormals to zero, so a
+#: subnormal "positive" value would be positive to NumPy and zero inside jit; the two tiers must agree
+_TINY = float(np.finfo(np.float32).tiny)
 
 
 @jax.tree_util.register_dataclass
@@ -319,7 +322,8 @@ def invalid_inputs(chi0, i, waypoints, waypoint_mask, params: Params) -> dict:
     Returns:
         dict of bool scalars, True where the input is invalid: "i" (outside [0, n_t)), "waypoint_mask"
         (empty or not a prefix), "waypoints" (two consecutive valid waypoints exactly equal), "chi0"
-        (r''_z <= -g), "dT" (not > 0), "m" (not > 0).  NaN/inf are left to NONFINITE_INPUT.
+        (r''_z <= -g), "dT" and "m" (not > 0, or subnormal: below :data:`_TINY`, NaN included).  NaN/inf
+        in chi0 and the waypoints are left to NONFINITE_INPUT.
     """
     g, v = params.guidance, params.vehicle
     mask = jnp.asarray(waypoint_mask).astype(bool)
@@ -333,8 +337,8 @@ def invalid_inputs(chi0, i, waypoints, waypoint_mask, params: Params) -> dict:
         "waypoint_mask": (nv < 1) | ~prefix,
         "waypoints": jnp.any(same),
         "chi0": chi0[8] <= -v.g,
-        "dT": ~(jnp.asarray(g.dT) > 0),
-        "m": ~(jnp.asarray(v.m) > 0),
+        "dT": ~(jnp.asarray(g.dT) >= _TINY),
+        "m": ~(jnp.asarray(v.m) >= _TINY),
     }
 
 
@@ -390,10 +394,10 @@ def check_inputs(chi0, i, waypoints, waypoint_mask, F, f, plane_mask, r_O, r_O_m
     if _concrete(chi0, v.g) and not np.asarray(chi0)[8] > -float(v.g):
         raise MPCInputError(f"chi0[8] = r''_z = {float(np.asarray(chi0)[8])} m/s^2 must be > -g = {-float(v.g)} "
                             "(a positive thrust)")
-    if _concrete(g.dT) and not np.all(np.asarray(g.dT) > 0):
-        raise MPCInputError(f"params.guidance.dT = {g.dT} s must be > 0")
-    if _concrete(v.m) and not np.all(np.asarray(v.m) > 0):
-        raise MPCInputError(f"params.vehicle.m = {v.m} kg must be > 0")
+    if _concrete(g.dT) and not np.all(np.asarray(g.dT) >= _TINY):
+        raise MPCInputError(f"params.guidance.dT = {g.dT} s must be > 0 (a normal float, >= {_TINY:.3g})")
+    if _concrete(v.m) and not np.all(np.asarray(v.m) >= _TINY):
+        raise MPCInputError(f"params.vehicle.m = {v.m} kg must be > 0 (a normal float, >= {_TINY:.3g})")
 
 
 __all__ = ["MPCOutput", "MPCInputError", "build_qp", "check_inputs", "hover_prev", "invalid_inputs", "mpc_step",

@@ -20,6 +20,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from jaxguide import mpc
 from jaxguide.linearization import discretize
@@ -659,6 +661,7 @@ def _bad_variants(base):
         c[8] = az
         out.append((name, dict(base, chi0=c)))
     for name, kw in (("dT=0", dict(dT=np.float64(0.0))), ("dT<0", dict(dT=np.float64(-0.05))),
+                     ("dT subnormal", dict(dT=np.float64(5e-324))),  # zero to XLA (flush to zero)
                      ("m=0", dict(m=np.float64(0.0))), ("m<0", dict(m=np.float64(-1.3)))):
         out.append((name, dict(base, params=base["params"].replace(**kw))))
     return out
@@ -684,7 +687,7 @@ def test_mpc_step_raises_on_concrete_bad_inputs(default_set):
     expect = {"i=": "i = ", "mask": "waypoint_mask", "equal": "waypoints 2 and 3", "fall": r"chi0\[8\]", "dT": "dT",
               "m=": "vehicle.m", "m<": "vehicle.m"}
     variants = _bad_variants(base)
-    assert len(variants) == 12
+    assert len(variants) == 13
     for name, inst in variants:
         frag = next(v for k, v in expect.items() if k in name)
         with pytest.raises(mpc.MPCInputError, match=frag):
@@ -746,3 +749,37 @@ def test_mpc_step_jit_over_numpy_closure_runs(default_set, default_results):
     ref_o = default_results[1]["base"]
     assert int(out.status) == int(ref_o.status)
     assert np.max(np.abs(np.asarray(out.lam) - ref_o.lam)) <= 1e-10 * max(1.0, np.max(np.abs(ref_o.lam)))
+
+
+_G = float(P0.vehicle.g)
+_BASE = random_instance(np.random.default_rng(11), i=0, hold=False)  # module level: hypothesis re-runs the body
+
+
+@settings(max_examples=80, deadline=None)
+@given(i=st.integers(-3, N_T + 3), mask=st.lists(st.booleans(), min_size=NU_S + 2, max_size=NU_S + 2),
+       ties=st.lists(st.integers(0, NU_S), max_size=2),
+       az=st.sampled_from([-_G - 1.0, -_G, float(np.nextafter(-_G, 0.0)), -_G + 1e-3, 0.0, 3.0]),
+       dT=st.sampled_from([-0.05, 0.0, 5e-324, 1e-3, 0.05, float("nan")]),
+       m=st.sampled_from([-1.3, 0.0, 5e-324, 1.3, float("nan")]))
+def test_traced_predicate_agrees_with_check_inputs(i, mask, ties, az, dT, m):
+    """The two tiers agree: invalid_inputs (what jit sees) holds exactly where check_inputs raises, on
+    adversarial inputs (exact ties of consecutive waypoints in and beyond the valid prefix, r''_z at and one
+    ulp above -g, dT and m at 0, at the smallest subnormal and NaN); the message names that argument."""
+    inst = dict(_BASE, i=np.int32(i), waypoint_mask=np.array(mask))
+    wp = _BASE["waypoints"].copy()
+    for t in ties:
+        wp[t + 1] = wp[t]
+    c = _BASE["chi0"].copy()
+    c[8] = az
+    inst.update(waypoints=wp, chi0=c, params=_BASE["params"].replace(dT=np.float64(dT), m=np.float64(m)))
+    bad = {k: bool(v) for k, v in mpc.invalid_inputs(c, jnp.int32(i), wp, np.array(mask), inst["params"]).items()}
+    try:
+        mpc.check_inputs(*(inst[k] for k in KEYS if k != "prev"))
+        raised = None
+    except mpc.MPCInputError as e:
+        raised = str(e)
+    assert (raised is not None) == any(bad.values()), (raised, bad)
+    if raised is not None:  # check_inputs reports the first failed check, in this order
+        first = next(k for k in ("i", "waypoint_mask", "waypoints", "chi0", "dT", "m") if bad[k])
+        assert {"i": "i = ", "waypoint_mask": "waypoint_mask", "waypoints": "waypoints", "chi0": "chi0[8]",
+                "dT": "dT", "m": "vehicle.m"}[first] in raised, (first, raised)
