@@ -60,6 +60,7 @@ def main(argv=None):
         return 0
     jax.config.update("jax_enable_x64", True)
     from jaxguide import TACTICAL, qp
+    from jaxguide.status import ok
 
     batches = [1024] if args.quick else [1, 1024, 4096, 16384]
     for dtype, tol in ((jnp.float32, 1e-4), (jnp.float64, 1e-8)):
@@ -84,7 +85,8 @@ def main(argv=None):
                 "batch_ms": med * 1e3, "us_per_solve": med / B * 1e6, "solves_per_s": B / med,
                 "iterations_max": int(np.max(np.asarray(sol.iterations))),
                 "iterations_median": float(np.median(np.asarray(sol.iterations))),
-                "solved_fraction": float(np.mean((st & 1) != 0)),
+                "solved_fraction": float(np.mean((st & 1) != 0)),  # the SOLVED bit (kept for old results)
+                "ok_fraction": float(np.mean(np.asarray(ok(st)))),  # jaxguide.status.ok: the usable share
                 "finite": bool(np.all(np.isfinite(np.asarray(sol.x)))), "compile_s": compile_s,
                 "machine": f"{dev.device_kind}, jax {jax.__version__}",
             }), flush=True)

@@ -51,6 +51,7 @@ jax.config.update("jax_enable_x64", True)
 
 from jaxguide import TACTICAL, qp  # noqa: E402
 from jaxguide.linearization import discretize  # noqa: E402
+from jaxguide.status import ok  # noqa: E402
 
 NX, NU, M, MT, NPL = 14, 4, 76, 24, 64
 OUT = Path(__file__).parent / "results" / "mpc_qp.jsonl"
@@ -335,7 +336,8 @@ def bench(args):
                      ours_ms=per, compile_s=compile_s, peers_ms=peer_ms,
                      ratio={k: v / per for k, v in peer_ms.items()}, max_abs_diff=diff, passes=passes,
                      passes_mean=float(np.mean(np.asarray(sol.iterations))), us_per_pass=1e3 * per / passes,
-                     solved=float(np.mean(np.asarray(sol.status) & 1)))  # fmt: skip
+                     solved=float(np.mean(np.asarray(sol.status) & 1)),  # the SOLVED bit (kept for old results)
+                     ok_fraction=float(np.mean(np.asarray(ok(sol.status)))))  # fmt: skip
                 if nb == 1024:
                     single_ms[(N, dname, "b1024")] = per
     if jax.devices()[0].platform == "gpu":
@@ -357,7 +359,8 @@ def bench(args):
                              case=dict(mode="gpu", N=N, batch=nb, dtype=dname, tol=tol, products=products),
                              ours_ms=1e3 * t / nb, total_ms=1e3 * t, solves_per_s=nb / t, compile_s=compile_s,
                              passes=int(np.max(np.asarray(sol.iterations))),
-                             solved=float(np.mean(np.asarray(sol.status) & 1)))  # fmt: skip
+                             solved=float(np.mean(np.asarray(sol.status) & 1)),  # the SOLVED bit (kept for old results)
+                             ok_fraction=float(np.mean(np.asarray(ok(sol.status)))))  # fmt: skip
     if not args.quick and jnp.float64 in dtypes:
         tg = {}
         s40 = single_ms.get((40, "float64"))

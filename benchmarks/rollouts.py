@@ -45,6 +45,7 @@ import numpy as np  # noqa: E402
 from mujoco import mjx  # noqa: E402
 
 from jaxguide.params import TACTICAL  # noqa: E402
+from jaxguide.status import ok  # noqa: E402
 from sims import quadcopter as quad  # noqa: E402
 from sims import rollout as ro  # noqa: E402
 
@@ -107,7 +108,8 @@ def raw_mjx(plant, X0, n_steps):
 
 
 def mpc_solve(params, path, X0, plant, reps=3):
-    """(compile_s, median_s, median and max iterations): one batched MPC step from hover at s = 0.
+    """(compile_s, median_s, median and max iterations, timed runs, ok fraction): one batched MPC step from
+    hover at s = 0 (the ok fraction by jaxguide.status.ok over the batch).
 
     Under ``vmap`` the interior-point ``while_loop`` runs until its slowest member converges, so the
     batch's time follows the max iteration count, which is reported next to the median.
@@ -123,15 +125,16 @@ def mpc_solve(params, path, X0, plant, reps=3):
         chi0 = linearization.chi_of_state(xa, v)
         inp, _, _ = ro.mpc_arguments(problem, chi0, jnp.int32(0), x[5])
         out = mpc.mpc_step(*inp[:11], prev, params, max_iter=60)
-        return out.lam0, out.iterations
+        return out.lam0, out.iterations, out.status
 
     c, t, out, n = timed(jax.vmap(one), X0, reps=reps)
     iters = np.asarray(out[1])
-    return c, t, float(np.median(iters)), int(iters.max()), n
+    return c, t, float(np.median(iters)), int(iters.max()), n, float(np.mean(np.asarray(ok(out[2]))))
 
 
 def closed_loop(params, path, X0, plant, controller, n_mpc, reps=2):
-    """(compile_s, median_s, median MPC iterations per member and step, mean over steps of the batch max).
+    """(compile_s, median_s, median MPC iterations per member and step, mean over steps of the batch max,
+    timed runs, fraction of member-steps whose controller status is ok (jaxguide.status.ok)).
 
     The batch max per MPC step is what the vmapped interior-point loop runs for.
     """
@@ -144,7 +147,8 @@ def closed_loop(params, path, X0, plant, controller, n_mpc, reps=2):
     # that only the carry reads (the closed loop then ran faster than the raw MJX step)
     c, t, (_, rec), n = timed(lambda pl, pr, ca: chunk(pl, pr, ca, n_mpc), plant, problem, carry, reps=reps)
     it = np.asarray(rec.ctrl_iterations)  # [B, n_mpc]
-    return c, t, float(np.median(it)), float(it.max(axis=0).mean()), n
+    ok_frac = float(np.mean(np.asarray(ok(rec.ctrl_status))))
+    return c, t, float(np.median(it)), float(it.max(axis=0).mean()), n, ok_frac
 
 
 def wall_world(dtype):
@@ -248,7 +252,7 @@ def main(argv=None):
             res[name] = (n_mpc,) + closed_loop(params, path, X0, plant, ctrl, n_mpc, reps=reps)
         t_lin = res["linear"][2] / res["linear"][0] if "linear" in res else float("nan")  # per MPC interval
         for name, _ in run_ctrl:
-            n_mpc, c_cl, t_cl, it_med, it_max, reps = res[name]
+            n_mpc, c_cl, t_cl, it_med, it_max, reps, ok_loop = res[name]
             t_int = t_cl / n_mpc  # closed loop, per MPC interval (n_sub physics steps)
             case = {"batch": B, "controller": name, "dtype": args.dtype, "n_sub": n_sub, "n_mpc": n_mpc,
                     "reps": reps, "mjx_raw_steps": n_raw_steps, "mjx_raw_reps": n_raw, "polytope": "box",
@@ -262,11 +266,13 @@ def main(argv=None):
                 "steps_per_s": B * n_sub / t_int,
                 "mjx_raw_steps_per_s": B * n_sub / t_raw,
                 "compile_s": {"closed_loop": c_cl, "mjx_raw": c_raw},
+                "ok_fraction": {"in_loop": ok_loop},  # controller steps with jaxguide.status.ok
                 "machine": mach,
             }
             if name == "mpc":
                 m_reps = 2 if large else 3
-                c_m, t_m, iters, iters_max, m_n = mpc_solve(params, path, X0, plant, reps=m_reps)
+                c_m, t_m, iters, iters_max, m_n, ok_sep = mpc_solve(params, path, X0, plant, reps=m_reps)
+                line["ok_fraction"]["separate"] = ok_sep
                 case["mpc_solve_reps"] = m_n
                 implied = t_m + n_sub * t_mjx
                 line["peers_ms"]["mpc_solve"] = 1e3 * t_m
