@@ -162,6 +162,8 @@ class Controller(NamedTuple):
 
     ``init(params) -> ctrl_state``;
     ``step(ctrl_state, inputs: MPCInputs) -> (lam0 f[4], r_ref f[3], psi_ref f, status int32, new_ctrl_state)``.
+    The rollout tests ``status`` with :func:`jaxguide.status.ok`: a usable step must carry SOLVED and no failure
+    bit (a word of 0 counts as not ok).
     """
 
     init: Callable
