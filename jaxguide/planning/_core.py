@@ -17,7 +17,8 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
+from numba import njit, types
+from numba.typed import Dict
 
 from jaxguide.params import ParameterError, Params, clearance
 from jaxguide.planning.graph import neighbour_offsets
@@ -55,6 +56,19 @@ class UnreachableGoalError(PlanningError):
     """No path connects the start to the goal on the graph (``status`` has Status.UNREACHABLE)."""
 
     def __init__(self, msg: str, status: int = int(Status.UNREACHABLE)):
+        super().__init__(msg)
+        self.status = status
+
+
+class PathExtractionError(PlanningError):
+    """The search state does not yield a valid path (``status`` has Status.PATH_BROKEN).
+
+    Raised when backtracking from the goal (LPA*) or descending from the start (D* Lite) cannot
+    follow g-consistent steps g(p) + c(p, v) = g(v) to its end: the planner's state is stale or
+    corrupted, so no path is returned rather than a wrong one.
+    """
+
+    def __init__(self, msg: str, status: int = int(Status.PATH_BROKEN)):
         super().__init__(msg)
         self.status = status
 
@@ -379,6 +393,37 @@ def heap_set(heap, pos, k1, k2, hn, node, a, b):
     heap_sift_down(heap, pos, k1, k2, pos[node], hn[0])
 
 
+#: Relative tolerance within which the incremental planners' stop tests treat two k1 keys as tied.
+#: Along a path at the kappa minimum the heuristic is exact and k1 of the nodes on it equals the
+#: goal's (start's) k1 analytically; the two are sums of different terms, so in float64 they may
+#: differ by a few ulps per step.  1e-9 covers paths of millions of steps and only ever costs extra
+#: expansions (see :func:`key_not_above`).
+KEY_RTOL = 1e-9
+
+
+@njit(cache=True, inline="always")
+def key_not_above(a1, a2, b1, b2):
+    """Whether key (a1, a2) <= (b1, b2), with k1 values within KEY_RTOL * max(1, |b1|) counted as tied.
+
+    The stop tests of LPA* and D* Lite run the loop while the queue's top key is not above the
+    goal's (start's) key; the heap keeps its exact order.  Two kinds of ties must keep it running
+    (issue 13):
+
+    * k1 equal analytically but one ulp above the goal's (paths at the kappa minimum, where h is
+      exact): the k2 tie-break must decide, as in exact arithmetic, or the loop stops with a stale g;
+    * both keys equal exactly, which zero-cost edges allow (mu8 = 0: kappa = 0 at the kappa
+      minimum): a node on a zero-cost plateau with a stale g equal to the goal's has the goal's key
+      and must be expanded too.  With mu8 > 0 only the goal itself has h = 0, and it is queued only
+      while inconsistent, when the loop goes on anyway.
+
+    The test is true whenever the exact test "(a1, a2) < (b1, b2)" is, so the loop only runs longer;
+    it still ends, at the latest when the queue is empty.
+    """
+    if a1 < b1:
+        return True
+    return a1 - b1 <= KEY_RTOL * max(1.0, abs(b1)) and a2 <= b2
+
+
 @njit(cache=True, inline="always")
 def hdist(a, b, nyz, nz, vx, vy, vz):
     """Euclidean distance (m) between padded linear indices a and b."""
@@ -421,3 +466,108 @@ def _snap(free, w, offs, L, s):
                 dist[v] = nd
                 heap_set(heap, pos, k1, k2, hn, v, nd, 0.0)
     return -1
+
+
+# ----------------------------------------------------------------------------------------------
+# path extraction of the incremental planners (LPA* backward from the goal, D* Lite forward from
+# the start), verified step by step
+
+#: Relative tolerance of the extraction's consistency test g(p) + c(p, v) = g(v).  In a consistent
+#: state the two sides are the same float64 expression and agree exactly; 1e-12 leaves room for
+#: nothing but rounding.
+EXTRACT_RTOL = 1e-12
+
+
+@njit(cache=True, inline="always")
+def _step(w, danger, L, LD, u, n, k, back):
+    """(g-side neighbour n of u, cost of the edge between them): n -> u (back) or u -> n."""
+    dest = u if back else n
+    return w[dest] * (LD[k] if (danger[u] and danger[n]) else L[k])
+
+
+@njit(cache=True)
+def _strict_step(w, danger, offs, L, LD, g, u, back, rtol):
+    """The neighbour n with g(n) < g(u) and g(n) + c = g(u) (to rtol) of least g(n) + c, or -1."""
+    gu = g[u]
+    tol = rtol * abs(gu)
+    sgn = -1 if back else 1
+    best, bn = np.inf, -1
+    for k in range(offs.size):
+        n = u + sgn * offs[k]
+        gn = g[n]
+        if not gn < gu or w[n] == np.inf:
+            continue
+        val = gn + _step(w, danger, L, LD, u, n, k, back)
+        if abs(val - gu) <= tol and val < best:
+            best, bn = val, n
+    return bn
+
+
+@njit(cache=True)
+def extract_path(w, danger, offs, L, LD, g, a, b, back):
+    """Follow g-consistent steps from a to b; returns (padded nodes a..b, reached b).
+
+    LPA* (``back``): a = goal, b = start, g the cost-to-come, steps to predecessors p with g(p) +
+    c(p, v) = g(v).  D* Lite: a = start, b = goal, g the cost-to-go, steps to successors v with
+    c(u, v) + g(v) = g(u).  Each step must lower g strictly (the candidate of least g(n) + c), or,
+    where only zero-cost edges continue (mu8 = 0 gives kappa = 0 at the kappa minimum, so a whole
+    plateau of nodes can share one g), a breadth-first search over that plateau finds the nearest
+    node with a strict step (or b) and the walk continues from there.  g strictly decreases
+    between plateaus and a plateau is crossed along a BFS path, so no node repeats.  A node with
+    no consistent way on ends the walk: the caller reports a broken path.
+    """
+    out = np.empty(64, np.int64)
+    out[0] = a
+    n = 1
+    u = a
+    sgn = -1 if back else 1
+    while u != b:
+        nxt = _strict_step(w, danger, offs, L, LD, g, u, back, EXTRACT_RTOL)
+        if nxt >= 0:
+            if n == out.size:
+                out = np.concatenate((out, np.empty(out.size, np.int64)))
+            out[n] = nxt
+            n += 1
+            u = nxt
+            continue
+        # zero-cost plateau: BFS over neighbours with the same g joined by zero-cost edges
+        gu = g[u]
+        parent = Dict.empty(key_type=types.int64, value_type=types.int64)
+        parent[u] = u
+        queue = np.empty(64, np.int64)
+        queue[0] = u
+        qh, qt = 0, 1
+        z = -1
+        while qh < qt and z < 0:
+            q = queue[qh]
+            qh += 1
+            for k in range(offs.size):
+                r = q + sgn * offs[k]
+                if g[r] != gu or w[r] == np.inf or r in parent:
+                    continue
+                if _step(w, danger, L, LD, q, r, k, back) != 0.0:
+                    continue
+                parent[r] = q
+                if r == b or _strict_step(w, danger, offs, L, LD, g, r, back, EXTRACT_RTOL) >= 0:
+                    z = r
+                    break
+                if qt == queue.size:
+                    queue = np.concatenate((queue, np.empty(queue.size, np.int64)))
+                queue[qt] = r
+                qt += 1
+        if z < 0:
+            return out[:n].copy(), False
+        m = 0
+        x = z
+        while x != u:
+            m += 1
+            x = parent[x]
+        while n + m > out.size:
+            out = np.concatenate((out, np.empty(out.size, np.int64)))
+        x = z
+        for i in range(m - 1, -1, -1):
+            out[n + i] = x
+            x = parent[x]
+        n += m
+        u = z
+    return out[:n].copy(), True

@@ -17,12 +17,15 @@ from numba import njit
 from jaxguide.params import Params
 from jaxguide.planning._core import (
     Path,
+    PathExtractionError,
     StartInObstacleError,
     UnreachableGoalError,
     _snap,
+    extract_path,
     hdist,
     heap_remove,
     heap_set,
+    key_not_above,
     make_path,
 )
 from jaxguide.planning.lpastar import _fmt, _IncrementalBase
@@ -76,7 +79,9 @@ def _ds_compute(w, danger, offs, L, LD, g, rhs, k1, k2, heap, pos, hn, s, t, km,
         ms = min(g[s], rhs[s])
         ks1 = ms + km  # h(s, s) = 0
         old1, old2 = k1[0], k2[0]
-        if not (old1 < ks1 or (old1 == ks1 and old2 < ms)) and rhs[s] == g[s]:
+        # stop once the top key is above the start's (key_not_above: k1 ties within rounding go to
+        # k2, exact ties are expanded; km adds its own rounding) and the start is consistent
+        if not key_not_above(old1, old2, ks1, ms) and rhs[s] == g[s]:
             break
         expanded += 1
         m = min(g[u], rhs[u])
@@ -116,32 +121,13 @@ def _ds_compute(w, danger, offs, L, LD, g, rhs, k1, k2, heap, pos, hn, s, t, km,
     return expanded
 
 
-@njit(cache=True)
 def _ds_extract(w, danger, offs, L, LD, g, s, t):
-    """Greedy descent from s along argmin_v c(u, v) + g(v) to t."""
-    out = np.empty(64, np.int64)
-    n = 0
-    u = s
-    out[n] = u
-    n += 1
-    N = w.size
-    while u != t and n <= N:
-        best, bv = np.inf, -1
-        for k in range(offs.size):
-            v = u + offs[k]
-            if g[v] == np.inf or w[v] == np.inf:
-                continue
-            c = w[v] * (LD[k] if (danger[u] and danger[v]) else L[k]) + g[v]
-            if c < best:
-                best, bv = c, v
-        if bv < 0:
-            return np.empty(0, np.int64)
-        u = bv
-        if n == out.size:
-            out = np.concatenate((out, np.empty(out.size, np.int64)))
-        out[n] = u
-        n += 1
-    return out[:n].copy()
+    """Descend from s along g-consistent successors to t (:func:`extract_path`).
+
+    Returns:
+        (padded path s..t int64[n], reached t).
+    """
+    return extract_path(w, danger, offs, L, LD, g, s, t, False)
 
 
 class DStarLite(_IncrementalBase):
@@ -183,7 +169,24 @@ class DStarLite(_IncrementalBase):
         self.expanded_total += int(e)
         return int(e)
 
+    def _restart(self):
+        """Forget the search (with mu8 = 0, where repairs are not exact) and start it again."""
+        self.g[:] = np.inf
+        self.rhs[:] = np.inf
+        self.pos[:] = -1
+        self.hn[0] = 0
+        self.km = 0.0
+        self.last = self.start
+        self.rhs[self.goal] = 0.0
+        _ds_queue(self.g, self.rhs, self.k1, self.k2, self.heap, self.pos, self.hn, self.goal, self.start,
+                  self.km, *self._geo)
+
     def _repair(self, changed, member) -> int:
+        if changed.size and not self.incremental:
+            s_eff = self._effective_start()
+            self.last = self.start = int(s_eff)
+            self._restart()
+            return self._compute()
         if changed.size:
             gr = self.grid
             # a weight change at v alters the edges into v: re-examine v's predecessors; a
@@ -207,6 +210,7 @@ class DStarLite(_IncrementalBase):
 
         Raises:
             UnreachableGoalError: the goal cannot be reached on the current graph.
+            PathExtractionError: the search state does not yield a valid path (Status.PATH_BROKEN).
         """
         gr = self.grid
         self._check_goal()
@@ -214,9 +218,13 @@ class DStarLite(_IncrementalBase):
             raise UnreachableGoalError(
                 f"goal voxel {_fmt(gr.unlin(self.goal))} is unreachable from {_fmt(gr.unlin(self.start))}"
             )
-        lins = _ds_extract(gr.w, gr.danger, gr.offs, gr.L, gr.LD, self.g, self.start, self.goal)
-        if lins.size == 0:
-            raise UnreachableGoalError("path extraction failed: the goal is unreachable on the current graph")
+        lins, ok = _ds_extract(gr.w, gr.danger, gr.offs, gr.L, gr.LD, self.g, self.start, self.goal)
+        if not ok:
+            raise PathExtractionError(
+                f"path extraction broke at voxel {_fmt(gr.unlin(lins[-1]))}, {lins.size - 1} steps from the start "
+                f"voxel {_fmt(gr.unlin(self.start))}: no successor v with c(u, v) + g(v) = g(u) (stale or "
+                f"corrupted search state)"
+            )
         return make_path(gr, lins, min(self.g[self.start], self.rhs[self.start]), self.status, expanded)
 
     def move_start(self, new_start) -> Path:

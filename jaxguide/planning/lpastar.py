@@ -30,14 +30,17 @@ from jaxguide.planning._core import (
     GoalInObstacleError,
     GoalOffGraphError,
     Path,
+    PathExtractionError,
     StartInObstacleError,
     UnreachableGoalError,
     _snap,
     build_grid,
+    extract_path,
     hdist,
     heap_pop,
     heap_remove,
     heap_set,
+    key_not_above,
     make_path,
     pad,
     resolve_endpoints,
@@ -129,6 +132,11 @@ def _add_obstacles_kernel(d, w, free, obst, shape, pshape, r, vox, cap, clear, m
     return out[:n], mem[:n]
 
 
+#: Smallest mu8 for which LPA* and D* Lite repair incrementally (below it they restart, see
+#: ``_IncrementalBase.incremental``): edge costs are then >= mu8 * voxel, far above the ulp of g.
+MIN_MU8_INCREMENTAL = 1e-6
+
+
 class _IncrementalBase:
     """Graph state shared by LPA* and D* Lite: the capped distance, O and the local updates."""
 
@@ -157,6 +165,11 @@ class _IncrementalBase:
         self.pos = np.full(N, -1, np.int64)
         self.hn = np.zeros(1, np.int64)
         self.expanded_total = 0
+        # Repairs are exact only while every edge costs more than the rounding of g: an
+        # underconsistent node's stale g must key strictly below the rhs it hands on.  With kappa's
+        # minimum mu8 = 0 (kappa = 0 at the kappa minimum) a plateau of zero-cost edges can keep a
+        # stale g alive in a cycle, so there every repair restarts the search from scratch.
+        self.incremental = gr.mu[2] >= MIN_MU8_INCREMENTAL
 
     def copy(self):
         """An independent copy of the planner's whole state (e.g. to branch several repairs)."""
@@ -358,8 +371,9 @@ def _lpa_compute(w, danger, offs, L, LD, g, rhs, k1, k2, heap, pos, hn, s, t, ny
     expanded = 0
     while hn[0] > 0:
         mt = min(g[t], rhs[t])
-        kt1 = mt  # h(goal) = 0
-        if not (k1[0] < kt1 or (k1[0] == kt1 and k2[0] < mt)) and rhs[t] == g[t]:
+        # stop once the top key is above the goal's [mt + h(goal) = mt, mt] (k1 ties within
+        # rounding go to k2, exact ties are expanded: key_not_above) and the goal is consistent
+        if not key_not_above(k1[0], k2[0], mt, mt) and rhs[t] == g[t]:
             break
         u = heap_pop(heap, pos, k1, k2, hn)
         expanded += 1
@@ -393,32 +407,14 @@ def _lpa_compute(w, danger, offs, L, LD, g, rhs, k1, k2, heap, pos, hn, s, t, ny
     return expanded
 
 
-@njit(cache=True)
 def _lpa_extract(w, danger, offs, L, LD, g, s, t):
-    """Backtrack from t along argmin_p g(p) + c(p, v); returns the padded path s..t."""
-    out = np.empty(64, np.int64)
-    n = 0
-    v = t
-    out[n] = v
-    n += 1
-    N = w.size
-    while v != s and n <= N:
-        best, bp = np.inf, -1
-        for k in range(offs.size):
-            p = v - offs[k]
-            if g[p] == np.inf or w[p] == np.inf:
-                continue
-            c = g[p] + w[v] * (LD[k] if (danger[v] and danger[p]) else L[k])
-            if c < best:
-                best, bp = c, p
-        if bp < 0:
-            return np.empty(0, np.int64)
-        v = bp
-        if n == out.size:
-            out = np.concatenate((out, np.empty(out.size, np.int64)))
-        out[n] = v
-        n += 1
-    return out[:n][::-1].copy()
+    """Backtrack from t along g-consistent predecessors to s (:func:`extract_path`).
+
+    Returns:
+        (padded path s..t int64[n], reached s).
+    """
+    lins, ok = extract_path(w, danger, offs, L, LD, g, t, s, True)
+    return lins[::-1].copy(), ok
 
 
 def _dedupe(changed, member, offs, include_succ_sign=+1):
@@ -488,9 +484,10 @@ class LPAStar(_IncrementalBase):
 
     def _repair(self, changed, member) -> int:
         s_eff = self._effective_start()
-        if s_eff != self.start:
+        if s_eff != self.start or (changed.size and not self.incremental):
             # the effective start moved (the UAV's voxel lost or regained its clearance, or its
-            # nearest graph voxel changed): LPA*'s start is fixed, so restart from the new one
+            # nearest graph voxel changed): LPA*'s start is fixed, so restart from the new one;
+            # with zero-cost edges (mu8 = 0) a repair is not exact: restart too
             self._reset(s_eff)
             return self._compute()
         if changed.size:
@@ -505,14 +502,19 @@ class LPAStar(_IncrementalBase):
 
         Raises:
             UnreachableGoalError: the goal cannot be reached on the current graph.
+            PathExtractionError: the search state does not yield a valid path (Status.PATH_BROKEN).
         """
         gr = self.grid
         self._check_goal()
         if not np.isfinite(self.g[self.goal]):
             raise UnreachableGoalError(f"goal voxel {_fmt(gr.unlin(self.goal))} is unreachable on the current graph")
-        lins = _lpa_extract(gr.w, gr.danger, gr.offs, gr.L, gr.LD, self.g, self.start, self.goal)
-        if lins.size == 0:
-            raise UnreachableGoalError("path extraction failed: the goal is unreachable on the current graph")
+        lins, ok = _lpa_extract(gr.w, gr.danger, gr.offs, gr.L, gr.LD, self.g, self.start, self.goal)
+        if not ok:
+            raise PathExtractionError(
+                f"path extraction broke at voxel {_fmt(gr.unlin(lins[0]))}, {lins.size - 1} steps back from the goal "
+                f"voxel {_fmt(gr.unlin(self.goal))}: no predecessor p with g(p) + c(p, v) = g(v) (stale or "
+                f"corrupted search state)"
+            )
         return make_path(gr, lins, self.g[self.goal], self.status, expanded)
 
 

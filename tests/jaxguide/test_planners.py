@@ -1,6 +1,8 @@
 """Tactical planners: kappa (3.5), A*, LPA*, D* Lite against scipy's Dijkstra and a heapq reference."""
 
 import math
+import sys
+from pathlib import Path as FsPath
 
 import jax
 import jax.numpy as jnp
@@ -18,6 +20,7 @@ from jaxguide.planning import (
     GoalOffGraphError,
     LPAStar,
     OutsideMapError,
+    PathExtractionError,
     PlanningError,
     StartInObstacleError,
     UnreachableGoalError,
@@ -28,7 +31,10 @@ from jaxguide.planning import (
 )
 from jaxguide.planning import _reference as ref
 from jaxguide.planning.graph import neighbour_offsets
-from jaxguide.status import Status, has
+from jaxguide.status import Status, has, ok
+
+sys.path.insert(0, str(FsPath(__file__).resolve().parents[1]))  # tests/ (pytest's importlib mode adds none)
+import planning_maps as maps  # noqa: E402
 
 PRESETS = {"tactical": jaxguide.TACTICAL, "reckless": jaxguide.RECKLESS}
 SHAPE = (12, 9, 7)  # one small shape for the numba kernels' random-map tests
@@ -71,6 +77,7 @@ def _check_path(path, d2, voxel, p, s, t, conn, danger=None, mode="both"):
     assert np.all((steps**2).sum(1) <= {6: 1, 18: 2, 26: 3}[conn])
     assert np.all(d2[tuple(idx.T)] > jaxguide.clearance(p))
     assert np.all(np.linalg.norm(np.diff(path.waypoints, axis=0), axis=1) > 0)
+    assert len(np.unique(idx, axis=0)) == len(idx), "no voxel may repeat on a path"
     np.testing.assert_allclose(path.waypoints, idx * voxel, rtol=0, atol=1e-12)
     g = p.guidance
     M = float(g.M) if mode == "both" else float(g.M1)
@@ -455,3 +462,236 @@ def test_repair_is_local():
         rep = planner.add_obstacles([v])
         assert rep.cost == pytest.approx(fresh.cost, rel=COST_RTOL)
         assert rep.expanded < fresh.expanded / 3
+
+
+# ----------------------------------------------------------------------------------------------
+# issue 13, item 1: repairs on shelving aisles, where the optimal path runs at the kappa minimum
+
+
+def _aisle_fresh(O, vox, s, t, p):
+    """Fresh A* on the new map: (cost, error class or None, path or None)."""
+    try:
+        path = astar(maps.edt(O, vox), s * vox, t * vox, p, voxel=vox, connectivity=26)
+    except PlanningError as e:
+        return np.inf, type(e), None
+    return path.cost, None, path
+
+
+def aisle_sequence(seed, preset, dstar, ops, reference=False, zero_mu8=False):
+    """Apply the changes ``ops`` to an LPA* / D* Lite planner on a random aisle map.
+
+    ``ops``: "add" (add_obstacles near the path), "update" (a new O mask: additions near the path
+    and removals), "move_add" (D* Lite: move_start along the path, then add_obstacles ahead; LPA*,
+    whose start is fixed: add_obstacles twice).  After every change the repaired cost must equal a
+    fresh A*'s (and, with ``reference``, scipy's Dijkstra on the reference graph) to COST_RTOL, an
+    error must be the fresh search's, and the path must pass :func:`_check_path`.  ``zero_mu8``:
+    the preset with mu8 = 0 (zero-cost edges along the kappa-minimum rows).
+
+    Returns:
+        (cases, failures): the number of comparisons and a list of (op, got, want) that failed.
+    """
+    p = PRESETS[preset].replace(mu8=0.0) if zero_mu8 else PRESETS[preset]
+    rng = np.random.default_rng(seed)
+    amap = maps.random_aisle_map(rng, preset)
+    vox = amap.voxel
+    O = amap.O.copy()
+    s, t = amap.start.copy(), amap.goal.copy()
+    cls = DStarLite if dstar else LPAStar
+    planner = cls(maps.edt(O, vox), s * vox, t * vox, p, voxel=vox, connectivity=26)
+    cases, bad = 0, []
+
+    def compare(op, call, *args):
+        nonlocal cases
+        cases += 1
+        want, err, _ = _aisle_fresh(O, vox, s, t, p)
+        try:
+            path = call(*args)
+        except PlanningError as e:
+            if type(e) is not err:
+                bad.append((op, type(e).__name__, want if err is None else err.__name__))
+            return None
+        if err is not None or not path.cost == pytest.approx(want, rel=COST_RTOL):
+            bad.append((op, path.cost, want if err is None else err.__name__))
+            return None
+        if reference:
+            ref_cost = _scipy_cost(maps.edt(O, vox), vox, p, path.indices[0], t, 26)
+            if not path.cost == pytest.approx(ref_cost, rel=COST_RTOL):
+                bad.append((op + "/dijkstra", path.cost, ref_cost))
+        if not has(path.status, Status.START_SNAPPED):
+            _check_path(path, maps.edt(O, vox), vox, p, s, t, 26)
+        return path
+
+    path = compare("plan", planner.plan)
+    for op in ops:
+        if path is None:
+            break
+        if op == "move_add" and dstar and len(path) > 3:
+            s = path.indices[int(rng.integers(1, len(path) - 2))].copy()
+            path = compare("move_start", planner.move_start, s * vox)
+            if path is None:
+                break
+        if op in ("add", "move_add"):
+            add = maps.change_near_path(rng, amap, O, path.indices, s, t, p)
+            O[tuple(add.T)] = True
+            path = compare(op, planner.add_obstacles, add)
+            if op == "move_add" and not dstar and path is not None:
+                add = maps.change_near_path(rng, amap, O, path.indices, s, t, p)
+                O[tuple(add.T)] = True
+                path = compare(op, planner.add_obstacles, add)
+        elif op == "update":
+            O_new = O.copy()
+            add = maps.change_near_path(rng, amap, O, path.indices, s, t, p)
+            O_new[tuple(add.T)] = True
+            occ = np.argwhere(O)
+            if len(occ) and rng.random() < 0.5:  # remove a few O voxels too (a shelf gap)
+                rem = occ[rng.choice(len(occ), min(len(occ), int(rng.integers(1, 6))), replace=False)]
+                O_new[tuple(rem.T)] = False
+            O_new[tuple(s)] = O_new[tuple(t)] = False
+            O = O_new
+            path = compare(op, planner.update, O_new.copy())
+    return cases, bad
+
+
+_ZERO = st.integers(0, 7).map(lambda i: i == 0)  # mu8 = 0 in one case in eight
+_OPS = st.lists(st.sampled_from(["add", "update", "move_add"]), min_size=1, max_size=4)
+
+
+@settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(seed=st.integers(0, 2**31 - 1), preset=st.sampled_from(sorted(PRESETS)), dstar=st.booleans(), ops=_OPS,
+       zero=_ZERO)
+def test_aisle_repairs_equal_fresh_astar(seed, preset, dstar, ops, zero):
+    """Issue 13, item 1: after every change a repair equals a fresh A* and scipy's Dijkstra (1e-12).
+
+    Before the fix (exact k1 comparison in the stop tests) 201 of 5,551 comparisons on 2,000
+    such sequences returned the stale pre-change cost (or a path where the goal had become
+    unreachable), both presets, every kind of change.  One case in eight sets mu8 = 0.
+    """
+    cases, bad = aisle_sequence(seed, preset, dstar, ops, reference=True, zero_mu8=zero)
+    assert cases >= 2 and not bad, bad
+
+
+@pytest.mark.slow
+@settings(max_examples=2000, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(seed=st.integers(0, 2**31 - 1), preset=st.sampled_from(sorted(PRESETS)), dstar=st.booleans(), ops=_OPS,
+       zero=_ZERO)
+def test_aisle_repairs_equal_fresh_astar_slow(seed, preset, dstar, ops, zero):
+    cases, bad = aisle_sequence(seed, preset, dstar, ops, reference=True, zero_mu8=zero)
+    assert cases >= 2 and not bad, bad
+
+
+# (seed, preset, D* Lite, change): sequences that returned a stale cost before the fix
+_STALE_REPAIRS = [
+    (1, "reckless", False, "add"), (1, "reckless", False, "update"), (1, "reckless", False, "move_add"),
+    (1, "reckless", True, "add"), (1, "reckless", True, "update"), (12, "reckless", True, "move_add"),
+    (25, "tactical", False, "add"), (25, "tactical", False, "update"), (25, "tactical", False, "move_add"),
+    (28, "tactical", True, "add"), (28, "tactical", True, "update"), (28, "tactical", True, "move_add"),
+]
+
+
+@pytest.mark.parametrize("seed, preset, dstar, op", _STALE_REPAIRS)
+def test_aisle_stale_repair_regression(seed, preset, dstar, op):
+    """Regression (issue 13, item 1): k1 ties one ulp apart stopped the repair with the old cost."""
+    cases, bad = aisle_sequence(seed, preset, dstar, [op], reference=True)
+    assert cases >= 2 and not bad, bad
+
+
+@pytest.mark.parametrize("cls", [LPAStar, DStarLite])
+def test_aisle_single_obstacle_on_kappa_minimum_row(cls):
+    """Regression (issue 13, item 1): one voxel on a path along a shelf at a* = 1.0 m (reckless).
+
+    Before the fix both planners kept the straight path's cost 3.15 (the row is blocked) instead
+    of the detour's 3.928.
+    """
+    p = jaxguide.RECKLESS
+    amap = maps.aisle_map("reckless", length=24, n_shelves=2, gap_extra=1, nz=5)
+    vox, s, t = amap.voxel, amap.start, amap.goal
+    assert amap.d2[tuple(s)] == pytest.approx(1.0, abs=1e-12) == amap.d2[tuple(t)]
+    planner = cls(amap.d2, s * vox, t * vox, p, voxel=vox)
+    first = planner.plan()
+    assert first.cost == pytest.approx(float(p.guidance.mu8) * np.linalg.norm((t - s) * vox), rel=COST_RTOL)
+    O = amap.O.copy()
+    v = first.indices[12]
+    O[tuple(v)] = True
+    rep = planner.add_obstacles([v])
+    want, _, _ = _aisle_fresh(O, vox, s, t, p)
+    assert rep.cost == pytest.approx(want, rel=COST_RTOL) and rep.cost > first.cost * 1.2
+    _check_path(rep, maps.edt(O, vox), vox, p, s, t, 26)
+
+
+# ----------------------------------------------------------------------------------------------
+# issue 13, item 2: extraction is verified (ends at its end, g-consistent steps, no repeats)
+
+
+def _solved_lpa(params=jaxguide.RECKLESS, **kw):
+    amap = maps.aisle_map("reckless", length=20, n_shelves=1, nz=5, **kw)
+    vox = amap.voxel
+    return amap, LPAStar(amap.d2, amap.start * vox, amap.goal * vox, params, voxel=vox)
+
+
+@pytest.mark.parametrize("cls", [LPAStar, DStarLite])
+def test_extraction_rejects_perturbed_g(cls):
+    """Regression (issue 13, item 2): a g off by 0.1 m on the path breaks the g(p) + c = g(v) chain.
+
+    The old extraction followed argmin g(p) + c(p, v) without checking it and returned SOLVED.
+    """
+    amap = maps.aisle_map("tactical", length=20, n_shelves=2, nz=5)
+    vox = amap.voxel
+    planner = cls(amap.d2, amap.start * vox, amap.goal * vox, jaxguide.TACTICAL, voxel=vox)
+    path = planner.plan()
+    mid = planner.grid.lin(path.indices[len(path) // 2])
+    for delta in (0.1, -0.1):
+        bad = planner.copy()
+        bad.g[mid] += delta
+        with pytest.raises(PathExtractionError, match="path extraction broke") as e:
+            bad.path()
+        assert has(e.value.status, Status.PATH_BROKEN) and not ok(e.value.status)
+        assert isinstance(e.value, PlanningError)
+    assert planner.path().cost == path.cost  # the untouched planner still extracts
+
+
+def test_extraction_rejects_a_cycle():
+    """Regression (issue 13, item 2): a zero-cost plateau cut off from the start cannot be left.
+
+    With mu8 = 0 the kappa-minimum row costs nothing, so every node on it has g = 0 (the start's).
+    Raising g(start) leaves the row a plateau whose nodes are each other's only consistent
+    predecessors: the old extraction cycled over two of them up to its node-count cap (thousands
+    of "waypoints") and returned SOLVED.
+    """
+    p = jaxguide.RECKLESS.replace(mu8=0.0)
+    amap, planner = _solved_lpa(p)
+    assert planner.plan().cost == 0.0
+    planner.g[planner.start] = 1.0
+    with pytest.raises(PathExtractionError) as e:
+        planner.path()
+    assert not ok(e.value.status)
+
+
+@pytest.mark.parametrize("preset", sorted(PRESETS))
+@pytest.mark.parametrize("cls", [LPAStar, DStarLite])
+def test_extraction_zero_cost_edges_mu8_zero(preset, cls):
+    """mu8 = 0: kappa = 0 at a*, whole planes of zero-cost edges, and the paths are still valid.
+
+    The start lies 3 voxels off the kappa-minimum row, so the path has a positive part and a free
+    one.  Before the fix the extraction cycled between two zero-cost nodes (thousands of
+    waypoints over 2-3 voxels, SOLVED).
+    """
+    p = PRESETS[preset].replace(mu8=0.0)
+    amap = maps.aisle_map(preset, length=22, n_shelves=2, gap_extra=2, nz=5)
+    vox = amap.voxel
+    s, t = amap.start.copy(), amap.goal
+    s[1] += 3
+    d2 = amap.d2
+    planner = cls(d2, s * vox, t * vox, p, voxel=vox)
+    path = planner.plan()
+    want = _scipy_cost(d2, vox, p, s, t, 26)
+    assert 0 < want and path.cost == pytest.approx(want, rel=COST_RTOL)
+    assert path.cost == pytest.approx(astar(d2, s * vox, t * vox, p, voxel=vox).cost, rel=COST_RTOL)
+    _check_path(path, d2, vox, p, s, t, 26)
+    assert len(path) <= 2 * np.abs(t - s).max()
+    # and after a repair that blocks the row
+    O = amap.O.copy()
+    v = path.indices[len(path) // 2]
+    O[tuple(v)] = True
+    rep = planner.add_obstacles([v])
+    assert rep.cost == pytest.approx(_aisle_fresh(O, vox, s, t, p)[0], rel=COST_RTOL)
+    _check_path(rep, maps.edt(O, vox), vox, p, s, t, 26)
