@@ -101,7 +101,10 @@ class Path:
 
 
 def _as_vec3(x, name: str) -> np.ndarray:
-    a = np.asarray(x, dtype=float)
+    try:
+        a = np.asarray(x, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be 3 finite numbers (m), got {x!r}") from None
     if a.ndim == 0:
         a = np.full(3, float(a))
     if a.shape != (3,) or not np.all(np.isfinite(a)):
@@ -194,9 +197,13 @@ class Grid:
 
     def to_index(self, x, name: str) -> tuple:
         """Voxel index of world point x (round half up), raising OutsideMapError outside the map."""
-        p = np.asarray(x, dtype=float)
-        if p.shape != (3,) or not np.all(np.isfinite(p)):
-            raise ValueError(f"{name} must be 3 finite world coordinates (m), got {np.asarray(x).tolist()!r}")
+        try:
+            p = np.asarray(x, dtype=float)
+        except (TypeError, ValueError):
+            p = None
+        if p is None or p.shape != (3,) or not np.all(np.isfinite(p)):
+            shown = np.asarray(x, dtype=object).tolist()
+            raise ValueError(f"{name} must be 3 finite world coordinates (m), got {shown!r}")
         idx = np.floor((p - self.origin) / self.voxel + 0.5).astype(np.int64)
         n = np.asarray(self.shape)
         if np.any(idx < 0) or np.any(idx >= n):

@@ -183,9 +183,12 @@ class DStarLite(_IncrementalBase):
 
     def _repair(self, changed, member) -> int:
         if changed.size and not self.incremental:
-            s_eff = self._effective_start()
-            self.last = self.start = int(s_eff)
+            # zero-cost edges (mu8 = 0): a repair is not exact, restart (before the start check, which
+            # may raise: the fresh search is valid for any start and the next call completes it)
             self._restart()
+            s_eff = self._effective_start()
+            if s_eff != self.start:
+                self._move_to(s_eff)
             return self._compute()
         if changed.size:
             gr = self.grid
@@ -234,6 +237,7 @@ class DStarLite(_IncrementalBase):
         s = gr.lin(si)
         if not gr.free[s]:
             raise StartInObstacleError(f"new_start {np.asarray(new_start).tolist()} m (voxel {si}) lies in O")
+        self._check_goal()  # before the snap, in a fresh search's order of checks
         self.anchor = int(s)
         self.status &= ~int(Status.START_SNAPPED)
         if not np.isfinite(gr.w[s]):

@@ -180,15 +180,27 @@ class _IncrementalBase:
     # -- map changes -----------------------------------------------------------------------------
 
     def _lin_many(self, idx) -> np.ndarray:
-        idx = np.asarray(idx, dtype=np.int64).reshape(-1, 3)
-        n = np.asarray(self.grid.shape)
-        if np.any(idx < 0) or np.any(idx >= n):
-            raise ValueError(f"obstacle voxel indices must lie in [0, {self.grid.shape}) per axis")
+        idx = self._as_idx(idx)
         p = self.grid.pshape
         return ((idx[:, 0] + 1) * p[1] + idx[:, 1] + 1) * p[2] + idx[:, 2] + 1
 
+    def _as_idx(self, idx) -> np.ndarray:
+        """Voxel indices int[K, 3] (or int[3]) as int64[K, 3], checked: integers inside the map."""
+        try:
+            a = np.asarray(idx, dtype=float)
+        except (TypeError, ValueError):
+            a = None
+        if a is None or a.size % 3 or (a.ndim > 1 and a.shape[-1] != 3) or a.ndim > 2 or not np.all(a == np.round(a)):
+            shown = np.asarray(idx, dtype=object).tolist() if a is None or a.size <= 12 else f"shape {a.shape}"
+            raise ValueError(f"obstacle voxel indices idx must be integers int[K, 3], got {shown!r}")
+        idx = a.astype(np.int64).reshape(-1, 3)
+        n = np.asarray(self.grid.shape)
+        if np.any(idx < 0) or np.any(idx >= n):
+            raise ValueError(f"obstacle voxel indices idx must lie in [0, {self.grid.shape}) per axis")
+        return idx
+
     def _local_add(self, idx):
-        idx = np.asarray(idx, dtype=np.int64).reshape(-1, 3)
+        idx = self._as_idx(idx)
         lin = self._lin_many(idx)
         new = ~self.O[idx[:, 0], idx[:, 1], idx[:, 2]] if len(idx) else np.zeros(0, bool)
         idx, lin = idx[new], lin[new]
@@ -258,12 +270,14 @@ class _IncrementalBase:
 
         Raises:
             StartInObstacleError: the UAV's voxel now lies in O.
+            GoalInObstacleError, GoalOffGraphError: the goal lost its place on the graph.
             UnreachableGoalError: the anchor lost its clearance and no graph voxel is reachable from it.
         """
         gr = self.grid
         a = self.anchor
         if not gr.free[a]:
             raise StartInObstacleError(f"start voxel {_fmt(gr.unlin(a))} now lies in an obstacle (O)")
+        self._check_goal()  # before the snap, in a fresh search's order of checks
         self.status &= ~int(Status.START_SNAPPED)
         if np.isfinite(gr.w[a]):
             return a
@@ -303,9 +317,9 @@ class _IncrementalBase:
     def set_danger(self, danger) -> Path:
         """Replace Algorithm 3.3's danger set (bool[nx, ny, nz] or None); repair; return the path."""
         gr = self.grid
+        if danger is not None and np.shape(danger) != gr.shape:
+            raise ValueError(f"danger must be a bool mask of the map's shape {gr.shape}, got shape {np.shape(danger)}")
         new = np.zeros(gr.w.size, bool) if danger is None else pad(np.asarray(danger, bool), False).ravel()
-        if new.shape != gr.danger.shape:
-            raise ValueError(f"danger must be a bool mask of the map's shape {gr.shape}")
         diff = np.flatnonzero(new != gr.danger).astype(np.int64)
         gr.danger[:] = new
         # a flag change alters the node's in- and out-edges: treat it like a membership change
@@ -483,18 +497,20 @@ class LPAStar(_IncrementalBase):
         self._queue(self.start)
 
     def _repair(self, changed, member) -> int:
-        s_eff = self._effective_start()
-        if s_eff != self.start or (changed.size and not self.incremental):
-            # the effective start moved (the UAV's voxel lost or regained its clearance, or its
-            # nearest graph voxel changed): LPA*'s start is fixed, so restart from the new one;
-            # with zero-cost edges (mu8 = 0) a repair is not exact: restart too
-            self._reset(s_eff)
-            return self._compute()
-        if changed.size:
+        # queue the changed nodes first: if the start check below raises, the map change is already
+        # in the search state and the next repair completes it
+        if changed.size and not self.incremental:
+            self._reset(self.start)  # zero-cost edges (mu8 = 0): a repair is not exact, restart
+        elif changed.size:
             gr = self.grid
             nodes = _dedupe(changed, member, gr.offs, +1)
             _lpa_update_nodes(gr.w, gr.danger, gr.offs, gr.L, gr.LD, self.g, self.rhs, self.k1, self.k2,
                               self.heap, self.pos, self.hn, nodes, self.start, self.goal, *self._geo)
+        s_eff = self._effective_start()
+        if s_eff != self.start:
+            # the effective start moved (the UAV's voxel lost or regained its clearance, or its
+            # nearest graph voxel changed): LPA*'s start is fixed, so restart from the new one
+            self._reset(s_eff)
         return self._compute()
 
     def path(self, expanded: int = 0) -> Path:
