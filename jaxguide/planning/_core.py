@@ -420,8 +420,9 @@ def key_not_above(a1, a2, b1, b2):
       exact): the k2 tie-break must decide, as in exact arithmetic, or the loop stops with a stale g;
     * both keys equal exactly, which zero-cost edges allow (mu8 = 0: kappa = 0 at the kappa
       minimum): a node on a zero-cost plateau with a stale g equal to the goal's has the goal's key
-      and must be expanded too.  With mu8 > 0 only the goal itself has h = 0, and it is queued only
-      while inconsistent, when the loop goes on anyway.
+      and must be expanded too.  With mu8 > 0 an exact k2 tie needs g(u) = g(goal) and h(u) within
+      the tolerance, i.e. (almost always) u = goal, which is queued only while inconsistent, when
+      the loop goes on anyway.
 
     The test is true whenever the exact test "(a1, a2) < (b1, b2)" is, so the loop only runs longer;
     it still ends, at the latest when the queue is empty.
@@ -516,9 +517,10 @@ def extract_path(w, danger, offs, L, LD, g, a, b, back):
 
     LPA* (``back``): a = goal, b = start, g the cost-to-come, steps to predecessors p with g(p) +
     c(p, v) = g(v).  D* Lite: a = start, b = goal, g the cost-to-go, steps to successors v with
-    c(u, v) + g(v) = g(u).  Each step must lower g strictly (the candidate of least g(n) + c), or,
-    where only zero-cost edges continue (mu8 = 0 gives kappa = 0 at the kappa minimum, so a whole
-    plateau of nodes can share one g), a breadth-first search over that plateau finds the nearest
+    c(u, v) + g(v) = g(u).  Each step must lower g strictly (the candidate of least g(n) + c, the
+    equality to EXTRACT_RTOL relative), or, where only zero-cost edges continue (mu8 = 0 gives
+    kappa = 0 at the kappa minimum, so a whole plateau of nodes can share one g), a breadth-first
+    search over that plateau (steps with g(n) = g(u) and g(n) + c = g(u) exactly) finds the nearest
     node with a strict step (or b) and the walk continues from there.  g strictly decreases
     between plateaus and a plateau is crossed along a BFS path, so no node repeats.  A node with
     no consistent way on ends the walk: the caller reports a broken path.
@@ -552,7 +554,7 @@ def extract_path(w, danger, offs, L, LD, g, a, b, back):
                 r = q + sgn * offs[k]
                 if g[r] != gu or w[r] == np.inf or r in parent:
                     continue
-                if _step(w, danger, L, LD, q, r, k, back) != 0.0:
+                if g[r] + _step(w, danger, L, LD, q, r, k, back) != gu:  # a zero (or absorbed) cost
                     continue
                 parent[r] = q
                 if r == b or _strict_step(w, danger, offs, L, LD, g, r, back, EXTRACT_RTOL) >= 0:

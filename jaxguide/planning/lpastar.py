@@ -190,7 +190,8 @@ class _IncrementalBase:
             a = np.asarray(idx, dtype=float)
         except (TypeError, ValueError):
             a = None
-        if a is None or a.size % 3 or (a.ndim > 1 and a.shape[-1] != 3) or a.ndim > 2 or not np.all(a == np.round(a)):
+        shape_ok = a is not None and (a.shape == (3,) or (a.ndim == 2 and a.shape[1] == 3))
+        if not shape_ok or not np.all(np.isfinite(a)) or not np.all(a == np.round(a)):
             shown = np.asarray(idx, dtype=object).tolist() if a is None or a.size <= 12 else f"shape {a.shape}"
             raise ValueError(f"obstacle voxel indices idx must be integers int[K, 3], got {shown!r}")
         idx = a.astype(np.int64).reshape(-1, 3)

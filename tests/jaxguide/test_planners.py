@@ -695,3 +695,26 @@ def test_extraction_zero_cost_edges_mu8_zero(preset, cls):
     rep = planner.add_obstacles([v])
     assert rep.cost == pytest.approx(_aisle_fresh(O, vox, s, t, p)[0], rel=COST_RTOL)
     _check_path(rep, maps.edt(O, vox), vox, p, s, t, 26)
+
+
+@pytest.mark.parametrize("cls", [LPAStar, DStarLite])
+def test_repair_after_start_in_obstacle_keeps_the_change(cls):
+    """Regression: a change made with the start in O (StartInObstacleError) is not lost afterwards.
+
+    LPA* used to check the start before queueing the changed nodes: the error dropped them, so
+    once the start was freed again the repair kept the path through the new obstacle.
+    """
+    p = jaxguide.TACTICAL
+    amap = maps.aisle_map("tactical", length=24, n_shelves=1, nz=5)
+    vox, s, t = amap.voxel, amap.start, amap.goal
+    planner = cls(amap.d2, s * vox, t * vox, p, voxel=vox)
+    first = planner.plan()
+    block = first.indices[len(first) // 2]
+    with pytest.raises(StartInObstacleError):
+        planner.add_obstacles([s, block])
+    O = amap.O.copy()
+    O[tuple(block)] = True
+    rep = planner.update(O)  # frees the start voxel again, keeps the block
+    want, _, _ = _aisle_fresh(O, vox, s, t, p)
+    assert rep.cost == pytest.approx(want, rel=COST_RTOL) and rep.cost > first.cost
+    _check_path(rep, maps.edt(O, vox), vox, p, s, t, 26)
