@@ -92,6 +92,20 @@ def expected(d2, vox, p, start, goal, conn, danger=None, mode="both"):
     return "ok", float(cost), False
 
 
+def snap_targets(d2, vox, p, s, conn):
+    """The graph voxels nearest to s by free-space path length (all of them when tied), int[K, 3].
+
+    Independent of the planner's numba snap: scipy Dijkstra over the free voxels (d2 > 0) with
+    plain edge lengths (kappa = 1: its band is put out of reach).
+    """
+    A = ref.csgraph_matrix(d2, vox, 0.0, 1e300, 2e300, 0.5, conn)
+    D = cs_dijkstra(A, indices=np.ravel_multi_index(tuple(s), d2.shape)).reshape(d2.shape)
+    D = np.where(d2 > jaxguide.clearance(p), D, np.inf)
+    if not np.isfinite(D.min()):
+        return np.zeros((0, 3), int)
+    return np.argwhere(D <= D.min() * (1 + 1e-12))
+
+
 def check_path_valid(path, d2, vox, p, t, conn, danger=None, mode="both"):
     """A Path: finite, SOLVED and ok, steps between distinct graph neighbours, no repeats, cost (3.3)."""
     idx = path.indices
@@ -117,8 +131,12 @@ def check_answer(run, d2, vox, p, start, goal, conn, danger=None, mode="both"):
         path = run()
     except PlanningError as e:
         assert str(e)
-        if want == "snap":  # the snapped start may be cut off: then the reference agrees it is
+        if want == "snap":  # no graph voxel reachable, or the nearest one (of those tied) is cut off
             assert isinstance(e, UnreachableGoalError), e
+            targets = snap_targets(d2, vox, p, _index(start, vox, d2.shape), conn)
+            t = _index(goal, vox, d2.shape)
+            assert len(targets) == 0 or any(
+                not np.isfinite(_ref_dist(d2, vox, p, x, conn, danger, mode)[tuple(t)]) for x in targets), e
             return None
         assert type(e) is want, (e, want)
         return None
@@ -128,8 +146,8 @@ def check_answer(run, d2, vox, p, start, goal, conn, danger=None, mode="both"):
     s0 = path.indices[0]
     if snapped:
         assert has(path.status, Status.START_SNAPPED)
-        s = _index(start, vox, d2.shape)
-        assert not np.array_equal(s0, s)
+        targets = snap_targets(d2, vox, p, _index(start, vox, d2.shape), conn)
+        assert any(np.array_equal(s0, x) for x in targets), (s0, targets)  # the nearest graph voxel
         cost = _ref_dist(d2, vox, p, s0, conn, danger, mode)[tuple(t)]
     else:
         assert not has(path.status, Status.START_SNAPPED)

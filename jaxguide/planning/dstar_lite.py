@@ -20,7 +20,6 @@ from jaxguide.planning._core import (
     PathExtractionError,
     StartInObstacleError,
     UnreachableGoalError,
-    _snap,
     extract_path,
     hdist,
     heap_remove,
@@ -29,7 +28,6 @@ from jaxguide.planning._core import (
     make_path,
 )
 from jaxguide.planning.lpastar import _fmt, _IncrementalBase
-from jaxguide.status import Status
 
 __all__ = ["DStarLite"]
 
@@ -231,20 +229,15 @@ class DStarLite(_IncrementalBase):
         return make_path(gr, lins, min(self.g[self.start], self.rhs[self.start]), self.status, expanded)
 
     def move_start(self, new_start) -> Path:
-        """Move the UAV to world position new_start float[3] (m); return the path from there."""
+        """Move the UAV to world position new_start float[3] (m); return the path from there.
+
+        The UAV's voxel is recorded even when planning from it fails (e.g. UnreachableGoalError):
+        later calls plan from there, as a fresh search would.
+        """
         gr = self.grid
         si = gr.to_index(new_start, "new_start")
         s = gr.lin(si)
         if not gr.free[s]:
             raise StartInObstacleError(f"new_start {np.asarray(new_start).tolist()} m (voxel {si}) lies in O")
-        self._check_goal()  # before the snap, in a fresh search's order of checks
         self.anchor = int(s)
-        self.status &= ~int(Status.START_SNAPPED)
-        if not np.isfinite(gr.w[s]):
-            s2 = int(_snap(gr.free, gr.w, gr.offs, gr.L, s))
-            if s2 < 0:
-                raise UnreachableGoalError(f"new_start {np.asarray(new_start).tolist()} m: no graph voxel reachable")
-            s = s2
-            self.status |= int(Status.START_SNAPPED)
-        self._move_to(s)
-        return self.path(self._compute())
+        return self.plan()  # checks the goal, snaps the start, moves it (km) and repairs

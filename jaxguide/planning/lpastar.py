@@ -302,8 +302,12 @@ class _IncrementalBase:
     # -- the public repair API, shared by LPA* and D* Lite (subclasses give path, _compute, _repair)
 
     def plan(self) -> Path:
-        """Run (or finish) the search and return the optimal path."""
-        return self.path(self._compute())
+        """Run (or finish) the search and return the optimal path.
+
+        A repair with no map change: the start is re-derived from the UAV's voxel first, so a
+        call after an error (a start in O, a goal off the graph) plans as a fresh search would.
+        """
+        return self.path(self._repair(np.zeros(0, np.int64), np.zeros(0, bool)))
 
     def add_obstacles(self, idx) -> Path:
         """Add O voxels int[K, 3] (indices), update the distance locally, repair; return the path."""
