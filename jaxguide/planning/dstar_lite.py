@@ -6,7 +6,8 @@ inconsistent nodes keyed by [min(g, rhs) + h(start, v) + km, min(g, rhs)], h(a, 
 (consistent, (3.4)).  When the UAV moves, km grows by h(old start, new start) so the old keys
 stay lower bounds and nothing is re-keyed eagerly; when edge costs change, only the tails of the
 changed edges are re-examined.  Map updates use the exact local update of the capped distance
-field described in :mod:`jaxguide.planning.lpastar`.
+field described in :mod:`jaxguide.planning.lpastar`; the stop test, the restarts at mu8 = 0 and
+the verified path extraction (PathExtractionError) are the ones described there too.
 """
 
 from __future__ import annotations

@@ -15,6 +15,13 @@ a union of voxels, local (a box of +-ceil(cap / voxel) voxels) and gives the exa
 whose weight or membership changed.  Removed obstacle voxels (rare: O only grows as the map is
 explored) are handled exactly by re-running scipy's EDT on a window around them that is wide
 enough to contain every obstacle within cap of the affected voxels.
+
+Exactness.  The loop's stop test treats k1 values within a relative 1e-9 as tied and expands exact
+key ties (``_core.key_not_above``): on a path at the kappa minimum the keys tie analytically and a
+one-ulp excess used to stop a repair with the pre-change cost (issue 13).  With mu8 < 1e-6 a
+zero-cost plateau can keep a stale g alive, so repairs restart the search.  The path is read back
+only along g-consistent steps (``_core.extract_path``); a state that does not yield one raises
+PathExtractionError (Status.PATH_BROKEN) instead of returning a broken path.
 """
 
 from __future__ import annotations
