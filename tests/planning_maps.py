@@ -8,8 +8,8 @@ mu8 * length, and the heuristic mu8 * ||r - goal|| is exact there: the keys of L
 analytically along the path (issue 13, item 1), which is where rounding decides the loop's stop.
 
 Everything here is plain NumPy/SciPy (no planner code), so the tests can use it as an independent
-fixture.  Import it from the tests with ``planning_maps = _tests_module("planning_maps")`` (see
-``tests/test_fuzz_planning.py``) or ``from planning_maps import ...`` once ``tests/`` is on sys.path.
+fixture.  The tests import it by path: ``maps = _tests_module("planning_maps")`` (see
+``tests/test_fuzz_planning.py``).
 """
 
 from __future__ import annotations

@@ -10,6 +10,7 @@ raise); every invalid input must raise a ValueError subclass (PlanningError, Par
 message.  The default run stays well under 60 s; ``-m slow`` runs many more examples.
 """
 
+import importlib.util
 import math
 import re
 import sys
@@ -39,12 +40,23 @@ from jaxguide.planning import _reference as ref
 from jaxguide.status import Status, has, ok
 from jaxguide.voxels import make_map
 
-sys.path.insert(0, str(FsPath(__file__).resolve().parent))  # tests/ (pytest's importlib mode adds none)
-import planning_maps as maps  # noqa: E402
+
+def _tests_module(name):
+    """Import tests/<name>.py by path (pytest's importlib mode puts no test folder on sys.path, and
+    putting tests/ there would shadow the packages ``sims`` and ``jaxguide`` by its test folders)."""
+    if name not in sys.modules:
+        spec = importlib.util.spec_from_file_location(name, FsPath(__file__).resolve().parents[0] / f"{name}.py")
+        mod = importlib.util.module_from_spec(spec)
+        sys.modules[name] = mod
+        spec.loader.exec_module(mod)
+    return sys.modules[name]
+
+
+maps = _tests_module("planning_maps")
 
 PRESETS = maps.PRESETS
 RTOL = 1e-12
-FAST = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+FAST = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 SLOW = settings(max_examples=1500, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
 
@@ -188,8 +200,10 @@ def random_case(rng):
     # endpoints: voxel centres, the round-half-up boundary, a jitter, outside the map, equal
     for x in (s, t):
         r = rng.random()
-        if r < 0.15:
+        if r < 0.1:
             x += 0.5 - 1e-12 * rng.random()  # just below the boundary: stays in the voxel
+        elif r < 0.15:
+            x += 0.5  # on the boundary: rounds half up into the next voxel (or off the map)
         elif r < 0.25:
             x += rng.uniform(-0.49, 0.49, 3)
         elif r < 0.3:
