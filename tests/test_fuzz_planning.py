@@ -292,13 +292,16 @@ def _incremental(seed):
     d2 = maps.edt(O, vox)
     danger = None
     cls = DStarLite if rng.random() < 0.5 else LPAStar
-    if expected(d2, vox, p, start, goal, conn)[0] in (OutsideMapError, StartInObstacleError, GoalInObstacleError,
-                                                      GoalOffGraphError):
-        with pytest.raises(PlanningError):
-            cls(d2, start, goal, p, voxel=vox, connectivity=conn)
+    made = {}
+
+    def first():  # the constructor raises the endpoint errors, plan() the rest
+        made["planner"] = cls(d2, start, goal, p, voxel=vox, connectivity=conn)
+        return made["planner"].plan()
+
+    path = check_answer(first, d2, vox, p, start, goal, conn)
+    if "planner" not in made:
         return
-    planner = cls(d2, start, goal, p, voxel=vox, connectivity=conn)
-    path = check_answer(planner.plan, d2, vox, p, start, goal, conn)
+    planner = made["planner"]
     for _ in range(5):
         r = rng.random()
         if r < 0.15:  # an invalid call: a named ValueError, the planner's state untouched

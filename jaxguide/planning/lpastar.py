@@ -292,7 +292,8 @@ class _IncrementalBase:
         s2 = int(_snap(gr.free, gr.w, gr.offs, gr.L, a))
         if s2 < 0:
             raise UnreachableGoalError(
-                f"start voxel {_fmt(gr.unlin(a))} lost its clearance and no graph voxel is reachable from it"
+                f"start voxel {_fmt(gr.unlin(a))} is within the planner clearance {gr.clearance:.3f} m of O and no "
+                f"graph voxel is reachable from it through free space"
             )
         self.status |= int(Status.START_SNAPPED)
         return s2
