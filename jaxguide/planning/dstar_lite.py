@@ -6,7 +6,8 @@ inconsistent nodes keyed by [min(g, rhs) + h(start, v) + km, min(g, rhs)], h(a, 
 (consistent, (3.4)).  When the UAV moves, km grows by h(old start, new start) so the old keys
 stay lower bounds and nothing is re-keyed eagerly; when edge costs change, only the tails of the
 changed edges are re-examined.  Map updates use the exact local update of the capped distance
-field described in :mod:`jaxguide.planning.lpastar`.
+field described in :mod:`jaxguide.planning.lpastar`; the stop test, the restarts at mu8 = 0 and
+the verified path extraction (PathExtractionError) are the ones described there too.
 """
 
 from __future__ import annotations
@@ -17,16 +18,17 @@ from numba import njit
 from jaxguide.params import Params
 from jaxguide.planning._core import (
     Path,
+    PathExtractionError,
     StartInObstacleError,
     UnreachableGoalError,
-    _snap,
+    extract_path,
     hdist,
     heap_remove,
     heap_set,
+    key_not_above,
     make_path,
 )
 from jaxguide.planning.lpastar import _fmt, _IncrementalBase
-from jaxguide.status import Status
 
 __all__ = ["DStarLite"]
 
@@ -76,7 +78,9 @@ def _ds_compute(w, danger, offs, L, LD, g, rhs, k1, k2, heap, pos, hn, s, t, km,
         ms = min(g[s], rhs[s])
         ks1 = ms + km  # h(s, s) = 0
         old1, old2 = k1[0], k2[0]
-        if not (old1 < ks1 or (old1 == ks1 and old2 < ms)) and rhs[s] == g[s]:
+        # stop once the top key is above the start's (key_not_above: k1 ties within rounding go to
+        # k2, exact ties are expanded; km adds its own rounding) and the start is consistent
+        if not key_not_above(old1, old2, ks1, ms) and rhs[s] == g[s]:
             break
         expanded += 1
         m = min(g[u], rhs[u])
@@ -116,32 +120,13 @@ def _ds_compute(w, danger, offs, L, LD, g, rhs, k1, k2, heap, pos, hn, s, t, km,
     return expanded
 
 
-@njit(cache=True)
 def _ds_extract(w, danger, offs, L, LD, g, s, t):
-    """Greedy descent from s along argmin_v c(u, v) + g(v) to t."""
-    out = np.empty(64, np.int64)
-    n = 0
-    u = s
-    out[n] = u
-    n += 1
-    N = w.size
-    while u != t and n <= N:
-        best, bv = np.inf, -1
-        for k in range(offs.size):
-            v = u + offs[k]
-            if g[v] == np.inf or w[v] == np.inf:
-                continue
-            c = w[v] * (LD[k] if (danger[u] and danger[v]) else L[k]) + g[v]
-            if c < best:
-                best, bv = c, v
-        if bv < 0:
-            return np.empty(0, np.int64)
-        u = bv
-        if n == out.size:
-            out = np.concatenate((out, np.empty(out.size, np.int64)))
-        out[n] = u
-        n += 1
-    return out[:n].copy()
+    """Descend from s along g-consistent successors to t (:func:`extract_path`).
+
+    Returns:
+        (padded path s..t int64[n], reached t).
+    """
+    return extract_path(w, danger, offs, L, LD, g, s, t, False)
 
 
 class DStarLite(_IncrementalBase):
@@ -183,7 +168,27 @@ class DStarLite(_IncrementalBase):
         self.expanded_total += int(e)
         return int(e)
 
+    def _restart(self):
+        """Forget the search (with mu8 = 0, where repairs are not exact) and start it again."""
+        self.g[:] = np.inf
+        self.rhs[:] = np.inf
+        self.pos[:] = -1
+        self.hn[0] = 0
+        self.km = 0.0
+        self.last = self.start
+        self.rhs[self.goal] = 0.0
+        _ds_queue(self.g, self.rhs, self.k1, self.k2, self.heap, self.pos, self.hn, self.goal, self.start,
+                  self.km, *self._geo)
+
     def _repair(self, changed, member) -> int:
+        if changed.size and not self.incremental:
+            # zero-cost edges (mu8 = 0): a repair is not exact, restart (before the start check, which
+            # may raise: the fresh search is valid for any start and the next call completes it)
+            self._restart()
+            s_eff = self._effective_start()
+            if s_eff != self.start:
+                self._move_to(s_eff)
+            return self._compute()
         if changed.size:
             gr = self.grid
             # a weight change at v alters the edges into v: re-examine v's predecessors; a
@@ -207,6 +212,7 @@ class DStarLite(_IncrementalBase):
 
         Raises:
             UnreachableGoalError: the goal cannot be reached on the current graph.
+            PathExtractionError: the search state does not yield a valid path (Status.PATH_BROKEN).
         """
         gr = self.grid
         self._check_goal()
@@ -214,25 +220,25 @@ class DStarLite(_IncrementalBase):
             raise UnreachableGoalError(
                 f"goal voxel {_fmt(gr.unlin(self.goal))} is unreachable from {_fmt(gr.unlin(self.start))}"
             )
-        lins = _ds_extract(gr.w, gr.danger, gr.offs, gr.L, gr.LD, self.g, self.start, self.goal)
-        if lins.size == 0:
-            raise UnreachableGoalError("path extraction failed: the goal is unreachable on the current graph")
+        lins, ok = _ds_extract(gr.w, gr.danger, gr.offs, gr.L, gr.LD, self.g, self.start, self.goal)
+        if not ok:
+            raise PathExtractionError(
+                f"path extraction broke at voxel {_fmt(gr.unlin(lins[-1]))}, {lins.size - 1} steps from the start "
+                f"voxel {_fmt(gr.unlin(self.start))}: no successor v with c(u, v) + g(v) = g(u) (stale or "
+                f"corrupted search state)"
+            )
         return make_path(gr, lins, min(self.g[self.start], self.rhs[self.start]), self.status, expanded)
 
     def move_start(self, new_start) -> Path:
-        """Move the UAV to world position new_start float[3] (m); return the path from there."""
+        """Move the UAV to world position new_start float[3] (m); return the path from there.
+
+        The UAV's voxel is recorded even when planning from it fails (e.g. UnreachableGoalError):
+        later calls plan from there, as a fresh search would.
+        """
         gr = self.grid
         si = gr.to_index(new_start, "new_start")
         s = gr.lin(si)
         if not gr.free[s]:
             raise StartInObstacleError(f"new_start {np.asarray(new_start).tolist()} m (voxel {si}) lies in O")
         self.anchor = int(s)
-        self.status &= ~int(Status.START_SNAPPED)
-        if not np.isfinite(gr.w[s]):
-            s2 = int(_snap(gr.free, gr.w, gr.offs, gr.L, s))
-            if s2 < 0:
-                raise UnreachableGoalError(f"new_start {np.asarray(new_start).tolist()} m: no graph voxel reachable")
-            s = s2
-            self.status |= int(Status.START_SNAPPED)
-        self._move_to(s)
-        return self.path(self._compute())
+        return self.plan()  # checks the goal, snaps the start, moves it (km) and repairs

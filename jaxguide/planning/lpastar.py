@@ -15,6 +15,13 @@ a union of voxels, local (a box of +-ceil(cap / voxel) voxels) and gives the exa
 whose weight or membership changed.  Removed obstacle voxels (rare: O only grows as the map is
 explored) are handled exactly by re-running scipy's EDT on a window around them that is wide
 enough to contain every obstacle within cap of the affected voxels.
+
+Exactness.  The loop's stop test treats k1 values within a relative 1e-9 as tied and expands exact
+key ties (``_core.key_not_above``): on a path at the kappa minimum the keys tie analytically and a
+one-ulp excess used to stop a repair with the pre-change cost (issue 13).  With mu8 < 1e-6 a
+zero-cost plateau can keep a stale g alive, so repairs restart the search.  The path is read back
+only along g-consistent steps (``_core.extract_path``); a state that does not yield one raises
+PathExtractionError (Status.PATH_BROKEN) instead of returning a broken path.
 """
 
 from __future__ import annotations
@@ -30,14 +37,17 @@ from jaxguide.planning._core import (
     GoalInObstacleError,
     GoalOffGraphError,
     Path,
+    PathExtractionError,
     StartInObstacleError,
     UnreachableGoalError,
     _snap,
     build_grid,
+    extract_path,
     hdist,
     heap_pop,
     heap_remove,
     heap_set,
+    key_not_above,
     make_path,
     pad,
     resolve_endpoints,
@@ -129,6 +139,11 @@ def _add_obstacles_kernel(d, w, free, obst, shape, pshape, r, vox, cap, clear, m
     return out[:n], mem[:n]
 
 
+#: Smallest mu8 for which LPA* and D* Lite repair incrementally (below it they restart, see
+#: ``_IncrementalBase.incremental``): edge costs are then >= mu8 * voxel, far above the ulp of g.
+MIN_MU8_INCREMENTAL = 1e-6
+
+
 class _IncrementalBase:
     """Graph state shared by LPA* and D* Lite: the capped distance, O and the local updates."""
 
@@ -157,6 +172,11 @@ class _IncrementalBase:
         self.pos = np.full(N, -1, np.int64)
         self.hn = np.zeros(1, np.int64)
         self.expanded_total = 0
+        # Repairs are exact only while every edge costs more than the rounding of g: an
+        # underconsistent node's stale g must key strictly below the rhs it hands on.  With kappa's
+        # minimum mu8 = 0 (kappa = 0 at the kappa minimum) a plateau of zero-cost edges can keep a
+        # stale g alive in a cycle, so there every repair restarts the search from scratch.
+        self.incremental = gr.mu[2] >= MIN_MU8_INCREMENTAL
 
     def copy(self):
         """An independent copy of the planner's whole state (e.g. to branch several repairs)."""
@@ -167,15 +187,28 @@ class _IncrementalBase:
     # -- map changes -----------------------------------------------------------------------------
 
     def _lin_many(self, idx) -> np.ndarray:
-        idx = np.asarray(idx, dtype=np.int64).reshape(-1, 3)
-        n = np.asarray(self.grid.shape)
-        if np.any(idx < 0) or np.any(idx >= n):
-            raise ValueError(f"obstacle voxel indices must lie in [0, {self.grid.shape}) per axis")
+        idx = self._as_idx(idx)
         p = self.grid.pshape
         return ((idx[:, 0] + 1) * p[1] + idx[:, 1] + 1) * p[2] + idx[:, 2] + 1
 
+    def _as_idx(self, idx) -> np.ndarray:
+        """Voxel indices int[K, 3] (or int[3]) as int64[K, 3], checked: integers inside the map."""
+        try:
+            a = np.asarray(idx, dtype=float)
+        except (TypeError, ValueError):
+            a = None
+        shape_ok = a is not None and (a.shape == (3,) or (a.ndim == 2 and a.shape[1] == 3))
+        if not shape_ok or not np.all(np.isfinite(a)) or not np.all(a == np.round(a)):
+            shown = np.asarray(idx, dtype=object).tolist() if a is None or a.size <= 12 else f"shape {a.shape}"
+            raise ValueError(f"obstacle voxel indices idx must be integers int[K, 3], got {shown!r}")
+        idx = a.astype(np.int64).reshape(-1, 3)
+        n = np.asarray(self.grid.shape)
+        if np.any(idx < 0) or np.any(idx >= n):
+            raise ValueError(f"obstacle voxel indices idx must lie in [0, {self.grid.shape}) per axis")
+        return idx
+
     def _local_add(self, idx):
-        idx = np.asarray(idx, dtype=np.int64).reshape(-1, 3)
+        idx = self._as_idx(idx)
         lin = self._lin_many(idx)
         new = ~self.O[idx[:, 0], idx[:, 1], idx[:, 2]] if len(idx) else np.zeros(0, bool)
         idx, lin = idx[new], lin[new]
@@ -245,19 +278,22 @@ class _IncrementalBase:
 
         Raises:
             StartInObstacleError: the UAV's voxel now lies in O.
+            GoalInObstacleError, GoalOffGraphError: the goal lost its place on the graph.
             UnreachableGoalError: the anchor lost its clearance and no graph voxel is reachable from it.
         """
         gr = self.grid
         a = self.anchor
         if not gr.free[a]:
             raise StartInObstacleError(f"start voxel {_fmt(gr.unlin(a))} now lies in an obstacle (O)")
+        self._check_goal()  # before the snap, in a fresh search's order of checks
         self.status &= ~int(Status.START_SNAPPED)
         if np.isfinite(gr.w[a]):
             return a
         s2 = int(_snap(gr.free, gr.w, gr.offs, gr.L, a))
         if s2 < 0:
             raise UnreachableGoalError(
-                f"start voxel {_fmt(gr.unlin(a))} lost its clearance and no graph voxel is reachable from it"
+                f"start voxel {_fmt(gr.unlin(a))} is within the planner clearance {gr.clearance:.3f} m of O and no "
+                f"graph voxel is reachable from it through free space"
             )
         self.status |= int(Status.START_SNAPPED)
         return s2
@@ -274,8 +310,12 @@ class _IncrementalBase:
     # -- the public repair API, shared by LPA* and D* Lite (subclasses give path, _compute, _repair)
 
     def plan(self) -> Path:
-        """Run (or finish) the search and return the optimal path."""
-        return self.path(self._compute())
+        """Run (or finish) the search and return the optimal path.
+
+        A repair with no map change: the start is re-derived from the UAV's voxel first, so a
+        call after an error (a start in O, a goal off the graph) plans as a fresh search would.
+        """
+        return self.path(self._repair(np.zeros(0, np.int64), np.zeros(0, bool)))
 
     def add_obstacles(self, idx) -> Path:
         """Add O voxels int[K, 3] (indices), update the distance locally, repair; return the path."""
@@ -290,9 +330,9 @@ class _IncrementalBase:
     def set_danger(self, danger) -> Path:
         """Replace Algorithm 3.3's danger set (bool[nx, ny, nz] or None); repair; return the path."""
         gr = self.grid
+        if danger is not None and np.shape(danger) != gr.shape:
+            raise ValueError(f"danger must be a bool mask of the map's shape {gr.shape}, got shape {np.shape(danger)}")
         new = np.zeros(gr.w.size, bool) if danger is None else pad(np.asarray(danger, bool), False).ravel()
-        if new.shape != gr.danger.shape:
-            raise ValueError(f"danger must be a bool mask of the map's shape {gr.shape}")
         diff = np.flatnonzero(new != gr.danger).astype(np.int64)
         gr.danger[:] = new
         # a flag change alters the node's in- and out-edges: treat it like a membership change
@@ -358,8 +398,9 @@ def _lpa_compute(w, danger, offs, L, LD, g, rhs, k1, k2, heap, pos, hn, s, t, ny
     expanded = 0
     while hn[0] > 0:
         mt = min(g[t], rhs[t])
-        kt1 = mt  # h(goal) = 0
-        if not (k1[0] < kt1 or (k1[0] == kt1 and k2[0] < mt)) and rhs[t] == g[t]:
+        # stop once the top key is above the goal's [mt + h(goal) = mt, mt] (k1 ties within
+        # rounding go to k2, exact ties are expanded: key_not_above) and the goal is consistent
+        if not key_not_above(k1[0], k2[0], mt, mt) and rhs[t] == g[t]:
             break
         u = heap_pop(heap, pos, k1, k2, hn)
         expanded += 1
@@ -393,32 +434,14 @@ def _lpa_compute(w, danger, offs, L, LD, g, rhs, k1, k2, heap, pos, hn, s, t, ny
     return expanded
 
 
-@njit(cache=True)
 def _lpa_extract(w, danger, offs, L, LD, g, s, t):
-    """Backtrack from t along argmin_p g(p) + c(p, v); returns the padded path s..t."""
-    out = np.empty(64, np.int64)
-    n = 0
-    v = t
-    out[n] = v
-    n += 1
-    N = w.size
-    while v != s and n <= N:
-        best, bp = np.inf, -1
-        for k in range(offs.size):
-            p = v - offs[k]
-            if g[p] == np.inf or w[p] == np.inf:
-                continue
-            c = g[p] + w[v] * (LD[k] if (danger[v] and danger[p]) else L[k])
-            if c < best:
-                best, bp = c, p
-        if bp < 0:
-            return np.empty(0, np.int64)
-        v = bp
-        if n == out.size:
-            out = np.concatenate((out, np.empty(out.size, np.int64)))
-        out[n] = v
-        n += 1
-    return out[:n][::-1].copy()
+    """Backtrack from t along g-consistent predecessors to s (:func:`extract_path`).
+
+    Returns:
+        (padded path s..t int64[n], reached s).
+    """
+    lins, ok = extract_path(w, danger, offs, L, LD, g, t, s, True)
+    return lins[::-1].copy(), ok
 
 
 def _dedupe(changed, member, offs, include_succ_sign=+1):
@@ -487,17 +510,20 @@ class LPAStar(_IncrementalBase):
         self._queue(self.start)
 
     def _repair(self, changed, member) -> int:
+        # queue the changed nodes first: if the start check below raises, the map change is already
+        # in the search state and the next repair completes it
+        if changed.size and not self.incremental:
+            self._reset(self.start)  # zero-cost edges (mu8 = 0): a repair is not exact, restart
+        elif changed.size:
+            gr = self.grid
+            nodes = _dedupe(changed, member, gr.offs, +1)
+            _lpa_update_nodes(gr.w, gr.danger, gr.offs, gr.L, gr.LD, self.g, self.rhs, self.k1, self.k2,
+                              self.heap, self.pos, self.hn, nodes, self.start, self.goal, *self._geo)
         s_eff = self._effective_start()
         if s_eff != self.start:
             # the effective start moved (the UAV's voxel lost or regained its clearance, or its
             # nearest graph voxel changed): LPA*'s start is fixed, so restart from the new one
             self._reset(s_eff)
-            return self._compute()
-        if changed.size:
-            gr = self.grid
-            nodes = _dedupe(changed, member, gr.offs, +1)
-            _lpa_update_nodes(gr.w, gr.danger, gr.offs, gr.L, gr.LD, self.g, self.rhs, self.k1, self.k2,
-                              self.heap, self.pos, self.hn, nodes, self.start, self.goal, *self._geo)
         return self._compute()
 
     def path(self, expanded: int = 0) -> Path:
@@ -505,14 +531,19 @@ class LPAStar(_IncrementalBase):
 
         Raises:
             UnreachableGoalError: the goal cannot be reached on the current graph.
+            PathExtractionError: the search state does not yield a valid path (Status.PATH_BROKEN).
         """
         gr = self.grid
         self._check_goal()
         if not np.isfinite(self.g[self.goal]):
             raise UnreachableGoalError(f"goal voxel {_fmt(gr.unlin(self.goal))} is unreachable on the current graph")
-        lins = _lpa_extract(gr.w, gr.danger, gr.offs, gr.L, gr.LD, self.g, self.start, self.goal)
-        if lins.size == 0:
-            raise UnreachableGoalError("path extraction failed: the goal is unreachable on the current graph")
+        lins, ok = _lpa_extract(gr.w, gr.danger, gr.offs, gr.L, gr.LD, self.g, self.start, self.goal)
+        if not ok:
+            raise PathExtractionError(
+                f"path extraction broke at voxel {_fmt(gr.unlin(lins[0]))}, {lins.size - 1} steps back from the goal "
+                f"voxel {_fmt(gr.unlin(self.goal))}: no predecessor p with g(p) + c(p, v) = g(v) (stale or "
+                f"corrupted search state)"
+            )
         return make_path(gr, lins, self.g[self.goal], self.status, expanded)
 
 
