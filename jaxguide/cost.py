@@ -29,7 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxguide.params import Params, tilt_angle
-from jaxguide.params import validate as _validate_params
+from jaxguide.params import check as _check_params
 
 
 def safe_norm(x, axis=-1, keepdims=False):
@@ -196,8 +196,11 @@ def horizon(i, params: Params):
 
 
 def validate_weights(params: Params) -> Params:
-    """Erratum 15: R_l > 0 and R~_r - R~_rl R_l^-1 R~_rl^T > 0 (raises ParameterError). Also all ranges."""
-    return _validate_params(params)
+    """Erratum 15: R_l > 0 and R~_r - R~_rl R_l^-1 R~_rl^T > 0 (raises ParameterError). Also all ranges.
+
+    The generated check of every field (:func:`jaxguide.params.check`; traced values skipped).
+    """
+    return _check_params(params, None, "cost.validate_weights")
 
 
 __all__ = [

@@ -314,27 +314,31 @@ def _is_concrete(x) -> bool:
     return not isinstance(x, jax.core.Tracer)
 
 
-def check_mus(mu1=None, mu3=None, mu4=None, mu5=None, voxel=None, mu2=None):
-    """Raise ValueError naming the parameter and its range for concrete out-of-range values."""
+def check_mus(mu1=None, mu3=None, mu4=None, mu5=None, voxel=None, mu2=None, where: str = "partition"):
+    """Check the given concrete mu values; raise ParameterError (a ValueError) naming the parameter and its range.
+
+    The per-field checks are generated from ``jaxguide.params.SPECS`` (type, integrality, NaN,
+    range; batched arrays elementwise); ``voxel`` (the map's edges, m) adds mu3 > max(voxel) / 2.
+    None and traced (jit / vmap) values are skipped.
+    """
+    from jaxguide.params import ParameterError, check_value
 
     def concrete(x):
         return x is not None and not isinstance(x, jax.core.Tracer)
 
-    def arr(x):
-        return np.asarray(x, dtype=float)
-
-    if concrete(mu1) and not np.all((arr(mu1) > 0) & (arr(mu1) < 1)):
-        raise ValueError(f"mu1 must be in (0, 1), got {mu1}")
-    if concrete(mu2) and not np.all((arr(mu2) >= 0) & (arr(mu2) <= 1)):
-        raise ValueError(f"mu2 must be in [0, 1], got {mu2}")
+    for name, x in (("mu1", mu1), ("mu2", mu2), ("mu3", mu3), ("mu4", mu4), ("mu5", mu5)):
+        if concrete(x):
+            check_value(name, x, where)
     if concrete(mu3) and concrete(voxel):
-        vmax = float(np.max(arr(voxel)))
-        if not np.all(arr(mu3) > 0.5 * vmax):
-            raise ValueError(f"mu3 must exceed voxel / 2 = {0.5 * vmax} m, got {mu3}")
-    if concrete(mu4) and not np.all((arr(mu4) >= 1) & (arr(mu4) == np.round(arr(mu4)))):
-        raise ValueError(f"mu4 must be an integer >= 1, got {mu4}")
-    if concrete(mu5) and not np.all((arr(mu5) >= 0) & (arr(mu5) < 1)):
-        raise ValueError(f"mu5 must be in [0, 1), got {mu5}")
+        vmax = float(np.max(np.asarray(voxel, dtype=float)))
+        if not np.all(np.asarray(mu3, dtype=float) > 0.5 * vmax):
+            raise ParameterError(f"{where}: parameter mu3 = {mu3} must exceed the map's voxel / 2 = {0.5 * vmax} m",
+                                 name="mu3", value=mu3, where=where)
+
+
+#: the parameters :func:`select_goal` consumes (mu1..mu5, the clearance, the neighbourhood)
+GOAL_FIELDS = ("mu1", "mu2", "mu3", "mu4", "mu5", "radius", "voxel", "n_az", "n_el", "extra_clearance",
+               "connectivity")
 
 
 def partition(m: VoxelMap, mu1, mu3, mu4, mu5, max_depth: int | None = None) -> Partition:
@@ -562,11 +566,12 @@ def select_goal(m: VoxelMap, r, v, params, d2=None, *, max_depth: int | None = N
     Returns:
         :class:`Goal`.
     """
-    from jaxguide.params import clearance
+    from jaxguide.params import check, clearance
 
     check_map(m)
+    check(params, GOAL_FIELDS, "select_goal")
     g = params.guidance
-    check_mus(g.mu1, g.mu3, g.mu4, g.mu5, m.voxel, g.mu2)
+    check_mus(g.mu1, g.mu3, g.mu4, g.mu5, m.voxel, g.mu2, where="select_goal")
     r = np.asarray(r, float)
     v = np.asarray(v, float)
     if r.shape != (3,) or v.shape != (3,) or not (np.all(np.isfinite(r)) and np.all(np.isfinite(v))):

@@ -3,8 +3,11 @@
 Tunable floats are pytree *leaves* (``jax.grad`` and ``vmap`` reach them); counts that fix a
 shape and mode switches are *static* fields.  ``mu4`` is an integer-valued array leaf (vmapped,
 not differentiated).  :data:`SPECS` is the one place that lists every parameter with its
-meaning, unit, allowed range and default; :func:`validate` checks concrete values against it
-and raises :class:`ParameterError` naming the parameter and its range.
+meaning, unit, type, allowed range and default; every check is generated from it.
+:func:`check` checks the named fields (each public entry calls it for the fields it consumes)
+and :func:`validate` all of them, raising :class:`ParameterError` naming the entry point, the
+parameter, its value and its allowed range.  Concrete values are checked; traced values (inside
+jit / vmap) are skipped, so check at the API boundary.
 
 Defaults are the chapter's values where it gives them ((mu1, mu3, mu4, mu5) = (0.90, 1.00 m, 16,
 0.28); (mu6, mu7, mu8) tactical (0.8 m, 1.6 m, 0.45), reckless (0.6 m, 1.4 m, 0.75), erratum 14;
@@ -26,7 +29,17 @@ from jaxguide.pyramids import alpha_max
 
 
 class ParameterError(ValueError):
-    """A parameter is outside its documented range (the message names it and the range)."""
+    """A parameter is outside its documented type or range (the message names it and the range).
+
+    Attributes:
+        name: the parameter (None when the error concerns no single one).
+        value: the offending value.
+        where: the entry point that checked it.
+    """
+
+    def __init__(self, message: str, *, name: str | None = None, value: Any = None, where: str | None = None):
+        super().__init__(message)
+        self.name, self.value, self.where = name, value, where
 
 
 def _static(default):
@@ -233,39 +246,137 @@ def in_tilt_polygon_margin(p: Params, a: np.ndarray) -> np.ndarray:
 
 # ----------------------------------------------------------------------------------------------
 # the parameter table
+#
+# Every check is generated from a Spec: its ``kind`` fixes the type test, its ``bound`` (an
+# interval in the notation the table prints: "> 0", ">= 1", "(0, 1]", "(0, pi/2)") the range
+# test, ``shape`` / ``choices`` / ``pred`` the rest.  Conditions between fields are in CROSS.
+
+_KINDS = ("float", "int", "intleaf", "bool", "array")
+_TYPE_TEXT = {
+    "float": "a real number (int or float; not bool, str or complex)",
+    "int": "an integer (Python or NumPy int; not bool, float or str)",
+    "intleaf": "an integer-valued number or array (int, or a float equal to an integer; not bool or str)",
+    "bool": "True or False (a bool; not an int or str)",
+    "array": "a real array",
+}
+
+
+def _num(s: str) -> float:
+    s = s.strip()
+    if s == "pi":
+        return math.pi
+    if s == "pi/2":
+        return math.pi / 2
+    return float(s)
+
+
+def _parse_bound(b: str):
+    """(lo, lo_closed, hi, hi_closed) of an interval string; None for an open side."""
+    b = b.strip()
+    if not b:
+        return None
+    for op in (">=", ">", "<=", "<"):
+        if b.startswith(op):
+            x = _num(b[len(op):])
+            return (x, op == ">=", None, False) if op[0] == ">" else (None, False, x, op == "<=")
+    if b[0] in "([" and b[-1] in ")]":
+        lo, hi = b[1:-1].split(",")
+        return (_num(lo), b[0] == "[", _num(hi), b[-1] == "]")
+    raise AssertionError(f"bad bound {b!r}")  # pragma: no cover - a typo in SPECS
 
 
 @dataclass(frozen=True)
 class Spec:
-    """One parameter: where it lives, what it means, its unit, its range and a check."""
+    """One parameter: where it lives, what it means, its unit, type and range.
+
+    ``kind``: "float" (a real scalar leaf; batched arrays are checked elementwise), "int" (a
+    static Python int), "intleaf" (an integer-valued leaf, mu4), "bool" (a static switch) or
+    "array" (a real array leaf of exactly ``shape``).  ``bound`` is the elementwise interval,
+    ``choices`` the allowed ints, ``pred`` a structural test described by ``text``; ``also``
+    names the conditions on other fields (checked by :data:`CROSS`).
+    """
 
     name: str
     group: str  # "vehicle" or "guidance"
     meaning: str
     unit: str
-    range: str
-    check: Callable[[Any], bool]
+    kind: str
+    bound: str = ""
+    shape: tuple = ()
+    choices: tuple = ()
+    pred: Callable[[Any], bool] | None = None
+    text: str = ""
+    also: str = ""
     note: str = ""
 
+    @property
+    def range(self) -> str:
+        """The allowed range as the table prints it."""
+        if self.kind == "bool":
+            r = "True or False"
+        elif self.choices:
+            r = ", ".join(str(c) for c in self.choices[:-1]) + f" or {self.choices[-1]}"
+        elif self.text:
+            r = self.text
+        elif self.kind in ("int", "intleaf"):
+            r = f"integer {self.bound}"
+        elif self.kind == "array":
+            r = f"{int(np.prod(self.shape))} values {self.bound}".rstrip()
+        else:
+            r = self.bound
+        return f"{r}, {self.also}" if self.also else r
 
-def _pos(x):
-    return np.all(np.asarray(x) > 0)
+    def check(self, x) -> bool:
+        """True iff the concrete value x passes the type and range tests of this spec."""
+        return _field_problem(self, x) is None
 
 
-def _nonneg(x):
-    return np.all(np.asarray(x) >= 0)
+def _field_problem(s: Spec, x) -> str | None:
+    """None if x is a valid value of spec s, else what is wrong ("type" or "range" text)."""
+    if s.kind == "bool":
+        return None if isinstance(x, (bool, np.bool_)) else "type"
+    if s.kind == "int":
+        if isinstance(x, (bool, np.bool_)) or not isinstance(x, (int, np.integer)):
+            return "type"
+        a = np.asarray(x, dtype=np.float64)
+    else:
+        if isinstance(x, (str, bytes)):
+            return "type"
+        try:
+            raw = np.asarray(x)
+        except Exception:  # noqa: BLE001 - an object NumPy cannot read is a malformed value
+            return "type"
+        if raw.dtype.kind not in "iuf":  # bool, str, object, complex
+            return "type"
+        if s.kind == "array" and raw.shape != s.shape:
+            return "type"
+        a = raw.astype(np.float64)
+        if not np.all(np.isfinite(a)):
+            return "nonfinite"
+        if s.kind == "intleaf" and not np.all(a == np.round(a)):
+            return "type"
+    b = _parse_bound(s.bound)
+    if b is not None:
+        lo, lo_c, hi, hi_c = b
+        if lo is not None and not np.all(a >= lo if lo_c else a > lo):
+            return "range"
+        if hi is not None and not np.all(a <= hi if hi_c else a < hi):
+            return "range"
+    if s.choices and int(a) not in s.choices:
+        return "range"
+    if s.pred is not None:
+        try:
+            if not bool(s.pred(a)):
+                return "range"
+        except Exception:  # noqa: BLE001 - a test that cannot run means a malformed value
+            return "range"
+    return None
 
 
-def _open01(x):
-    return 0 < x < 1
-
-
-def _half_open01(x):
-    return 0 <= x < 1
-
-
-def _closed01(x):
-    return 0 <= x <= 1
+def _short(x) -> str:
+    if isinstance(x, (np.ndarray, jax.Array)) and np.size(x) > 1:
+        return np.array2string(np.asarray(x), precision=4, separator=",", threshold=12).replace("\n", "")
+    return repr(x.item() if isinstance(x, (np.ndarray, np.generic, jax.Array)) and np.size(x) == 1 else x)
 
 
 def _sym_pd(M):
@@ -278,166 +389,265 @@ def _sym_psd(M):
     return np.allclose(M, M.T) and np.all(np.linalg.eigvalsh(0.5 * (M + M.T)) >= -1e-12)
 
 
+def _hurwitz(coeffs_low_to_high):
+    # x^(n) = sum_k a_k x^(k)  ->  s^n - a_{n-1} s^{n-1} - ... - a_0
+    poly = np.concatenate([[1.0], -np.asarray(coeffs_low_to_high, float)[::-1]])
+    return bool(np.all(np.real(np.roots(poly)) < 0))
+
+
+def _f(name, group, meaning, unit, bound, note="", also=""):
+    return Spec(name, group, meaning, unit, "float", bound, note=note, also=also)
+
+
+def _i(name, meaning, bound, note="", also="", choices=()):
+    return Spec(name, G, meaning, "-", "int", bound, choices=choices, note=note, also=also)
+
+
+def _b(name, meaning, note=""):
+    return Spec(name, G, meaning, "-", "bool", note=note)
+
+
+def _a(name, group, meaning, unit, shape, bound="", pred=None, text="", note=""):
+    return Spec(name, group, meaning, unit, "array", bound, shape=shape, pred=pred, text=text, note=note)
+
+
 V, G = "vehicle", "guidance"
 SPECS: tuple[Spec, ...] = (
-    Spec("m", V, "mass", "kg", "> 0", _pos),
-    Spec("g", V, "gravitational acceleration", "m/s^2", "> 0", _pos),
-    Spec("inertia", V, "diagonal of the inertia matrix", "kg m^2", "3 values > 0",
-         lambda x: np.shape(x) == (3,) and _pos(x)),
-    Spec("arm", V, "arm length l (rotor distance from barycentre)", "m", "> 0", _pos),
-    Spec("c_T", V, "propeller drag coefficient", "m", "> 0", _pos),
-    Spec("T_min", V, "minimum rotor thrust", "N", "> 0", _pos),
-    Spec("T_max", V, "maximum rotor thrust", "N", "> T_min", _pos),
-    Spec("phi_max", V, "roll limit", "rad", "(0, pi/2)", lambda x: 0 < x < math.pi / 2),
-    Spec("theta_max", V, "pitch limit", "rad", "(0, pi/2)", lambda x: 0 < x < math.pi / 2),
-    Spec("radius", V, "radius of the UAV's bounding sphere", "m", "> 0", _pos),
-    Spec("mu1", G, "explored-ratio threshold of partitions", "-", "(0, 1)", _open01, "chapter 0.90"),
-    Spec("mu2", G, "goal blend (3.1): 1 nearest, 0 largest", "-", "[0, 1]", _closed01, "choice 0.5"),
-    Spec("mu3", G, "minimum half-edge of a dividing child", "m", "> voxel / 2", _pos, "chapter 1.00"),
-    Spec("mu4", G, "explored voxels for a child to divide", "voxels", "integer >= 1",
-         lambda x: float(x) >= 1 and float(x) == int(x), "chapter 16"),
-    Spec("mu5", G, "obstacle ratio for a child to divide", "-", "[0, 1)", _half_open01, "chapter 0.28"),
-    Spec("mu6", G, "start of the kappa band (3.5)", "m", "> 0", _pos, "tactical 0.8, reckless 0.6"),
-    Spec("mu7", G, "end of the kappa band (3.5)", "m", "> mu6", _pos, "tactical 1.6, reckless 1.4"),
-    Spec("mu8", G, "minimum of kappa", "-", "[0, 1)", _half_open01, "tactical 0.45, reckless 0.75"),
-    Spec("n_az", G, "azimuth pyramid count (mu9 = pi / n_az)", "-", ">= 3, n_az n_el <= 64",
-         lambda x: int(x) >= 3, "choice 8"),
-    Spec("n_el", G, "elevation pyramid count (mu10 = pi / (2 n_el))", "-", ">= 2, n_az n_el <= 64",
-         lambda x: int(x) >= 2, "choice 4"),
-    Spec("mu11", G, "parent-ellipsoid shrink", "-", "> 1", lambda x: x > 1, "choice 1.1"),
-    Spec("mu12", G, "O_c inflation (3.33)", "-", "> 0", _pos, "choice 0.1"),
-    Spec("mu13", G, "waypoint-tracking share (3.40): 1 reckless", "-", "(0, 1]",
-         lambda x: 0 < x <= 1, "reckless 1, tactical 0.6 (choice)"),
-    Spec("mu14", G, "f_sat scale: pull fades beyond 1/mu14", "1/m", "> 0", _pos, "choice 0.5"),
-    Spec("mu15", G, "sheltered distance (3.47a)", "m", "> 0", _pos, "choice 0.8"),
-    Spec("mu16", G, "exposed distance (3.47a)", "m", "> mu15", _pos, "choice 1.6"),
-    Spec("mu17", G, "terminal acceleration when exposed", "m/s^2", ">= 0, inside the tilt polygon",
-         _nonneg, "choice 0.5"),
-    Spec("mu18", G, "direction blend of the terminal acceleration (3.47b)", "-", "[0, 1]", _closed01,
-         "choice 0.5"),
-    Spec("R_r", G, "position weight R~_r (3.38a)", "1/m^2", "symmetric 3x3", lambda x: np.shape(x) == (3, 3)),
-    Spec("R_rl", G, "cross weight R~_rl (3.38a)", "-", "3x4", lambda x: np.shape(x) == (3, 4)),
-    Spec("R_l", G, "input weight R_l (3.38a)", "s^8/m^2", "symmetric positive definite 4x4",
-         lambda x: np.shape(x) == (4, 4) and _sym_pd(x)),
-    Spec("q_psi", G, "yaw weight", "1/rad^2", "> 0", _pos, "choice 0.5"),
-    Spec("q_r", G, "linear position weight q~_r", "1/m", "3 values", lambda x: np.shape(x) == (3,)),
-    Spec("q_l", G, "linear input weight q~_l", "-", "4 values", lambda x: np.shape(x) == (4,)),
-    Spec("R_rf", G, "terminal position weight R_rf (3.38b)", "1/m^2", "symmetric PSD 3x3",
-         lambda x: np.shape(x) == (3, 3) and _sym_psd(x)),
-    Spec("nu_dis", G, "discount factor of later segments", "-", "(0, 1)", _open01, "choice 0.9"),
-    Spec("nu_s", G, "path stride (waypoints in the horizon)", "-", "integer >= 1", lambda x: int(x) >= 1),
-    Spec("n_t", G, "MPC steps per segment", "-", "integer >= 1", lambda x: int(x) >= 1),
-    Spec("dT", G, "MPC sample time", "s", "> 0", _pos, "choice 0.05"),
-    Spec("hurwitz_r", G, "gains [A_r0..A_r3] of (3.18)", "-", "Hurwitz polynomial", lambda x: np.shape(x) == (4,),
-         "poles at -2 (x4)"),
-    Spec("hurwitz_psi", G, "gains [A_psi0, A_psi1] of (3.18)", "-", "Hurwitz polynomial",
-         lambda x: np.shape(x) == (2,), "poles at -2 (x2)"),
-    Spec("eps", G, "epsilon of (3.12) for vertical segments", "-", "> 0", _pos),
-    Spec("psi_max", G, "yaw bound about psi_f (3.34)", "rad", "(0, pi]", lambda x: 0 < x <= math.pi),
-    Spec("v_bar", G, "minimum speed in the Bubble Bath radius", "m/s", "> 0", _pos),
-    Spec("v_cap", G, "maximum speed in the Bubble Bath radius", "m/s", ">= v_bar", _pos),
-    Spec("nominal_speed", G, "nominal speed for timing and offline corridors", "m/s", "> 0", _pos),
-    Spec("fov_h", G, "camera horizontal field of view (full)", "rad", "(0, pi)", lambda x: 0 < x < math.pi),
-    Spec("fov_v", G, "camera vertical field of view (full)", "rad", "(0, pi)", lambda x: 0 < x < math.pi),
-    Spec("cam_range", G, "camera range", "m", "> 0", _pos),
-    Spec("sensing_radius", G, "sensing radius (polytope offsets where a pyramid is empty)", "m", "> 0", _pos),
-    Spec("voxel", G, "scenario voxel edge", "m", "> 0", _pos),
-    Spec("extra_clearance", G, "optional extra planner clearance", "m", ">= 0", _nonneg),
-    Spec("safety_radius_factor", G, "all-around H radius in margins", "-", ">= 0", _nonneg),
-    Spec("K_H", G, "maximum points kept in H", "-", "integer >= 1", lambda x: int(x) >= 1),
-    Spec("connectivity", G, "planner neighbourhood", "-", "6, 18 or 26", lambda x: int(x) in (6, 18, 26)),
-    Spec("r_danger", G, "danger cylinder radius (Alg. 3.3)", "m", "> 0", _pos),
-    Spec("h_danger", G, "danger cylinder semi-height (Alg. 3.3)", "m", "> 0", _pos),
-    Spec("cone_height", G, "blind cone height (Alg. 3.3)", "m", "> 0", _pos, "choice 5.0 = camera range"),
-    Spec("M", G, "vertical bias of (3.6)", "-", ">= 1", lambda x: x >= 1),
-    Spec("M1", G, "one-sided vertical bias of (3.6)", "-", "> 1", lambda x: x > 1),
-    Spec("n_rays", G, "rays cast from C_origins", "-", "integer >= 1", lambda x: int(x) >= 1),
-    Spec("terminal_penalty", G, "exact L1 penalty of the soft terminal conditions", "-", "> 0", _pos),
-    Spec("terminal_tol", G, "slack above which the terminal is reported softened", "-", "> 0", _pos),
-    Spec("elastic_penalty", G, "elastic-slack penalty", "-", "> 0", _pos),
-    Spec("infeas_tol", G, "elastic slack above which the QP is primal infeasible", "-", "> 0", _pos),
-    Spec("tilt_sides", G, "sides of the inner tilt polygon", "-", "integer >= 3", lambda x: int(x) >= 3),
-    Spec("thrust_reserve", G, "thrust reserve Delta for the moments", "N", ">= 0", _nonneg),
-    Spec("clip_floor", G, "floor of each normalized g_barrier factor", "-", "(0, 1)", _open01),
-    Spec("n_infeas", G, "consecutive infeasible MPC steps that end a rollout", "-", "integer >= 1",
-         lambda x: int(x) >= 1),
-    Spec("eps_att", G, "attitude margin to pi/2 that ends a rollout", "rad", "(0, pi/2)",
-         lambda x: 0 < x < math.pi / 2),
+    _f("m", V, "mass", "kg", "> 0"),
+    _f("g", V, "gravitational acceleration", "m/s^2", "> 0"),
+    _a("inertia", V, "diagonal of the inertia matrix", "kg m^2", (3,), "> 0"),
+    _f("arm", V, "arm length l (rotor distance from barycentre)", "m", "> 0"),
+    _f("c_T", V, "propeller drag coefficient", "m", "> 0"),
+    _f("T_min", V, "minimum rotor thrust", "N", "> 0", also="4 T_min < m g"),
+    _f("T_max", V, "maximum rotor thrust", "N", "> 0", also="> T_min, 4 T_max > m g"),
+    _f("phi_max", V, "roll limit", "rad", "(0, pi/2)"),
+    _f("theta_max", V, "pitch limit", "rad", "(0, pi/2)"),
+    _f("radius", V, "radius of the UAV's bounding sphere", "m", "> 0"),
+    _f("mu1", G, "explored-ratio threshold of partitions", "-", "(0, 1)", "chapter 0.90"),
+    _f("mu2", G, "goal blend (3.1): 1 nearest, 0 largest", "-", "[0, 1]", "choice 0.5"),
+    _f("mu3", G, "minimum half-edge of a dividing child", "m", "> 0", "chapter 1.00", also="> voxel / 2"),
+    Spec("mu4", G, "explored voxels for a child to divide", "voxels", "intleaf", ">= 1", note="chapter 16"),
+    _f("mu5", G, "obstacle ratio for a child to divide", "-", "[0, 1)", "chapter 0.28"),
+    _f("mu6", G, "start of the kappa band (3.5)", "m", "> 0", "tactical 0.8, reckless 0.6"),
+    _f("mu7", G, "end of the kappa band (3.5)", "m", "> 0", "tactical 1.6, reckless 1.4", also="> mu6"),
+    _f("mu8", G, "minimum of kappa", "-", "[0, 1)", "tactical 0.45, reckless 0.75"),
+    _i("n_az", "azimuth pyramid count (mu9 = pi / n_az)", ">= 3", "choice 8", also="n_az n_el <= 64"),
+    _i("n_el", "elevation pyramid count (mu10 = pi / (2 n_el))", ">= 2", "choice 4", also="n_az n_el <= 64"),
+    _f("mu11", G, "parent-ellipsoid shrink", "-", "> 1", "choice 1.1"),
+    _f("mu12", G, "O_c inflation (3.33)", "-", "> 0", "choice 0.1"),
+    _f("mu13", G, "waypoint-tracking share (3.40): 1 reckless", "-", "(0, 1]", "reckless 1, tactical 0.6 (choice)"),
+    _f("mu14", G, "f_sat scale: pull fades beyond 1/mu14", "1/m", "> 0", "choice 0.5"),
+    _f("mu15", G, "sheltered distance (3.47a)", "m", "> 0", "choice 0.8"),
+    _f("mu16", G, "exposed distance (3.47a)", "m", "> 0", "choice 1.6", also="> mu15"),
+    _f("mu17", G, "terminal acceleration when exposed", "m/s^2", ">= 0", "choice 0.5", also="inside the tilt polygon"),
+    _f("mu18", G, "direction blend of the terminal acceleration (3.47b)", "-", "[0, 1]", "choice 0.5"),
+    _a("R_r", G, "position weight R~_r (3.38a)", "1/m^2", (3, 3), text="symmetric 3x3"),
+    _a("R_rl", G, "cross weight R~_rl (3.38a)", "-", (3, 4), text="3x4"),
+    _a("R_l", G, "input weight R_l (3.38a)", "s^8/m^2", (4, 4), pred=_sym_pd, text="symmetric positive definite 4x4"),
+    _f("q_psi", G, "yaw weight", "1/rad^2", "> 0", "choice 0.5"),
+    _a("q_r", G, "linear position weight q~_r", "1/m", (3,), text="3 values"),
+    _a("q_l", G, "linear input weight q~_l", "-", (4,), text="4 values"),
+    _a("R_rf", G, "terminal position weight R_rf (3.38b)", "1/m^2", (3, 3), pred=_sym_psd, text="symmetric PSD 3x3"),
+    _f("nu_dis", G, "discount factor of later segments", "-", "(0, 1)", "choice 0.9"),
+    _i("nu_s", "path stride (waypoints in the horizon)", ">= 1"),
+    _i("n_t", "MPC steps per segment", ">= 1"),
+    _f("dT", G, "MPC sample time", "s", "> 0", "choice 0.05"),
+    _a("hurwitz_r", G, "gains [A_r0..A_r3] of (3.18)", "-", (4,), pred=_hurwitz, text="Hurwitz polynomial",
+       note="poles at -2 (x4)"),
+    _a("hurwitz_psi", G, "gains [A_psi0, A_psi1] of (3.18)", "-", (2,), pred=_hurwitz, text="Hurwitz polynomial",
+       note="poles at -2 (x2)"),
+    _f("eps", G, "epsilon of (3.12) for vertical segments", "-", "> 0"),
+    _f("psi_max", G, "yaw bound about psi_f (3.34)", "rad", "(0, pi]"),
+    _f("v_bar", G, "minimum speed in the Bubble Bath radius", "m/s", "> 0"),
+    _f("v_cap", G, "maximum speed in the Bubble Bath radius", "m/s", "> 0", also=">= v_bar"),
+    _f("nominal_speed", G, "nominal speed for timing and offline corridors", "m/s", "> 0"),
+    _f("fov_h", G, "camera horizontal field of view (full)", "rad", "(0, pi)"),
+    _f("fov_v", G, "camera vertical field of view (full)", "rad", "(0, pi)"),
+    _f("cam_range", G, "camera range", "m", "> 0"),
+    _f("sensing_radius", G, "sensing radius (polytope offsets where a pyramid is empty)", "m", "> 0",
+       also="> radius"),
+    _f("voxel", G, "scenario voxel edge", "m", "> 0"),
+    _f("extra_clearance", G, "optional extra planner clearance", "m", ">= 0"),
+    _f("safety_radius_factor", G, "all-around H radius in margins", "-", ">= 0"),
+    _i("K_H", "maximum points kept in H", ">= 1"),
+    _i("connectivity", "planner neighbourhood", "", choices=(6, 18, 26)),
+    _f("r_danger", G, "danger cylinder radius (Alg. 3.3)", "m", "> 0"),
+    _f("h_danger", G, "danger cylinder semi-height (Alg. 3.3)", "m", "> 0"),
+    _f("cone_height", G, "blind cone height (Alg. 3.3)", "m", "> 0", "choice 5.0 = camera range"),
+    _f("M", G, "vertical bias of (3.6)", "-", ">= 1"),
+    _f("M1", G, "one-sided vertical bias of (3.6)", "-", "> 1"),
+    _i("n_rays", "rays cast from C_origins", ">= 1"),
+    _f("terminal_penalty", G, "exact L1 penalty of the soft terminal conditions", "-", "> 0"),
+    _f("terminal_tol", G, "slack above which the terminal is reported softened", "-", "> 0"),
+    _f("elastic_penalty", G, "elastic-slack penalty", "-", "> 0"),
+    _f("infeas_tol", G, "elastic slack above which the QP is primal infeasible", "-", "> 0"),
+    _i("tilt_sides", "sides of the inner tilt polygon", ">= 3"),
+    _f("thrust_reserve", G, "thrust reserve Delta for the moments", "N", ">= 0"),
+    _f("clip_floor", G, "floor of each normalized g_barrier factor", "-", "(0, 1)"),
+    _b("hard_terminal", "terminal conditions as hard equalities (else exact L1 penalty)"),
+    _b("barrier_weighting", "divide the stage cost by g_barrier (3.44)"),
+    _b("attitude_constraints", "tilt-polygon and thrust rows in the QP"),
+    _b("erratum15_strict", "erratum 15 with the factor 2 on R~_rl R_l^-1 R~_rl^T"),
+    _i("n_infeas", "consecutive infeasible MPC steps that end a rollout", ">= 1"),
+    _f("eps_att", G, "attitude margin to pi/2 that ends a rollout", "rad", "(0, pi/2)"),
 )
 SPEC_BY_NAME = {s.name: s for s in SPECS}
+assert all(s.kind in _KINDS for s in SPECS)
 
 
 def _is_concrete(x) -> bool:
     return not isinstance(x, jax.core.Tracer)
 
 
-def _hurwitz(coeffs_low_to_high):
-    # x^(n) = sum_k a_k x^(k)  ->  s^n - a_{n-1} s^{n-1} - ... - a_0
-    poly = np.concatenate([[1.0], -np.asarray(coeffs_low_to_high, float)[::-1]])
-    return np.all(np.real(np.roots(poly)) < 0)
+def _get(p: Params, name: str):
+    s = SPEC_BY_NAME[name]
+    return getattr(p.vehicle if s.group == V else p.guidance, name)
+
+
+def check_value(name: str, x, where: str = "validate"):
+    """Check one concrete value of parameter ``name`` against its Spec; returns x.
+
+    A traced value (inside jit / vmap) is skipped.  Raises :class:`ParameterError` naming the
+    entry point ``where``, the parameter, its value and its allowed type and range.
+    """
+    s = SPEC_BY_NAME[name]
+    if any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves(x)):
+        return x
+    why = _field_problem(s, x)
+    if why is None:
+        return x
+    shape = f" of shape {s.shape}" if s.kind == "array" else ""
+    head = f"{where}: parameter {name} ({s.meaning}) = {_short(x)}"
+    if why == "type":
+        msg = f"{head} must be {_TYPE_TEXT[s.kind]}{shape}; range {s.range} [{s.unit}]"
+    elif why == "nonfinite":
+        msg = f"{head} is not finite; range {s.range} [{s.unit}]"
+    else:
+        msg = f"{head} is outside its range {s.range} [{s.unit}]"
+    raise ParameterError(msg, name=name, value=x, where=where)
+
+
+@dataclass(frozen=True)
+class Cross:
+    """A condition between parameters, checked when every one of ``names`` is checked and concrete."""
+
+    names: tuple
+    ok: Callable[[Params], bool]
+    message: Callable[[Params], str]
+
+
+def _fl(p, name):
+    return np.asarray(_get(p, name), dtype=float)
+
+
+def _hover_ok(p):
+    m, g, lo, hi = (_fl(p, n) for n in ("m", "g", "T_min", "T_max"))
+    return np.all(4 * hi > m * g) and np.all(4 * lo < m * g)
+
+
+def _schur_ok(p):
+    g = p.guidance
+    R_r, R_rl, R_l = (np.asarray(a, float) for a in (g.R_r, g.R_rl, g.R_l))
+    k = 2.0 if g.erratum15_strict else 1.0
+    return _sym_pd(R_r - k * R_rl @ np.linalg.solve(R_l, R_rl.T)) and _sym_pd(R_r)
+
+
+_TILT = ("mu17", "m", "g", "T_min", "T_max", "phi_max", "theta_max", "thrust_reserve", "tilt_sides")
+
+
+def _mu17_ok(p):
+    # batched scalars (vmap sweeps): every member must pass
+    shape = np.broadcast_shapes(*(np.shape(_get(p, n)) for n in _TILT[:-1]))
+    dirs = _sphere_dirs(2000)
+    for i in np.ndindex(shape):
+        kw = {n: np.broadcast_to(_fl(p, n), shape)[i].item() for n in _TILT[:-1]}
+        q = p.replace(**kw)
+        if np.any(in_tilt_polygon_margin(q, kw["mu17"] * dirs) < 0):
+            return False
+    return True
+
+
+def _gt(a, b):
+    return Cross((a, b), lambda p: bool(np.all(_fl(p, a) > _fl(p, b))),
+                 lambda p: f"parameter {a} = {_short(_get(p, a))} must exceed {b} = {_short(_get(p, b))} "
+                           f"(range {a} > {b})")
+
+
+CROSS: tuple[Cross, ...] = (
+    Cross(("n_az", "n_el"), lambda p: p.guidance.n_az * p.guidance.n_el <= 64,
+          lambda p: f"n_az * n_el = {p.guidance.n_az * p.guidance.n_el} exceeds 64 planes (range: n_az n_el <= 64)"),
+    _gt("T_max", "T_min"),
+    Cross(("m", "g", "T_min", "T_max"), _hover_ok,
+          lambda p: "hover thrust m g must lie in (4 T_min, 4 T_max)"),
+    _gt("mu7", "mu6"),
+    _gt("mu16", "mu15"),
+    Cross(("mu3", "voxel"), lambda p: bool(np.all(_fl(p, "mu3") > 0.5 * _fl(p, "voxel"))),
+          lambda p: f"parameter mu3 = {_short(p.guidance.mu3)} must exceed voxel / 2 = "
+                    f"{_short(0.5 * _fl(p, 'voxel'))} m"),
+    Cross(("v_bar", "v_cap"), lambda p: bool(np.all(_fl(p, "v_cap") >= _fl(p, "v_bar"))),
+          lambda p: f"parameter v_cap = {_short(p.guidance.v_cap)} must be >= v_bar = {_short(p.guidance.v_bar)}"),
+    _gt("sensing_radius", "radius"),
+    # erratum 15: R_l > 0 and the Schur complement R~_r - R~_rl R_l^-1 R~_rl^T > 0 (factor 2 if strict)
+    Cross(("R_r", "R_rl", "R_l", "erratum15_strict"), _schur_ok,
+          lambda p: "weights R_r, R_rl, R_l violate erratum 15: need R_l > 0 and R_r - R_rl R_l^-1 R_rl^T > 0"),
+    # mu17 inside the tilt polygon and thrust bounds for every direction
+    Cross(_TILT, _mu17_ok,
+          lambda p: f"parameter mu17 = {_short(p.guidance.mu17)} m/s^2 leaves the tilt polygon / thrust bounds in "
+                    f"some direction (range: 0 <= mu17 <= {max_mu17(p):.3f} for these vehicle limits)"),
+)
+
+
+def check(p: Params, fields=None, where: str = "validate") -> Params:
+    """Check the named parameters (all when ``fields`` is None) against :data:`SPECS` and :data:`CROSS`.
+
+    Every public entry calls this for the fields it consumes.  Per field: the type (bool fields
+    real bools; int fields real ints, not bool / float / str; float fields real numbers, not bool
+    / str), integrality, finiteness and range; then every cross condition whose fields are all
+    among those checked.  Concrete values are checked; traced values (inside jit / vmap) are
+    skipped, so validate at the API boundary, before jit.
+
+    Args:
+        p: :class:`Params`.
+        fields: parameter names (an iterable of str), or None for all.
+        where: the calling entry point, named in the error.
+
+    Returns:
+        p unchanged.
+
+    Raises:
+        ParameterError: naming ``where``, the first offending parameter, its value and its
+            allowed type and range.
+    """
+    if not isinstance(p, Params):
+        raise ParameterError(f"{where}: params must be jaxguide.Params, got {type(p).__name__}", name="params",
+                             value=p, where=where)
+    names = [s.name for s in SPECS] if fields is None else list(fields)
+    unknown = [n for n in names if n not in SPEC_BY_NAME]
+    if unknown:
+        raise KeyError(f"no such parameter(s) {unknown}")  # a programming error, not a bad value
+    for n in names:
+        check_value(n, _get(p, n), where)
+    chosen = set(names)
+    for c in CROSS:
+        if not chosen.issuperset(c.names):
+            continue
+        if not all(_is_concrete(leaf) for n in c.names for leaf in jax.tree_util.tree_leaves(_get(p, n))):
+            continue
+        if not c.ok(p):
+            raise ParameterError(f"{where}: {c.message(p)}", name=c.names[0], value=_get(p, c.names[0]), where=where)
+    return p
 
 
 def validate(p: Params) -> Params:
-    """Check every concrete parameter against :data:`SPECS` and the cross conditions.
+    """Check every concrete parameter against :data:`SPECS` and the cross conditions :data:`CROSS`.
+
+    ``check(p)`` with ``where = "validate"``.
 
     Raises:
         ParameterError: naming the first offending parameter and its allowed range.
     Traced values (inside jit/vmap) are skipped: validate at the API boundary.
     """
-    if not isinstance(p, Params):
-        raise ParameterError(f"expected jaxguide.Params, got {type(p).__name__}")
-    for s in SPECS:
-        obj = p.vehicle if s.group == V else p.guidance
-        x = getattr(obj, s.name)
-        if not _is_concrete(x):
-            continue
-        xa = np.asarray(x)
-        if xa.dtype.kind in "fc" and not np.all(np.isfinite(xa)):
-            raise ParameterError(f"parameter {s.name} ({s.meaning}) is not finite: {x!r}")
-        try:
-            ok = bool(s.check(x.item() if xa.ndim == 0 and hasattr(x, "item") else x))
-        except Exception:  # noqa: BLE001 - a check that cannot run means a malformed value
-            ok = False
-        if not ok:
-            raise ParameterError(f"parameter {s.name} ({s.meaning}) = {x!r} is outside its range {s.range} [{s.unit}]")
-    v, g = p.vehicle, p.guidance
-    conc = all(_is_concrete(x) for x in jax.tree_util.tree_leaves(p))
-    if not conc:
-        return p
-    if g.n_az * g.n_el > 64:
-        raise ParameterError(f"n_az * n_el = {g.n_az * g.n_el} exceeds 64 planes (range: n_az n_el <= 64)")
-    if not float(v.T_max) > float(v.T_min):
-        raise ParameterError(f"parameter T_max = {v.T_max} must exceed T_min = {v.T_min}")
-    if 4 * float(v.T_max) <= float(v.m * v.g) or 4 * float(v.T_min) >= float(v.m * v.g):
-        raise ParameterError("hover thrust m g must lie in (4 T_min, 4 T_max)")
-    if not float(g.mu7) > float(g.mu6):
-        raise ParameterError(f"parameter mu7 = {g.mu7} must exceed mu6 = {g.mu6} (range 0 < mu6 < mu7)")
-    if not float(g.mu16) > float(g.mu15):
-        raise ParameterError(f"parameter mu16 = {g.mu16} must exceed mu15 = {g.mu15} (range 0 < mu15 < mu16)")
-    if not float(g.mu3) > 0.5 * float(g.voxel):
-        raise ParameterError(f"parameter mu3 = {g.mu3} must exceed voxel / 2 = {0.5 * float(g.voxel)} m")
-    if not float(g.v_cap) >= float(g.v_bar):
-        raise ParameterError(f"parameter v_cap = {g.v_cap} must be >= v_bar = {g.v_bar}")
-    if not _hurwitz(g.hurwitz_r):
-        raise ParameterError(f"parameter hurwitz_r = {g.hurwitz_r} is not Hurwitz (range: all roots Re < 0)")
-    if not _hurwitz(g.hurwitz_psi):
-        raise ParameterError(f"parameter hurwitz_psi = {g.hurwitz_psi} is not Hurwitz (range: all roots Re < 0)")
-    # erratum 15: R_l > 0 and the Schur complement R~_r - R~_rl R_l^-1 R~_rl^T > 0 (factor 2 if strict)
-    R_r, R_rl, R_l = (np.asarray(a, float) for a in (g.R_r, g.R_rl, g.R_l))
-    k = 2.0 if g.erratum15_strict else 1.0
-    schur = R_r - k * R_rl @ np.linalg.solve(R_l, R_rl.T)
-    if not _sym_pd(schur) or not _sym_pd(R_r):
-        raise ParameterError(
-            "weights R_r, R_rl, R_l violate erratum 15: need R_l > 0 and R_r - R_rl R_l^-1 R_rl^T > 0"
-        )
-    # mu17 inside the tilt polygon and thrust bounds for every direction
-    dirs = _sphere_dirs(2000)
-    if np.any(in_tilt_polygon_margin(p, float(g.mu17) * dirs) < 0):
-        raise ParameterError(
-            f"parameter mu17 = {g.mu17} m/s^2 leaves the tilt polygon / thrust bounds in some direction "
-            f"(range: 0 <= mu17 <= {max_mu17(p):.3f} for these vehicle limits)"
-        )
-    return p
+    return check(p, None, "validate")
 
 
 def _sphere_dirs(n):

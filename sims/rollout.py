@@ -59,7 +59,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxguide import dynamics, linearization
-from jaxguide.params import ParameterError, Params
+from jaxguide.params import ParameterError, Params, check
 from jaxguide.status import Status
 from sims import quadcopter as quad
 
@@ -313,6 +313,7 @@ def make_problem(params: Params, path, path_len=None, world: World | None = None
         polytope_source: optional :class:`BubbleSource`: a Bubble Bath polytope at every MPC step
             instead of the fixed box.
     """
+    check(params, None, "make_problem")  # every field (generated from SPECS); traced values are skipped
     if not isinstance(path, jax.core.Tracer):
         path = np.asarray(path)
         if path.dtype.kind != "f":

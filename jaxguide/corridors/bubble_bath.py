@@ -65,6 +65,7 @@ from jaxguide.corridors._common import (
     window_halfwidth,
 )
 from jaxguide.corridors.lp import lp_active
+from jaxguide.params import check
 from jaxguide.status import Status
 
 __all__ = ["bubble_bath", "bubble_bath_path", "bubble_window", "BubbleInfo", "DEFAULT_CHILDREN", "TRACE_WEIGHTS"]
@@ -301,7 +302,12 @@ def _core(src, Oflat, pshape, W, r, v, params, full_set, rule, children, tol, vo
 _core_jit = jax.jit(_core, static_argnames=("pshape", "W", "full_set", "rule", "children", "tol"))
 
 
-def _check(src, r, v, params, rule, children):
+#: the parameters Bubble Bath consumes (generated checks: ``jaxguide.params.check``; traced ones skipped)
+BUBBLE_FIELDS = ("mu11", "mu12", "sensing_radius", "radius", "n_az", "n_el", "K_H", "v_bar", "v_cap",
+                 "safety_radius_factor", "n_t", "nu_s", "dT", "voxel")
+
+
+def _check(src, r, v, params, rule, children, where="bubble_bath"):
     if rule not in RULES:
         raise ValueError(f"rule must be one of {RULES}, got {rule!r}")
     for name, x in (("r", r), ("v", v)):
@@ -310,17 +316,7 @@ def _check(src, r, v, params, rule, children):
     for c in children:
         if len(c) != 2:
             raise ValueError(f"children must be (gamma_l, eta_l) pairs (rad), got {c!r}")
-    g = params.guidance
-    conc = [x for x in (g.mu11, g.mu12, g.sensing_radius, params.vehicle.radius) if not isinstance(x, jax.core.Tracer)]
-    if len(conc) == 4:
-        if not float(g.mu11) > 1:
-            raise ValueError(f"parameter mu11 = {g.mu11} must be > 1 (parent-ellipsoid shrink)")
-        if not float(g.mu12) > 0:
-            raise ValueError(f"parameter mu12 = {g.mu12} must be > 0 (O_c inflation)")
-        if not float(g.sensing_radius) > float(params.vehicle.radius):
-            raise ValueError(
-                f"sensing_radius = {g.sensing_radius} m must exceed the UAV radius {params.vehicle.radius} m"
-            )
+    check(params, BUBBLE_FIELDS, where)
     if not isinstance(src, (ObstaclePoints, PaddedObstacles)) and not _is_map(src):
         raise ValueError("map_or_points must be a VoxelMap (occupied, explored, origin, voxel), PaddedObstacles "
                          "or ObstaclePoints")
@@ -395,7 +391,7 @@ def bubble_bath_path(map_or_points, rs, vs, params, *, window=None, **kw) -> Pol
     """
     rule = kw.get("rule", "pyramid")
     children = tuple(tuple(float(a) for a in c) for c in kw.get("children", DEFAULT_CHILDREN))
-    _check(map_or_points, rs[0], vs[0], params, rule, children)
+    _check(map_or_points, rs[0], vs[0], params, rule, children, "bubble_bath_path")
     full_set = kw.get("full_set", False)
     Oflat, pshape, W, voxel = _source(map_or_points, params, window, full_set)
     tol = kw.get("tol", 1e-9)

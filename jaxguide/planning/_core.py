@@ -14,12 +14,13 @@ lexicographically by (k1, k2), with push, pop, remove and re-key in O(log n).
 from __future__ import annotations
 
 import math
+import sys
 from dataclasses import dataclass
 
 import numpy as np
 from numba import njit
 
-from jaxguide.params import ParameterError, Params, clearance
+from jaxguide.params import Params, check, check_value, clearance
 from jaxguide.planning.graph import neighbour_offsets
 from jaxguide.planning.kappa import BIAS_MODES, edge_lengths, kappa
 from jaxguide.status import Status
@@ -122,28 +123,45 @@ def world_inputs(world, voxel=None, origin=None):
     return d2, d2 == 0.0, vox, org
 
 
-def check_params(params: Params):
-    """Validate the planner's parameters (mu6, mu7, mu8, M, M1) and return them as floats."""
-    if not isinstance(params, Params):
-        raise ParameterError(f"params must be jaxguide.Params, got {type(params).__name__}")
+#: the parameters a planner consumes: kappa (3.5), the vertical bias (3.6), the clearance
+#: (radius, voxel, n_az, n_el, extra_clearance) and the neighbourhood
+PLANNER_FIELDS = ("mu6", "mu7", "mu8", "M", "M1", "radius", "voxel", "n_az", "n_el", "extra_clearance",
+                  "connectivity")
+
+
+def _entry() -> str:
+    """Name of the public planning entry on the stack (the outermost jaxguide.planning frame)."""
+    f, name = sys._getframe(1), "planning"
+    while f is not None:
+        mod = f.f_globals.get("__name__", "")
+        if mod.startswith("jaxguide.planning"):
+            q = f.f_code.co_qualname
+            name = q.removesuffix(".__init__")
+        elif name != "planning":
+            break
+        f = f.f_back
+    return name
+
+
+def check_params(params: Params, where: str | None = None):
+    """Check the planner's parameters (:data:`PLANNER_FIELDS`) and return (mu6, mu7, mu8) as floats.
+
+    Generated from ``jaxguide.params.SPECS`` (:func:`jaxguide.params.check`): type, range, NaN and
+    the cross conditions (mu6 < mu7, n_az n_el <= 64).  Raises ParameterError naming ``where``
+    (default: the public planning entry that was called), the parameter, its value and its range.
+    """
+    where = where or _entry()
+    check(params, PLANNER_FIELDS, where)
     g = params.guidance
-    mu6, mu7, mu8 = float(g.mu6), float(g.mu7), float(g.mu8)
-    if not (0 < mu6 < mu7 and math.isfinite(mu7)):
-        raise ParameterError(f"parameters mu6 = {mu6}, mu7 = {mu7} must satisfy 0 < mu6 < mu7 (m)")
-    if not 0 <= mu8 < 1:
-        raise ParameterError(f"parameter mu8 = {mu8} is outside its range [0, 1)")
-    if not float(g.M) >= 1:
-        raise ParameterError(f"parameter M = {float(g.M)} is outside its range >= 1")
-    if not float(g.M1) > 1:
-        raise ParameterError(f"parameter M1 = {float(g.M1)} is outside its range > 1")
-    return mu6, mu7, mu8
+    return float(g.mu6), float(g.mu7), float(g.mu8)
 
 
-def check_connectivity(connectivity, params: Params) -> int:
-    c = int(params.guidance.connectivity if connectivity is None else connectivity)
-    if c not in (6, 18, 26):
-        raise ValueError(f"connectivity must be 6, 18 or 26, got {connectivity!r}")
-    return c
+def check_connectivity(connectivity, params: Params, where: str | None = None) -> int:
+    """The neighbourhood to use: ``connectivity`` or, when None, ``params.guidance.connectivity``; checked."""
+    where = where or _entry()
+    c = params.guidance.connectivity if connectivity is None else connectivity
+    check_value("connectivity", c, where)
+    return int(c)
 
 
 @dataclass

@@ -29,7 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from jaxguide.params import ParameterError, Params
+from jaxguide.params import Params, check
 from jaxguide.planning.kappa import BIAS_MODES
 
 __all__ = ["theta_blind", "in_blind_cone", "origins_disc", "danger_cylinder", "SafetyBias", "assess",
@@ -117,19 +117,15 @@ class SafetyBias:
     mode: str = "both"
 
 
-def _check(params: Params, mode: str):
-    g = params.guidance
+#: the parameters Algorithm 3.3 consumes
+SAFETY_FIELDS = ("fov_v", "theta_max", "cone_height", "r_danger", "h_danger", "M", "M1", "n_rays")
+
+
+def _check(params: Params, mode: str, where: str = "assess"):
+    """Check ``mode`` and :data:`SAFETY_FIELDS` (generated from ``jaxguide.params.SPECS``; ParameterError)."""
     if mode not in BIAS_MODES:
         raise ValueError(f"mode must be one of {BIAS_MODES}, got {mode!r}")
-    for name in ("r_danger", "h_danger", "cone_height"):
-        if not float(getattr(g, name)) > 0:
-            raise ParameterError(f"parameter {name} = {float(getattr(g, name))} m is outside its range > 0")
-    if not float(g.M) >= 1:
-        raise ParameterError(f"parameter M = {float(g.M)} is outside its range >= 1")
-    if not float(g.M1) > 1:
-        raise ParameterError(f"parameter M1 = {float(g.M1)} is outside its range > 1")
-    if int(g.n_rays) < 1:
-        raise ParameterError(f"parameter n_rays = {g.n_rays} is outside its range integer >= 1")
+    check(params, SAFETY_FIELDS, where)
 
 
 def assess(vmap, r, goal, params: Params, *, mode: str = "both") -> SafetyBias:
@@ -186,7 +182,7 @@ class SafetyMonitor:
     """
 
     def __init__(self, params: Params, mode: str = "both", goal_tol: float = 1e-9):
-        _check(params, mode)
+        _check(params, mode, "SafetyMonitor")
         self.params, self.mode, self.goal_tol = params, mode, goal_tol
         self.bias: SafetyBias | None = None
 
