@@ -36,6 +36,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxguide.status import Status
+
 __all__ = [
     "VoxelMap",
     "make_map",
@@ -86,26 +88,56 @@ class VoxelMap:
         return VoxelMap(**d)
 
 
+def _as_mask(x, name: str) -> np.ndarray:
+    """x as a NumPy bool array, accepting only bool or numbers exactly 0 / 1 (no truthiness casts)."""
+    if isinstance(x, (str, bytes)):
+        raise ValueError(f"{name} must be bool or 0/1 (integers or floats exactly 0 or 1), got a string {x!r}")
+    dt = getattr(x, "dtype", None)
+    if dt is not None and np.dtype(dt) == np.bool_:
+        return np.asarray(x)
+    a = np.asarray(x)
+    if a.dtype == np.bool_:
+        return a
+    if a.dtype.kind not in "iuf":
+        raise ValueError(f"{name} must be bool or 0/1 (integers or floats exactly 0 or 1), got dtype {a.dtype}")
+    bad = ~((a == 0) | (a == 1))  # NaN, -1, 0.4 are neither
+    if bad.any():
+        v = a[bad].flat[0].item()
+        raise ValueError(f"{name} must be bool or 0/1 (integers or floats exactly 0 or 1), got {v!r} at voxel "
+                         f"{tuple(int(i) for i in np.argwhere(bad)[0])}")
+    return a != 0
+
+
 def check_map(m: VoxelMap) -> VoxelMap:
     """Validate a concrete map at the API boundary; returns it unchanged.
 
     Raises:
         ValueError: naming the field and its allowed form, if ``occupied`` / ``explored`` are not
-            3-D arrays of equal shape (each axis >= 1), or ``origin`` / ``voxel`` are not 3 finite
-            numbers (``voxel`` > 0).
+            3-D arrays of equal shape (each axis >= 1) holding bool or 0/1, or ``origin`` /
+            ``voxel`` are not 3 finite numbers (``voxel`` > 0).  Traced fields are checked for
+            shape only.
     """
+    if not all(hasattr(m, f) for f in ("occupied", "explored", "origin", "voxel")):
+        raise ValueError(f"map must be a jaxguide.voxels.VoxelMap (occupied, explored, origin, voxel), "
+                         f"got {type(m).__name__}")
     occ = np.shape(m.occupied)
     exp = np.shape(m.explored)
     if len(occ) != 3 or min(occ, default=0) < 1:
         raise ValueError(f"map.occupied must be a 3-D array [nx, ny, nz] with every axis >= 1, got shape {occ}")
     if exp != occ:
         raise ValueError(f"map.explored must have the shape of map.occupied {occ}, got {exp}")
+    for name in ("occupied", "explored"):
+        x = getattr(m, name)
+        if not isinstance(x, jax.core.Tracer):
+            _as_mask(x, f"map.{name}")
     for name in ("origin", "voxel"):
         v = getattr(m, name)
         if np.shape(v) != (3,):
             raise ValueError(f"map.{name} must have shape (3,), got {np.shape(v)}")
         if isinstance(v, jax.core.Tracer):
             continue
+        if isinstance(v, (str, bytes)) or np.asarray(v).dtype.kind not in "iuf":
+            raise ValueError(f"map.{name} must be 3 real numbers (m), got {v!r}")
         a = np.asarray(v, dtype=float)
         if not np.all(np.isfinite(a)):
             raise ValueError(f"map.{name} must be finite, got {a.tolist()}")
@@ -118,22 +150,26 @@ def make_map(occupied, explored=None, origin=(0.0, 0.0, 0.0), voxel=0.2) -> Voxe
     """Build and validate a :class:`VoxelMap` (NumPy leaves; pass it to jitted functions as is).
 
     Args:
-        occupied: bool[nx, ny, nz].
-        explored: bool[nx, ny, nz] or None (nothing explored) or True (everything explored).
+        occupied: bool[nx, ny, nz], or numbers exactly 0 / 1 (NaN, -1, 0.4 or strings are
+            rejected, not cast by truthiness).
+        explored: the same, or None (nothing explored) or True (everything explored).
         origin: 3 numbers, world position (m) of the centre of voxel (0, 0, 0).
         voxel: a number or 3 numbers, voxel edges (m).
 
     Raises:
-        ValueError: on shape mismatch, non-finite origin or non-positive voxel (see
-            :func:`check_map`).
+        ValueError: on occupancy that is not bool or 0/1, shape mismatch, non-finite origin or
+            non-positive voxel (see :func:`check_map`).
     """
-    occ = np.asarray(occupied, dtype=bool)
+    occ = _as_mask(occupied, "occupied")
     if explored is None:
         exp = np.zeros_like(occ)
     elif explored is True:
         exp = np.ones_like(occ)
     else:
-        exp = np.asarray(explored, dtype=bool)
+        exp = _as_mask(explored, "explored")
+    for name, x in (("origin", origin), ("voxel", voxel)):
+        if isinstance(x, (str, bytes)) or np.asarray(x).dtype.kind not in "iuf":
+            raise ValueError(f"{name} must be real numbers (m), got {x!r}")
     org = np.asarray(origin, dtype=float)
     vox = np.broadcast_to(np.asarray(voxel, dtype=float), (3,)).copy() if np.ndim(voxel) == 0 else np.asarray(
         voxel, dtype=float
@@ -266,7 +302,11 @@ def distance_transform(m: VoxelMap) -> DistanceField:
         sampling=voxel, return_indices=True)`` up to rounding (indices equal where the nearest O
         voxel is unique).  With concrete isotropic voxels the passes run on exact int32 squared
         voxel counts (about 2x faster); under an outer jit / vmap (traced voxel) in floats.
+
+    Raises:
+        ValueError: a malformed concrete map (:func:`check_map`: e.g. a NaN or non-positive voxel).
     """
+    check_map(m)
     v = m.voxel
     integer = False
     if not isinstance(v, jax.core.Tracer):
@@ -302,12 +342,16 @@ class RayCast(NamedTuple):
         valid: bool[R, max_steps], the first n entries of each row.
         hit: bool[R], the ray stopped at a stop_mask voxel (which is its last valid entry).
         n: int32[R], number of traversed voxels.
+        status: int32[R], ``Status.SOLVED`` for a well-posed ray; ``NONFINITE_INPUT`` (NaN / inf
+            origin or direction, NaN t_max) or ``INVALID_INPUT`` (zero direction) for a ray that
+            reached the jitted traversal malformed: it traverses nothing (n = 0, hit False).
     """
 
     voxels: Any
     valid: Any
     hit: Any
     n: Any
+    status: Any
 
 
 def _cast_one(stop_mask, origin, voxel, shape, p, d, t_max, max_steps):
@@ -324,7 +368,10 @@ def _cast_one(stop_mask, origin, voxel, shape, p, d, t_max, max_steps):
     t_next0 = jnp.where(absd > 0, jnp.abs(bound - u) * voxel / safe, jnp.inf)
     t_delta = jnp.where(absd > 0, voxel / safe, jnp.inf)
     inside0 = jnp.all((idx0 >= 0) & (idx0 < shape))
-    active0 = inside0 & (t_max >= 0)
+    # a malformed ray traverses nothing (never a fake hit at a NaN origin's cast index)
+    finite = jnp.all(jnp.isfinite(p)) & jnp.all(jnp.isfinite(d)) & ~jnp.isnan(t_max)
+    nonzero = jnp.any(absd > 0)
+    active0 = inside0 & (t_max >= 0) & finite & nonzero
 
     def body(carry, _):
         idx, t_next, active, hit, n = carry
@@ -345,10 +392,38 @@ def _cast_one(stop_mask, origin, voxel, shape, p, d, t_max, max_steps):
 
     init = (idx0, t_next0, active0, jnp.bool_(False), jnp.int32(0))
     (_, _, _, hit, n), (vox, valid) = jax.lax.scan(body, init, None, length=max_steps)
-    return vox, valid, hit, n
+    status = jnp.where(finite, jnp.where(nonzero, jnp.int32(Status.SOLVED), jnp.int32(Status.INVALID_INPUT)),
+                       jnp.int32(Status.NONFINITE_INPUT))
+    return vox, valid, hit, n, status
 
 
 @functools.partial(jax.jit, static_argnames=("max_steps",))
+def _ray_cast(m, origins, dirs, t_max, stop, max_steps: int):
+    voxel = jnp.asarray(m.voxel)
+    dtype = jnp.result_type(voxel.dtype, origins.dtype, jnp.float32)
+    voxel = voxel.astype(dtype)
+    shape = jnp.asarray(m.shape, dtype=jnp.int32)
+    f = functools.partial(_cast_one, stop, jnp.asarray(m.origin, dtype), voxel, shape, max_steps=max_steps)
+    return RayCast(*jax.vmap(f)(origins.astype(dtype), dirs.astype(dtype), t_max.astype(dtype)))
+
+
+def _check_rays(origins, dirs, t_max):
+    """Concrete ray inputs: finite origins, finite non-zero directions, t_max not NaN (ValueError)."""
+    o, d, t = np.asarray(origins, float), np.asarray(dirs, float), np.asarray(t_max, float)
+    bad = ~np.all(np.isfinite(o), axis=-1)
+    if bad.any():
+        i = int(np.argmax(bad))
+        raise ValueError(f"ray_cast: origins[{i}] = {o[i].tolist()} must be finite (m)")
+    bad = ~np.all(np.isfinite(d), axis=-1) | ~np.any(d != 0, axis=-1)
+    if bad.any():
+        i = int(np.argmax(bad))
+        raise ValueError(f"ray_cast: dirs[{i}] = {d[i].tolist()} must be a finite non-zero (unit) direction")
+    if np.isnan(t).any():
+        i = int(np.argmax(np.isnan(t)))
+        raise ValueError(f"ray_cast: t_max[{i}] is NaN (allowed: a length in m; < 0 traverses nothing, inf to the "
+                         "grid's edge)")
+
+
 def ray_cast(m: VoxelMap, origins, dirs, t_max, stop_mask, max_steps: int) -> RayCast:
     """Batched Amanatides-Woo traversal of R rays through the grid.
 
@@ -370,9 +445,14 @@ def ray_cast(m: VoxelMap, origins, dirs, t_max, stop_mask, max_steps: int) -> Ra
 
     Returns:
         :class:`RayCast` ``(voxels int32[R, max_steps, 3], valid bool[R, max_steps], hit bool[R],
-        n int32[R])``.
+        n int32[R], status int32[R])``.
+
+    Raises:
+        ValueError: with concrete inputs, a non-finite origin, a zero or non-finite direction, a NaN
+            t_max, a stop_mask that is not bool / 0-1 of the map's shape, or max_steps < 1.  Under an
+            outer jit (traced rays) such a ray instead gets a status bit and traverses nothing.
     """
-    if int(max_steps) < 1:
+    if isinstance(max_steps, bool) or not isinstance(max_steps, (int, np.integer)) or int(max_steps) < 1:
         raise ValueError(f"max_steps must be an integer >= 1, got {max_steps!r}")
     if np.shape(stop_mask) != tuple(m.shape):
         raise ValueError(f"stop_mask must have the map's shape {m.shape}, got {np.shape(stop_mask)}")
@@ -381,14 +461,12 @@ def ray_cast(m: VoxelMap, origins, dirs, t_max, stop_mask, max_steps: int) -> Ra
     if origins.ndim != 2 or origins.shape[-1] != 3 or dirs.shape != origins.shape:
         raise ValueError(f"origins and dirs must be f[R, 3] of equal shape, got {origins.shape} and {dirs.shape}")
     t_max = jnp.broadcast_to(jnp.asarray(t_max), origins.shape[:1])
-    voxel = jnp.asarray(m.voxel)
-    dtype = jnp.result_type(voxel.dtype, origins.dtype, jnp.float32)
-    voxel = voxel.astype(dtype)
-    shape = jnp.asarray(m.shape, dtype=jnp.int32)
+    if not any(isinstance(x, jax.core.Tracer) for x in (origins, dirs, t_max)):
+        _check_rays(origins, dirs, t_max)
+    if not isinstance(stop_mask, jax.core.Tracer):
+        stop_mask = _as_mask(stop_mask, "stop_mask")
     stop = jnp.asarray(stop_mask, dtype=bool)
-    f = functools.partial(_cast_one, stop, jnp.asarray(m.origin, dtype), voxel, shape, max_steps=int(max_steps))
-    vox, valid, hit, n = jax.vmap(f)(origins.astype(dtype), dirs.astype(dtype), t_max.astype(dtype))
-    return RayCast(vox, valid, hit, n)
+    return _ray_cast(m, origins, dirs, t_max, stop, int(max_steps))
 
 
 def scatter_mask(shape, voxels, valid):

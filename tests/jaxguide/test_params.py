@@ -133,3 +133,126 @@ def test_public_api_resolves():
         assert getattr(jaxguide, name) is not None, name
     with pytest.raises(AttributeError):
         jaxguide.not_a_thing  # noqa: B018
+
+
+# ----------------------------------------------------------------------------------------------
+# issue 13, item 3: one validator generated from SPECS (regression tests: each failed on the old code)
+
+
+@pytest.mark.parametrize(
+    "kw, name",
+    [
+        ({"n_az": 8.5}, "n_az"),  # old: accepted (int(8.5) >= 3)
+        ({"n_t": 2.5}, "n_t"),  # old: accepted
+        ({"mu4": "16"}, "mu4"),  # old: accepted (float('16') == 16)
+        ({"hard_terminal": "no"}, "hard_terminal"),  # old: accepted, and read as True
+        ({"attitude_constraints": "off"}, "attitude_constraints"),  # old: accepted
+        ({"n_az": "8"}, "n_az"),  # old: TypeError from n_az * n_el
+        ({"K_H": True}, "K_H"),  # bool for int
+        ({"m": True}, "m"),  # bool for float
+        ({"mu13": "0.6"}, "mu13"),  # str for float
+        ({"mu4": 2.5}, "mu4"),  # non-integral
+        ({"connectivity": 26.0}, "connectivity"),
+    ],
+)
+def test_validate_rejects_wrong_types(kw, name):
+    with pytest.raises(ParameterError) as e:
+        validate(jg.TACTICAL.replace(**kw))
+    assert e.value.name == name and f"parameter {name}" in str(e.value) and "validate" in str(e.value)
+
+
+def test_check_error_names_entry_field_value_and_range():
+    from jaxguide.params import check
+
+    with pytest.raises(ParameterError) as e:
+        check(jg.TACTICAL.replace(mu8=1.5), ("mu8",), where="astar")
+    msg = str(e.value)
+    assert msg.startswith("astar: parameter mu8") and "1.5" in msg and "[0, 1)" in msg
+    assert (e.value.name, e.value.value, e.value.where) == ("mu8", 1.5, "astar")
+    # only the named fields are checked; cross conditions apply when all their fields are named
+    check(jg.TACTICAL.replace(mu8=1.5), ("mu6", "mu7"), where="x")
+    check(jg.TACTICAL.replace(mu7=0.5), ("mu7",), where="x")
+    with pytest.raises(ParameterError, match="x: parameter mu7 = 0.5 must exceed mu6"):
+        check(jg.TACTICAL.replace(mu7=0.5), ("mu6", "mu7"), where="x")
+    with pytest.raises(KeyError):
+        check(jg.TACTICAL, ("mu99",))
+
+
+def test_every_spec_range_is_generated_and_defaults_pass():
+    from jaxguide.params import SPEC_BY_NAME
+
+    for s in SPECS:
+        x = getattr(jg.TACTICAL.vehicle if s.group == "vehicle" else jg.TACTICAL.guidance, s.name)
+        assert s.check(x), s.name
+        assert s.range, s.name
+    assert SPEC_BY_NAME["mu13"].range == "(0, 1]" and SPEC_BY_NAME["connectivity"].range == "6, 18 or 26"
+    assert SPEC_BY_NAME["n_az"].range == "integer >= 3, n_az n_el <= 64"
+
+
+@pytest.mark.parametrize(
+    "kw, name",
+    [
+        ({"radius": -1.0}, "radius"),  # old: planned with clearance 0
+        ({"voxel": -1.0}, "voxel"),  # old: planned with clearance 0
+        ({"extra_clearance": float("nan")}, "extra_clearance"),  # old: planned with clearance 0
+        ({"n_el": 0}, "n_el"),  # old: ZeroDivisionError
+    ],
+)
+def test_planner_entries_check_their_params(kw, name):
+    from jaxguide.planning import DStarLite, LPAStar, astar
+
+    d2 = np.full((10, 4, 4), np.inf)
+    for entry, label in ((astar, "astar"), (LPAStar, "LPAStar"), (DStarLite, "DStarLite")):
+        with pytest.raises(ParameterError) as e:
+            entry(d2, (0.0, 0.2, 0.2), (1.8, 0.2, 0.2), jg.TACTICAL.replace(**kw), voxel=0.2)
+        assert e.value.name == name and str(e.value).startswith(f"{label}: parameter {name}"), str(e.value)
+
+
+def test_connectivity_error_names_the_bad_value():
+    from jaxguide.planning import astar
+
+    d2 = np.full((10, 4, 4), np.inf)
+    with pytest.raises(ParameterError, match="connectivity .* = 7 is outside its range 6, 18 or 26"):
+        astar(d2, (0.0, 0.2, 0.2), (1.8, 0.2, 0.2), jg.TACTICAL.replace(connectivity=7), voxel=0.2)  # old: "got None"
+    with pytest.raises(ParameterError, match="= 5 is outside"):
+        astar(d2, (0.0, 0.2, 0.2), (1.8, 0.2, 0.2), jg.TACTICAL, voxel=0.2, connectivity=5)
+
+
+def test_safety_bubble_goals_cost_entries_use_the_generated_check():
+    from jaxguide import cost, goals
+    from jaxguide.corridors import bubble_bath
+    from jaxguide.planning import SafetyMonitor
+    from jaxguide.voxels import make_map
+
+    with pytest.raises(ParameterError, match="SafetyMonitor: parameter n_rays"):
+        SafetyMonitor(jg.TACTICAL.replace(n_rays=2.0))  # old: accepted (int(2.0) >= 1)
+    with pytest.raises(ParameterError, match="SafetyMonitor: parameter M1"):
+        SafetyMonitor(jg.TACTICAL.replace(M1=float("nan")))
+    m = make_map(np.zeros((8, 8, 8), bool), True, voxel=0.2)
+    with pytest.raises(ParameterError, match="bubble_bath: parameter mu12"):
+        bubble_bath(m, np.full(3, 0.8), np.zeros(3), jg.TACTICAL.replace(mu12="0.1"))  # old: accepted
+    with pytest.raises(ParameterError, match="bubble_bath: parameter K_H"):
+        bubble_bath(m, np.full(3, 0.8), np.zeros(3), jg.TACTICAL.replace(K_H=0))
+    with pytest.raises(ParameterError, match="partition: parameter mu4"):
+        goals.partition(m, 0.9, 1.0, "16", 0.28)  # old: accepted
+    with pytest.raises(ParameterError, match="select_goal: parameter mu4"):
+        goals.select_goal(m, np.full(3, 0.8), np.zeros(3), jg.TACTICAL.replace(mu4=True))
+    with pytest.raises(ParameterError, match="cost.validate_weights: parameter R_l"):
+        cost.validate_weights(jg.TACTICAL.replace(R_l=np.eye(3)))
+
+
+def test_traced_params_are_skipped_inside_jit():
+    from jaxguide import goals
+    from jaxguide.params import check
+    from jaxguide.voxels import make_map
+
+    # under jit the leaves are tracers: check skips them (a NaN mu13 cannot be seen) and does not raise
+    f = jax.jit(lambda p: check(p, where="jitted").guidance.mu13 * 2.0)
+    assert float(f(jg.TACTICAL)) == 1.2
+    assert np.isnan(float(f(jg.TACTICAL.replace(mu13=float("nan")))))
+    m = make_map(np.zeros((8, 8, 8), bool), True, voxel=0.2)
+    n = jax.jit(lambda mu1: goals.partition(m, mu1, 1.0, 16, 0.28, max_depth=3).n_partitions)(0.9)
+    assert int(n) >= 1
+    # static fields are never traced, so they are checked even under jit
+    with pytest.raises(ParameterError, match="n_az"):
+        f(jg.TACTICAL.replace(n_az=2))

@@ -9,6 +9,7 @@ from hypothesis import strategies as st
 from scipy import ndimage
 
 from jaxguide import voxels as V
+from jaxguide.status import Status
 
 SHAPE = (13, 9, 7)
 VOX = (0.2, 0.3, 0.25)
@@ -220,7 +221,8 @@ def test_ray_cast_matches_numpy(ray_case, stop):
     stop_mask = m.occupied if stop == "occupied" else np.zeros(SHAPE, bool)
     max_steps = 40
     res = V.ray_cast(m, origins, dirs, t_max, stop_mask, max_steps)
-    vox, valid, hit, n = (np.asarray(a) for a in res)
+    vox, valid, hit, n, status = (np.asarray(a) for a in res)
+    assert (status == int(Status.SOLVED)).all()  # well-posed rays (an origin outside the grid included)
     n_outside = n_hit = 0
     for r in range(len(origins)):
         ref, ref_hit = ray_cast_np(SHAPE, np.asarray(m.origin), np.asarray(m.voxel), stop_mask,
@@ -283,3 +285,79 @@ def test_scatter_mask():
     valid = np.array([[True, False], [True, True]])
     mask = np.asarray(V.scatter_mask((5, 5, 5), vox, valid))
     assert mask.sum() == 3 and mask[1, 2, 3] and mask[0, 0, 0] and mask[4, 4, 4] and not mask[4, 4, 3]
+
+
+# ----------------------------------------------------------------------------------------------
+# issue 13, item 4: maps and rays (regression tests: each failed on the old code)
+
+
+@pytest.mark.parametrize("bad", [np.nan, -1.0, 0.4, 2, "no"])
+def test_make_map_rejects_occupancy_that_is_not_bool_or_01(bad):
+    occ = np.zeros((3, 4, 5)).astype(type(bad)) if not isinstance(bad, str) else np.full((3, 4, 5), "yes")
+    occ[0, 1, 2] = bad
+    with pytest.raises(ValueError, match="occupied must be bool or 0/1"):
+        V.make_map(occ, True)  # old: cast by truthiness (NaN, -1, 0.4, 'no' -> occupied)
+    with pytest.raises(ValueError, match="explored must be bool or 0/1"):
+        V.make_map(np.zeros((3, 4, 5), bool), occ)
+
+
+def test_make_map_accepts_exact_01_numbers():
+    occ = np.zeros((3, 4, 5))
+    occ[1, 2, 3] = 1.0
+    m = V.make_map(occ, np.ones((3, 4, 5), np.int8))
+    assert m.occupied.dtype == bool and m.occupied.sum() == 1 and m.occupied[1, 2, 3] and m.explored.all()
+
+
+def test_distance_transform_checks_the_map():
+    occ = np.zeros((4, 4, 4), bool)
+    occ[1, 1, 1] = True
+    bad = V.VoxelMap(occ, occ, np.zeros(3), np.array([np.nan, 0.2, 0.2]))
+    with pytest.raises(ValueError, match="map.voxel must be finite"):
+        V.distance_transform(bad)  # old: NaN distances
+    with pytest.raises(ValueError, match="map.voxel must be > 0"):
+        V.distance_transform(bad.replace(voxel=np.array([0.2, -0.2, 0.2])))
+    with pytest.raises(ValueError, match="map.occupied must be bool or 0/1"):
+        V.distance_transform(bad.replace(voxel=np.full(3, 0.2), occupied=np.full((4, 4, 4), 0.5)))
+
+
+def _one_ray_map():
+    occ = np.zeros((6, 6, 6), bool)
+    occ[0, 0, 0] = True  # a NaN origin used to "traverse" (0, 0, 0) and hit this
+    return V.make_map(occ, True, voxel=0.2)
+
+
+_BAD_RAYS = [
+    ("origins", [np.nan, 0.4, 0.4], [1.0, 0.0, 0.0], 1.0, Status.NONFINITE_INPUT),
+    ("dirs", [0.4, 0.4, 0.4], [0.0, 0.0, 0.0], 1.0, Status.INVALID_INPUT),
+    ("dirs", [0.4, 0.4, 0.4], [np.nan, 0.0, 0.0], 1.0, Status.NONFINITE_INPUT),
+    ("dirs", [0.4, 0.4, 0.4], [np.inf, 0.0, 0.0], 1.0, Status.NONFINITE_INPUT),
+    ("t_max", [0.4, 0.4, 0.4], [1.0, 0.0, 0.0], np.nan, Status.NONFINITE_INPUT),
+]
+
+
+@pytest.mark.parametrize("name, o, d, t, bit", _BAD_RAYS)
+def test_ray_cast_rejects_bad_rays_at_the_boundary(name, o, d, t, bit):
+    m = _one_ray_map()
+    with pytest.raises(ValueError, match=f"ray_cast: {name}"):  # old: accepted silently
+        V.ray_cast(m, np.array([o]), np.array([d]), np.array([t]), m.occupied, 8)
+
+
+def test_ray_cast_bad_rays_inside_jit_get_a_status_bit_and_no_traversal():
+    m = _one_ray_map()
+    good = ([0.4, 0.0, 0.0], [-1.0, 0.0, 0.0], 10.0)  # (2, 0, 0) -> (0, 0, 0): hits
+    rows = [good] + [(o, d, t) for _, o, d, t, _ in _BAD_RAYS]
+    o, d, t = (np.array([r[i] for r in rows], float) for i in range(3))
+    f = jax.jit(lambda o, d, t: V.ray_cast(m, o, d, t, m.occupied, 8))
+    res = f(o, d, t)
+    status = np.asarray(res.status)
+    assert status[0] == int(Status.SOLVED) and np.asarray(res.n)[0] == 3 and bool(res.hit[0])
+    np.testing.assert_array_equal(status[1:], [int(b) for *_, b in _BAD_RAYS])
+    assert not np.asarray(res.hit)[1:].any() and (np.asarray(res.n)[1:] == 0).all()  # old: NaN origin hit (0,0,0)
+    assert not np.asarray(res.valid)[1:].any() and (np.asarray(res.voxels)[1:] == -1).all()
+
+
+def test_ray_cast_stop_mask_must_be_bool_or_01():
+    m = _one_ray_map()
+    o, d, t = np.array([[0.4, 0.4, 0.4]]), np.array([[1.0, 0, 0]]), np.array([1.0])
+    with pytest.raises(ValueError, match="stop_mask must be bool or 0/1"):
+        V.ray_cast(m, o, d, t, np.full(m.shape, 0.5), 8)
