@@ -3,15 +3,55 @@
 Subcommands:
   jaxguide params [--preset tactical|reckless]   print the parameter table
   jaxguide fly [--scenario office|building|house|random] [--preset tactical|reckless]
-               [--start X Y Z] [--goal X Y Z] [--out DIR] [--small]
+               [--start X Y Z] [--goal X Y Z] [--out DIR] [--small] [--max-steps N] ...
                plan (LPA*) and fly (MPC + Bubble Bath + MJX) a tactical path; write trajectory.npz,
                metrics.json and plots into DIR
+
+A bad argument (or a library error: ParameterError, PlanningError, MPCInputError, FlightError, an
+unwritable --out) exits with code 2 and one line on stderr naming it; ``fly`` checks its arguments
+and that --out is writable before it imports the simulator or flies.
 """
 
 from __future__ import annotations
 
 import argparse
+import math
+import os
 import sys
+import tempfile
+
+SCENARIOS = ("office", "building", "house", "random")
+
+
+class UsageError(ValueError):
+    """A bad command-line argument (exit code 2, one line on stderr naming the option)."""
+
+
+class _Parser(argparse.ArgumentParser):
+    # argparse prints the usage and exits; we want one line naming the option and a return code
+    def error(self, message):
+        raise UsageError(message)
+
+
+def _check_fly_args(args) -> None:
+    """Every argument of ``fly`` that can be checked before anything is imported or flown."""
+    if args.scenario not in SCENARIOS:
+        raise UsageError(f"argument --scenario: {args.scenario!r} is not one of {', '.join(SCENARIOS)}")
+    for name in ("start", "goal"):
+        v = getattr(args, name)
+        if v is not None and not all(math.isfinite(x) for x in v):
+            raise UsageError(f"argument --{name}: must be 3 finite coordinates X Y Z (m), got {v}")
+    if args.max_steps is not None and args.max_steps < 1:
+        raise UsageError(f"argument --max-steps: must be an integer >= 1 (MPC steps), got {args.max_steps}")
+    if args.resolve_steps < 0:
+        raise UsageError(f"argument --resolve-steps: must be an integer >= 0 (0: skip), got {args.resolve_steps}")
+    # --out: create the folder and a probe file now, not after the whole flight
+    try:
+        os.makedirs(args.out, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=args.out, prefix=".jaxguide_probe_"):
+            pass
+    except OSError as e:
+        raise UsageError(f"argument --out: {args.out!r} is not a writable folder ({e.strerror or e})") from e
 
 
 def _cmd_params(args) -> int:
@@ -24,6 +64,7 @@ def _cmd_params(args) -> int:
 
 
 def _cmd_fly(args) -> int:
+    _check_fly_args(args)
     import jax
 
     jax.config.update("jax_enable_x64", True)  # the flight runs in float64 (MPC to tight tolerances)
@@ -55,8 +96,8 @@ def _cmd_fly(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="jaxguide", description="Tactical coverage guidance for quadcopters (JAX).")
-    sub = ap.add_subparsers(dest="cmd", required=True)
+    ap = _Parser(prog="jaxguide", description="Tactical coverage guidance for quadcopters (JAX).")
+    sub = ap.add_subparsers(dest="cmd", required=True, parser_class=_Parser)
     pp = sub.add_parser("params", help="print the parameter table of a preset")
     pp.add_argument("--preset", choices=["tactical", "reckless"], default="tactical")
     pp.set_defaults(func=_cmd_params)
@@ -78,13 +119,25 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+def _one_line(e) -> str:
+    return " ".join(str(e).split())
+
+
 def main(argv=None) -> int:
+    """Run the console script; returns the exit code (2 and one line on stderr for a bad argument or input)."""
     ap = build_parser()
-    args = ap.parse_args(argv)
+    try:
+        args = ap.parse_args(argv)
+    except UsageError as e:
+        cmd = next((a for a in (sys.argv[1:] if argv is None else argv) if a in ("params", "fly")), None)
+        print(f"jaxguide{' ' + cmd if cmd else ''}: error: {_one_line(e)}", file=sys.stderr)
+        return 2
     try:
         return args.func(args)
-    except ValueError as e:  # the library's named errors: one clear line, non-zero exit
-        print(f"jaxguide {args.cmd}: error: {e}", file=sys.stderr)
+    # the library's named errors are all ValueErrors (ParameterError, PlanningError and its subclasses,
+    # MPCInputError, FlightError, UsageError); OSError: --out could not be written
+    except (ValueError, OSError) as e:
+        print(f"jaxguide {args.cmd}: error: {_one_line(e)}", file=sys.stderr)
         return 2
 
 

@@ -36,10 +36,13 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from mujoco import mjx
 
 from jaxguide.dynamics import ROTOR_DIRECTIONS, ROTOR_SPIN
 from jaxguide.params import ParameterError, Vehicle
+from sims._quiet import quiet_optional_backends
+
+with quiet_optional_backends():  # mjx prints "Failed to import warp" when its optional GPU backend is absent
+    from mujoco import mjx
 
 __all__ = [
     "INTEGRATORS",
