@@ -341,6 +341,11 @@ GOAL_FIELDS = ("mu1", "mu2", "mu3", "mu4", "mu5", "radius", "voxel", "n_az", "n_
                "connectivity")
 
 
+def _check_depth(max_depth):
+    if isinstance(max_depth, (bool, np.bool_)) or not isinstance(max_depth, (int, np.integer)) or max_depth < 1:
+        raise ValueError(f"max_depth must be an integer >= 1 (octree levels), got {max_depth!r}")
+
+
 def partition(m: VoxelMap, mu1, mu3, mu4, mu5, max_depth: int | None = None) -> Partition:
     """Octree partition of P0 (Algorithm 3.2), vectorized.
 
@@ -371,6 +376,7 @@ def partition(m: VoxelMap, mu1, mu3, mu4, mu5, max_depth: int | None = None) -> 
         check_map(m)
     check_mus(mu1=mu1, mu3=mu3, mu4=mu4, mu5=mu5, voxel=m.voxel)
     if max_depth is not None:
+        _check_depth(max_depth)
         D = int(max_depth)
     elif _is_concrete(mu3) and _is_concrete(m.voxel) and np.ndim(mu3) == 0 and np.ndim(m.voxel) == 1:
         # a concrete mu3 bounds the depth (exact: no node of level D passes the size test)
@@ -572,10 +578,26 @@ def select_goal(m: VoxelMap, r, v, params, d2=None, *, max_depth: int | None = N
     check(params, GOAL_FIELDS, "select_goal")
     g = params.guidance
     check_mus(g.mu1, g.mu3, g.mu4, g.mu5, m.voxel, g.mu2, where="select_goal")
-    r = np.asarray(r, float)
-    v = np.asarray(v, float)
+    try:
+        r = np.asarray(r, float)
+        v = np.asarray(v, float)
+    except (TypeError, ValueError):
+        raise ValueError(f"r and v must be finite f[3] (m, m/s), got {r!r} and {v!r}") from None
     if r.shape != (3,) or v.shape != (3,) or not (np.all(np.isfinite(r)) and np.all(np.isfinite(v))):
         raise ValueError(f"r and v must be finite f[3], got {r} and {v}")
+    if max_depth is not None:
+        _check_depth(max_depth)
+    if not (isinstance(v_min, (int, float, np.integer, np.floating)) and not isinstance(v_min, bool)
+            and v_min >= 0 and math.isfinite(v_min)):
+        raise ValueError(f"v_min must be a speed >= 0 (m/s), got {v_min!r}")
+    if max_tries is not None and (isinstance(max_tries, bool) or not isinstance(max_tries, (int, np.integer))
+                                  or max_tries < 1):
+        raise ValueError(f"max_tries must be None or an integer >= 1, got {max_tries!r}")
+    if d2 is not None:
+        d2a = np.asarray(d2)
+        if d2a.shape != m.shape or d2a.dtype.kind not in "iuf" or np.isnan(d2a).any() or (d2a < 0).any():
+            raise ValueError(f"d2 must be the map's distance field f{list(m.shape)} (m, >= 0, inf allowed, no NaN), "
+                             f"got shape {d2a.shape} dtype {d2a.dtype}")
     part = partition(m, g.mu1, g.mu3, g.mu4, g.mu5, max_depth=max_depth)
     rk = rank_goals(part.counts, part.leaf, jnp.asarray(m.origin, float), r, v, g.mu1, g.mu2, v_min=v_min)
     n_parts = int(part.n_partitions)

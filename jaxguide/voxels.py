@@ -98,6 +98,8 @@ def _as_mask(x, name: str) -> np.ndarray:
     a = np.asarray(x)
     if a.dtype == np.bool_:
         return a
+    if a.dtype == object and all(isinstance(e, (bool, int, float, np.bool_, np.integer, np.floating)) for e in a.flat):
+        a = a.astype(float)  # e.g. a list mixing True and 1.0
     if a.dtype.kind not in "iuf":
         raise ValueError(f"{name} must be bool or 0/1 (integers or floats exactly 0 or 1), got dtype {a.dtype}")
     bad = ~((a == 0) | (a == 1))  # NaN, -1, 0.4 are neither
@@ -370,7 +372,8 @@ def _cast_one(stop_mask, origin, voxel, shape, p, d, t_max, max_steps):
     inside0 = jnp.all((idx0 >= 0) & (idx0 < shape))
     # a malformed ray traverses nothing (never a fake hit at a NaN origin's cast index)
     finite = jnp.all(jnp.isfinite(p)) & jnp.all(jnp.isfinite(d)) & ~jnp.isnan(t_max)
-    nonzero = jnp.any(absd > 0)
+    # subnormal components count as zero (XLA flushes them on CPU): a direction needs a normal component
+    nonzero = jnp.any(absd >= jnp.finfo(dtype).tiny)
     active0 = inside0 & (t_max >= 0) & finite & nonzero
 
     def body(carry, _):
@@ -414,10 +417,12 @@ def _check_rays(origins, dirs, t_max):
     if bad.any():
         i = int(np.argmax(bad))
         raise ValueError(f"ray_cast: origins[{i}] = {o[i].tolist()} must be finite (m)")
-    bad = ~np.all(np.isfinite(d), axis=-1) | ~np.any(d != 0, axis=-1)
+    tiny = np.finfo(np.result_type(np.asarray(dirs).dtype, np.float32)).tiny  # subnormals flush to 0 in XLA
+    bad = ~np.all(np.isfinite(d), axis=-1) | ~np.any(np.abs(d) >= tiny, axis=-1)
     if bad.any():
         i = int(np.argmax(bad))
-        raise ValueError(f"ray_cast: dirs[{i}] = {d[i].tolist()} must be a finite non-zero (unit) direction")
+        raise ValueError(f"ray_cast: dirs[{i}] = {d[i].tolist()} must be a finite non-zero (unit) direction "
+                         "(a component >= the dtype's smallest normal number)")
     if np.isnan(t).any():
         i = int(np.argmax(np.isnan(t)))
         raise ValueError(f"ray_cast: t_max[{i}] is NaN (allowed: a length in m; < 0 traverses nothing, inf to the "

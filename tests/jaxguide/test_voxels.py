@@ -329,6 +329,7 @@ def _one_ray_map():
 _BAD_RAYS = [
     ("origins", [np.nan, 0.4, 0.4], [1.0, 0.0, 0.0], 1.0, Status.NONFINITE_INPUT),
     ("dirs", [0.4, 0.4, 0.4], [0.0, 0.0, 0.0], 1.0, Status.INVALID_INPUT),
+    ("dirs", [0.4, 0.4, 0.4], [0.0, 0.0, 5e-324], 1.0, Status.INVALID_INPUT),  # subnormal: XLA flushes it to 0
     ("dirs", [0.4, 0.4, 0.4], [np.nan, 0.0, 0.0], 1.0, Status.NONFINITE_INPUT),
     ("dirs", [0.4, 0.4, 0.4], [np.inf, 0.0, 0.0], 1.0, Status.NONFINITE_INPUT),
     ("t_max", [0.4, 0.4, 0.4], [1.0, 0.0, 0.0], np.nan, Status.NONFINITE_INPUT),
