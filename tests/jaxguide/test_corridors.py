@@ -371,6 +371,10 @@ P_SMALL = P.replace(sensing_radius=1.5)  # small windows for the baselines' test
 @settings(max_examples=8, deadline=None)
 @given(seed=st.integers(0, 10_000), centred=st.booleans())
 def test_mdca_planes_at_nearest_points(seed, centred):
+    _check_mdca_planes(seed, centred)
+
+
+def _check_mdca_planes(seed, centred):
     rng, occ, exp = _world(seed, density=0.03)
     r, _ = _pose(rng, occ, exp, centred)
     out = mdca(_map(occ, exp), r, P_SMALL)
@@ -386,10 +390,29 @@ def test_mdca_planes_at_nearest_points(seed, centred):
             np.testing.assert_allclose(F[q], ax[q], atol=1e-12)
             np.testing.assert_allclose(f[q], ax[q] @ r + 1.5, atol=1e-12)
             continue
-        p = inq[np.argmin(np.linalg.norm(inq - r, axis=1))]
-        n = (p - r) / np.linalg.norm(p - r)
-        np.testing.assert_allclose(F[q], n, atol=1e-9)
-        np.testing.assert_allclose(f[q], n @ p - MARGIN, atol=1e-9)
+        # the plane of any of the nearest points: several can tie exactly (seed 5086, centred: two at
+        # sqrt(14) voxels), and the implementation may take any one of them
+        assert any(np.allclose(F[q], (p - r) / np.linalg.norm(p - r), atol=1e-9, rtol=0)
+                   and np.isclose(f[q], (p - r) / np.linalg.norm(p - r) @ p - MARGIN, atol=1e-9, rtol=0)
+                   for p in _nearest_ties(inq, r)), q
+
+
+def _nearest_ties(pts, r, tol=1e-9):
+    """Every point of pts whose distance to r is within tol (m) of the minimum (all the tied answers)."""
+    d = np.linalg.norm(pts - r, axis=1)
+    return pts[d <= d.min() + tol]
+
+
+def test_mdca_tie_seed5086_accepts_either_nearest_point():
+    # issue 13 item 6: the old test took np.argmin's point and failed when the implementation took the other
+    rng, occ, exp = _world(5086, density=0.03)
+    r, _ = _pose(rng, occ, exp, True)
+    pts = np.argwhere(occ & exp) * VOX + ORIGIN
+    pts = pts[np.linalg.norm(pts - r, axis=1) <= 1.5]
+    cells = cell_np(pts - r, 8, 4)
+    ties = [q for q in range(32) if (cells == q).sum() > 1 and len(_nearest_ties(pts[cells == q], r)) > 1]
+    assert ties, "seed 5086 has a pyramid with two equally near points"
+    _check_mdca_planes(5086, True)
 
 
 @settings(max_examples=8, deadline=None)
