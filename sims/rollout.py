@@ -303,6 +303,9 @@ def make_problem(params: Params, path, path_len=None, world: World | None = None
                  polytope_source: BubbleSource | None = None):
     """Build and check a :class:`Problem` (the API boundary: shapes and ranges raise here).
 
+    Every concrete parameter is checked by ``jaxguide.params.check`` (traced ones, under jit / vmap,
+    are skipped).
+
     Args:
         params: Params.
         path: f[L_max, 3] waypoints (m).

@@ -152,7 +152,7 @@ def _entries():
     m = make_map(np.zeros((8, 8, 8), bool), True, voxel=0.2)
     r = np.full(3, 0.8)
     for label, f in _planner_entries():
-        yield label, f, PLANNER_FIELDS
+        yield label, f, PLANNER_FIELDS + ("connectivity",)
     yield "assess", (lambda p: assess(m, r, r + 1, p)), SAFETY_FIELDS
     yield "assess", (lambda p: plan_safe(m, r, r + 1, p)), SAFETY_FIELDS
     yield "SafetyMonitor", (lambda p: SafetyMonitor(p)), SAFETY_FIELDS

@@ -365,7 +365,9 @@ def bubble_bath(
         :class:`BubbleInfo`.
 
     Raises:
-        ValueError: bad shapes, options or parameter ranges; touching obstacle (``throw``).
+        ValueError: bad shapes, options or parameter ranges (ParameterError for :data:`BUBBLE_FIELDS`,
+            generated from ``jaxguide.params.SPECS``: concrete values are checked, traced ones skipped);
+            touching obstacle (``throw``).
     """
     _check(map_or_points, r, v, params, rule, children)
     children = tuple(tuple(float(a) for a in c) for c in children)

@@ -167,5 +167,35 @@ def lp_active(c, Wt, wmask, lo, hi, init: int = 4, rounds: int = 3, iters: int =
         return (q, rows, rmask), None
 
     (q, _, _), _ = jax.lax.scan(one_round, (q, rows, rmask), jnp.arange(rounds))
+    q = _polish(c, Wt, wmask, lo, hi, q)
     converged = jnp.min(margins(q)) >= -1e-9
     return q, converged
+
+
+def _polish(c, Wt, wmask, lo, hi, q):
+    """The exact vertex behind an approximate optimum q, when the KKT conditions confirm it.
+
+    The fixed-length interior point can stop short of the optimum (at 12 iterations about 2 in 1000
+    random LPs were off by more than 1e-7 relative, one child ellipsoid by a factor 100 on two axes)
+    while every row holds.  A non-degenerate optimum of a 3-unknown LP is a vertex: the 3 rows
+    (of Wt^T q >= 1 and the bounds) with the smallest scaled slack at q are taken as the active set,
+    the vertex q* solves them exactly and its multipliers z solve A^T z = c.  q* replaces q only if
+    it is feasible for every row and z >= 0 (then it is optimal); otherwise q is kept.
+    """
+    dtype = Wt.dtype
+    eye = jnp.eye(3, dtype=dtype)
+    G = jnp.concatenate([Wt, eye, -eye], axis=1)  # [3, K + 6], rows G^T q >= h
+    h = jnp.concatenate([jnp.ones(Wt.shape[1], dtype), lo.astype(dtype), -hi.astype(dtype)])
+    m = jnp.concatenate([wmask, jnp.ones(6, bool)])
+    nrm = jnp.sqrt(jnp.sum(G * G, axis=0))
+    nrm = jnp.where(nrm > 0, nrm, 1.0)
+    slack = jnp.where(m, (q @ G - h) / nrm, jnp.inf)
+    _, act = jax.lax.top_k(-slack, 3)
+    A = G[:, act].T  # [3, 3]
+    qs = jnp.linalg.solve(A, h[act])
+    z = jnp.linalg.solve(A.T, c.astype(dtype))
+    scale = jnp.max(jnp.abs(c)) + 1e-300
+    feasible = jnp.all(jnp.where(m, (qs @ G - h) / nrm >= -1e-12 * (1.0 + jnp.max(jnp.abs(qs))), True))
+    ok = jnp.all(jnp.isfinite(qs)) & jnp.all(jnp.isfinite(z)) & jnp.all(z >= -1e-12 * scale) & feasible
+    ok = ok & (c @ qs <= c @ q + 1e-12 * jnp.abs(c @ q))  # never worse than the interior point's answer
+    return jnp.where(ok, qs, q)

@@ -123,10 +123,10 @@ def world_inputs(world, voxel=None, origin=None):
     return d2, d2 == 0.0, vox, org
 
 
-#: the parameters a planner consumes: kappa (3.5), the vertical bias (3.6), the clearance
-#: (radius, voxel, n_az, n_el, extra_clearance) and the neighbourhood
-PLANNER_FIELDS = ("mu6", "mu7", "mu8", "M", "M1", "radius", "voxel", "n_az", "n_el", "extra_clearance",
-                  "connectivity")
+#: the parameters a planner consumes: kappa (3.5), the vertical bias (3.6) and the clearance (radius,
+#: voxel, n_az, n_el, extra_clearance); the neighbourhood is checked by :func:`check_connectivity` (an
+#: explicit ``connectivity`` argument overrides ``params.guidance.connectivity``)
+PLANNER_FIELDS = ("mu6", "mu7", "mu8", "M", "M1", "radius", "voxel", "n_az", "n_el", "extra_clearance")
 
 
 def _entry() -> str:

@@ -456,3 +456,26 @@ def test_iris_optional():
     r = ORIGIN + np.array([4, 5, 5]) * VOX
     F, f = iris(_map(occ, np.ones(SHAPE, bool)), r, P_SMALL)
     assert np.all(F @ r <= f)
+
+
+# ----------------------------------------------------------------------------------------------
+# found by the thorough hypothesis profile (issue 13, item 6)
+
+
+def test_lp_active_seed8146_is_optimal_when_converged():
+    # the 12-iteration interior point stopped 2.5e-6 (relative) short of HiGHS' vertex with every row
+    # holding, reported converged; the KKT-verified vertex polish now returns the exact optimum
+    test_lp_active_matches_highs.hypothesis.inner_test(seed=8146, n=6)
+
+
+@pytest.mark.xfail(strict=True, reason="open: lp_active's 12-iteration IPM stops far from the optimum of a badly "
+                   "scaled child LP (q = (1641, 126, 164) vs the reference's (1096, 1.85, 1.02)), still feasible, so "
+                   "converged; O_c misses 2 points. Needs an exact vertex method (e.g. simplex from q = hi)")
+def test_bubble_bath_seed3664_child_lp_matches_reference(bb):
+    test_matches_reference.hypothesis.inner_test(bb, seed=3664, centred=True)
+
+
+@pytest.mark.xfail(strict=True, reason="open: a child LP of seed 1521 ends infeasible after the active-set rounds "
+                   "(flagged MAX_ITERATIONS; child 5 contains a point of H, 0.977 < 1) where the reference solves it")
+def test_bubble_bath_seed1521_children_exclude_H(bb):
+    test_parent_and_children_ellipsoids.hypothesis.inner_test(bb, seed=1521, centred=True)
