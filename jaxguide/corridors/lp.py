@@ -167,9 +167,77 @@ def lp_active(c, Wt, wmask, lo, hi, init: int = 4, rounds: int = 3, iters: int =
         return (q, rows, rmask), None
 
     (q, _, _), _ = jax.lax.scan(one_round, (q, rows, rmask), jnp.arange(rounds))
-    q = _polish(c, Wt, wmask, lo, hi, q)
+    q, polished, act = _polish(c, Wt, wmask, lo, hi, q)
+    q = _vertex_walk(c, Wt, wmask, lo, hi, q, polished, act)
     converged = jnp.min(margins(q)) >= -1e-9
     return q, converged
+
+
+_PIVOTS = 12  # simplex pivots of the vertex walk (static; 10 sufficed on 62 test poses, 6 did not)
+
+
+def _inv3(A):
+    """Inverse of a general 3x3 matrix in closed form (cross products of its rows; no LAPACK call in loops)."""
+    a0, a1, a2 = A[0], A[1], A[2]
+    cols = jnp.stack([jnp.cross(a1, a2), jnp.cross(a2, a0), jnp.cross(a0, a1)], axis=1)
+    return cols / jnp.dot(a0, jnp.cross(a1, a2))
+
+
+def _vertex_walk(c, Wt, wmask, lo, hi, q, polished, act, pivots: int | None = None):
+    """Primal simplex over every row; its optimum replaces q if KKT-verified and better (or q infeasible).
+
+    It starts at the polished vertex when :func:`_polish` certified one (then it stops at once) and
+    otherwise at the vertex q = hi, feasible whenever every valid row has Wt^T hi >= 1 (Bubble Bath's
+    upper bounds are chosen so).  Each pivot (Bland's rule: the lowest-indexed negative multiplier
+    leaves the active set, the lowest blocking row enters) keeps two active rows and moves along
+    the edge that frees the third until a row blocks.  A ``while_loop`` of at most ``pivots`` steps
+    (under vmap: until every member is optimal).  q is kept whenever the walk cannot certify a vertex.
+    """
+    pivots = _PIVOTS if pivots is None else pivots
+    dtype = Wt.dtype
+    eye = jnp.eye(3, dtype=dtype)
+    G = jnp.concatenate([Wt, eye, -eye], axis=1)  # [3, M], rows G^T q >= h
+    h = jnp.concatenate([jnp.ones(Wt.shape[1], dtype), lo.astype(dtype), -hi.astype(dtype)])
+    m = jnp.concatenate([wmask, jnp.ones(6, bool)])
+    M = G.shape[1]
+    K = Wt.shape[1]
+    tol = 1e-12
+    cs = jnp.max(jnp.abs(c)) + 1e-300
+    c = c.astype(dtype)
+    B_hi = jnp.array([K + 3, K + 4, K + 5], jnp.int32)  # the upper bounds: q = hi
+    hi_ok = jnp.all(jnp.where(m, hi.astype(dtype) @ G - h >= -tol * (1.0 + jnp.abs(h)), True))
+    B0 = jnp.where(polished, act, B_hi)
+    v0 = jnp.where(polished, q, hi.astype(dtype))
+    start_ok = polished | hi_ok
+
+    def step(st):
+        k, B, v, done = st
+        Ai = _inv3(G[:, B].T)  # rows of A: the active constraints
+        z = Ai.T @ c  # multipliers: A^T z = c
+        neg = z < -tol * cs
+        opt = ~jnp.any(neg)
+        j = jnp.argmax(neg)
+        d = Ai[:, j]  # A d = e_j: row j's slack grows, the other two stay active
+        gd = d @ G
+        sl = jnp.maximum(v @ G - h, 0.0)
+        inB = jnp.zeros(M, bool).at[B].set(True)
+        block = m & ~inB & (gd < -tol * (1.0 + jnp.max(jnp.abs(d))))
+        t = jnp.where(block, sl / jnp.where(block, -gd, 1.0), jnp.inf)
+        tmin = jnp.min(t)
+        i = jnp.argmax(t <= tmin)
+        stop = done | opt | ~jnp.isfinite(tmin)
+        v_new = jnp.where(stop, v, v + tmin * d)
+        B_new = jnp.where(stop, B, B.at[j].set(i.astype(jnp.int32)))
+        return k + 1, B_new, v_new, done | opt | ~jnp.isfinite(tmin)
+
+    _, B, v, _ = jax.lax.while_loop(lambda st: (st[0] <= pivots) & ~st[3], step,
+                                    (jnp.int32(0), B0, v0, ~start_ok))
+    z = _inv3(G[:, B].T).T @ c
+    feasible = jnp.all(jnp.where(m, v @ G - h >= -1e-9 * (1.0 + jnp.abs(h)), True))
+    certified = start_ok & jnp.all(z >= -tol * cs) & feasible & jnp.all(jnp.isfinite(v))
+    q_feasible = jnp.all(jnp.where(m, q @ G - h >= -1e-9 * (1.0 + jnp.abs(h)), True))
+    better = (c @ v < c @ q - 1e-12 * jnp.abs(c @ q)) | ~q_feasible
+    return jnp.where(certified & better, v, q)
 
 
 def _polish(c, Wt, wmask, lo, hi, q):
@@ -191,11 +259,11 @@ def _polish(c, Wt, wmask, lo, hi, q):
     nrm = jnp.where(nrm > 0, nrm, 1.0)
     slack = jnp.where(m, (q @ G - h) / nrm, jnp.inf)
     _, act = jax.lax.top_k(-slack, 3)
-    A = G[:, act].T  # [3, 3]
-    qs = jnp.linalg.solve(A, h[act])
-    z = jnp.linalg.solve(A.T, c.astype(dtype))
+    Ai = _inv3(G[:, act].T)  # the active rows' matrix A [3, 3], inverted in closed form
+    qs = Ai @ h[act]
+    z = Ai.T @ c.astype(dtype)
     scale = jnp.max(jnp.abs(c)) + 1e-300
     feasible = jnp.all(jnp.where(m, (qs @ G - h) / nrm >= -1e-12 * (1.0 + jnp.max(jnp.abs(qs))), True))
     ok = jnp.all(jnp.isfinite(qs)) & jnp.all(jnp.isfinite(z)) & jnp.all(z >= -1e-12 * scale) & feasible
     ok = ok & (c @ qs <= c @ q + 1e-12 * jnp.abs(c @ q))  # never worse than the interior point's answer
-    return jnp.where(ok, qs, q)
+    return jnp.where(ok, qs, q), ok, act.astype(jnp.int32)

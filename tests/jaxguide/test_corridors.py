@@ -468,14 +468,13 @@ def test_lp_active_seed8146_is_optimal_when_converged():
     test_lp_active_matches_highs.hypothesis.inner_test(seed=8146, n=6)
 
 
-@pytest.mark.xfail(strict=True, reason="open: lp_active's 12-iteration IPM stops far from the optimum of a badly "
-                   "scaled child LP (q = (1641, 126, 164) vs the reference's (1096, 1.85, 1.02)), still feasible, so "
-                   "converged; O_c misses 2 points. Needs an exact vertex method (e.g. simplex from q = hi)")
 def test_bubble_bath_seed3664_child_lp_matches_reference(bb):
+    # a child LP ended far from its optimum (q = (1641, 126, 164) vs the reference's (1096, 1.85, 1.02)),
+    # feasible, so "converged", and O_c missed 2 points; the vertex walk from q = hi finds the optimum
     test_matches_reference.hypothesis.inner_test(bb, seed=3664, centred=True)
 
 
-@pytest.mark.xfail(strict=True, reason="open: a child LP of seed 1521 ends infeasible after the active-set rounds "
-                   "(flagged MAX_ITERATIONS; child 5 contains a point of H, 0.977 < 1) where the reference solves it")
 def test_bubble_bath_seed1521_children_exclude_H(bb):
+    # a child LP ended infeasible after the active-set rounds (MAX_ITERATIONS; child 5 held a point of H,
+    # 0.977 < 1) where the reference solves it; the vertex walk's certified optimum replaces it
     test_parent_and_children_ellipsoids.hypothesis.inner_test(bb, seed=1521, centred=True)
