@@ -125,7 +125,9 @@ def lp_active(c, Wt, wmask, lo, hi, init: int = 4, rounds: int = 3, iters: int =
     violated rows under the current optimum, then re-solves the restricted LP with :func:`lp_ipm`.  The
     restricted optimum is the full optimum as soon as it violates no row; ``converged`` says
     whether that held after the last (static) round.  Rows are columns of ``Wt`` f[3, K]
-    (structure of arrays: the margin pass over K vectorizes).
+    (structure of arrays: the margin pass over K vectorizes).  The fixed-length interior point can
+    stop short of the optimum, so its answer is then replaced by an exact vertex certified by the
+    KKT conditions over every row (:func:`_polish`, :func:`_vertex_walk`), when one is found.
 
     Returns:
         (q f[3], converged bool): converged iff min over valid rows of Wt^T q - 1 >= -1e-9.

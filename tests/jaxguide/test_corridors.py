@@ -154,7 +154,9 @@ def test_excludes_O_c_body_clear_and_contains_centre(bb, seed, centred):
     if len(pts):
         assert np.all(np.max(pts @ F.T - f, axis=1) >= MARGIN - 1e-9)
     # the UAV body at every allowed centre stays clear of every O_c voxel box (sampling)
-    x = r + rng.uniform(-1.5, 1.5, (4000, 3))
+    # samples in a 3 m cube and, so a small polytope gets some (seed 4973: 0.013 m^3, ~2 expected in the
+    # cube alone), in a 0.6 m cube about r
+    x = r + np.concatenate([rng.uniform(-1.5, 1.5, (4000, 3)), rng.uniform(-0.3, 0.3, (4000, 3))])
     x = x[np.all(x @ F.T <= f, axis=1)]
     assert len(x) > 0 or int(out.status) & Status.BELOW_CLEARANCE  # may be empty only that close
     for p in pts if len(x) else []:
@@ -472,6 +474,11 @@ def test_bubble_bath_seed3664_child_lp_matches_reference(bb):
     # a child LP ended far from its optimum (q = (1641, 126, 164) vs the reference's (1096, 1.85, 1.02)),
     # feasible, so "converged", and O_c missed 2 points; the vertex walk from q = hi finds the optimum
     test_matches_reference.hypothesis.inner_test(bb, seed=3664, centred=True)
+
+
+def test_sampled_body_check_seed4973_has_samples(bb):
+    # a 0.013 m^3 polytope got no sample of the 3 m cube (the test, not Bubble Bath, failed)
+    test_excludes_O_c_body_clear_and_contains_centre.hypothesis.inner_test(bb, seed=4973, centred=True)
 
 
 def test_bubble_bath_seed1521_children_exclude_H(bb):
