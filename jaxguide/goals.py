@@ -314,27 +314,36 @@ def _is_concrete(x) -> bool:
     return not isinstance(x, jax.core.Tracer)
 
 
-def check_mus(mu1=None, mu3=None, mu4=None, mu5=None, voxel=None, mu2=None):
-    """Raise ValueError naming the parameter and its range for concrete out-of-range values."""
+def check_mus(mu1=None, mu3=None, mu4=None, mu5=None, voxel=None, mu2=None, where: str = "partition"):
+    """Check the given concrete mu values; raise ParameterError (a ValueError) naming the parameter and its range.
+
+    The per-field checks are generated from ``jaxguide.params.SPECS`` (type, integrality, NaN,
+    range; batched arrays elementwise); ``voxel`` (the map's edges, m) adds mu3 > max(voxel) / 2.
+    None and traced (jit / vmap) values are skipped.
+    """
+    from jaxguide.params import ParameterError, check_value
 
     def concrete(x):
         return x is not None and not isinstance(x, jax.core.Tracer)
 
-    def arr(x):
-        return np.asarray(x, dtype=float)
-
-    if concrete(mu1) and not np.all((arr(mu1) > 0) & (arr(mu1) < 1)):
-        raise ValueError(f"mu1 must be in (0, 1), got {mu1}")
-    if concrete(mu2) and not np.all((arr(mu2) >= 0) & (arr(mu2) <= 1)):
-        raise ValueError(f"mu2 must be in [0, 1], got {mu2}")
+    for name, x in (("mu1", mu1), ("mu2", mu2), ("mu3", mu3), ("mu4", mu4), ("mu5", mu5)):
+        if concrete(x):
+            check_value(name, x, where)
     if concrete(mu3) and concrete(voxel):
-        vmax = float(np.max(arr(voxel)))
-        if not np.all(arr(mu3) > 0.5 * vmax):
-            raise ValueError(f"mu3 must exceed voxel / 2 = {0.5 * vmax} m, got {mu3}")
-    if concrete(mu4) and not np.all((arr(mu4) >= 1) & (arr(mu4) == np.round(arr(mu4)))):
-        raise ValueError(f"mu4 must be an integer >= 1, got {mu4}")
-    if concrete(mu5) and not np.all((arr(mu5) >= 0) & (arr(mu5) < 1)):
-        raise ValueError(f"mu5 must be in [0, 1), got {mu5}")
+        vmax = float(np.max(np.asarray(voxel, dtype=float)))
+        if not np.all(np.asarray(mu3, dtype=float) > 0.5 * vmax):
+            raise ParameterError(f"{where}: parameter mu3 = {mu3} must exceed the map's voxel / 2 = {0.5 * vmax} m",
+                                 name="mu3", value=mu3, where=where)
+
+
+#: the parameters :func:`select_goal` consumes (mu1..mu5, the clearance, the neighbourhood)
+GOAL_FIELDS = ("mu1", "mu2", "mu3", "mu4", "mu5", "radius", "voxel", "n_az", "n_el", "extra_clearance",
+               "connectivity")
+
+
+def _check_depth(max_depth):
+    if isinstance(max_depth, (bool, np.bool_)) or not isinstance(max_depth, (int, np.integer)) or max_depth < 1:
+        raise ValueError(f"max_depth must be an integer >= 1 (octree levels), got {max_depth!r}")
 
 
 def partition(m: VoxelMap, mu1, mu3, mu4, mu5, max_depth: int | None = None) -> Partition:
@@ -367,6 +376,7 @@ def partition(m: VoxelMap, mu1, mu3, mu4, mu5, max_depth: int | None = None) -> 
         check_map(m)
     check_mus(mu1=mu1, mu3=mu3, mu4=mu4, mu5=mu5, voxel=m.voxel)
     if max_depth is not None:
+        _check_depth(max_depth)
         D = int(max_depth)
     elif _is_concrete(mu3) and _is_concrete(m.voxel) and np.ndim(mu3) == 0 and np.ndim(m.voxel) == 1:
         # a concrete mu3 bounds the depth (exact: no node of level D passes the size test)
@@ -562,15 +572,32 @@ def select_goal(m: VoxelMap, r, v, params, d2=None, *, max_depth: int | None = N
     Returns:
         :class:`Goal`.
     """
-    from jaxguide.params import clearance
+    from jaxguide.params import check, clearance
 
     check_map(m)
+    check(params, GOAL_FIELDS, "select_goal")
     g = params.guidance
-    check_mus(g.mu1, g.mu3, g.mu4, g.mu5, m.voxel, g.mu2)
-    r = np.asarray(r, float)
-    v = np.asarray(v, float)
+    check_mus(g.mu1, g.mu3, g.mu4, g.mu5, m.voxel, g.mu2, where="select_goal")
+    try:
+        r = np.asarray(r, float)
+        v = np.asarray(v, float)
+    except (TypeError, ValueError):
+        raise ValueError(f"r and v must be finite f[3] (m, m/s), got {r!r} and {v!r}") from None
     if r.shape != (3,) or v.shape != (3,) or not (np.all(np.isfinite(r)) and np.all(np.isfinite(v))):
         raise ValueError(f"r and v must be finite f[3], got {r} and {v}")
+    if max_depth is not None:
+        _check_depth(max_depth)
+    if not (isinstance(v_min, (int, float, np.integer, np.floating)) and not isinstance(v_min, bool)
+            and v_min >= 0 and math.isfinite(v_min)):
+        raise ValueError(f"v_min must be a speed >= 0 (m/s), got {v_min!r}")
+    if max_tries is not None and (isinstance(max_tries, bool) or not isinstance(max_tries, (int, np.integer))
+                                  or max_tries < 1):
+        raise ValueError(f"max_tries must be None or an integer >= 1, got {max_tries!r}")
+    if d2 is not None:
+        d2a = np.asarray(d2)
+        if d2a.shape != m.shape or d2a.dtype.kind not in "iuf" or np.isnan(d2a).any() or (d2a < 0).any():
+            raise ValueError(f"d2 must be the map's distance field f{list(m.shape)} (m, >= 0, inf allowed, no NaN), "
+                             f"got shape {d2a.shape} dtype {d2a.dtype}")
     part = partition(m, g.mu1, g.mu3, g.mu4, g.mu5, max_depth=max_depth)
     rk = rank_goals(part.counts, part.leaf, jnp.asarray(m.origin, float), r, v, g.mu1, g.mu2, v_min=v_min)
     n_parts = int(part.n_partitions)

@@ -154,7 +154,9 @@ def test_excludes_O_c_body_clear_and_contains_centre(bb, seed, centred):
     if len(pts):
         assert np.all(np.max(pts @ F.T - f, axis=1) >= MARGIN - 1e-9)
     # the UAV body at every allowed centre stays clear of every O_c voxel box (sampling)
-    x = r + rng.uniform(-1.5, 1.5, (4000, 3))
+    # samples in a 3 m cube and, so a small polytope gets some (seed 4973: 0.013 m^3, ~2 expected in the
+    # cube alone), in a 0.6 m cube about r
+    x = r + np.concatenate([rng.uniform(-1.5, 1.5, (4000, 3)), rng.uniform(-0.3, 0.3, (4000, 3))])
     x = x[np.all(x @ F.T <= f, axis=1)]
     assert len(x) > 0 or int(out.status) & Status.BELOW_CLEARANCE  # may be empty only that close
     for p in pts if len(x) else []:
@@ -371,6 +373,10 @@ P_SMALL = P.replace(sensing_radius=1.5)  # small windows for the baselines' test
 @settings(max_examples=8, deadline=None)
 @given(seed=st.integers(0, 10_000), centred=st.booleans())
 def test_mdca_planes_at_nearest_points(seed, centred):
+    _check_mdca_planes(seed, centred)
+
+
+def _check_mdca_planes(seed, centred):
     rng, occ, exp = _world(seed, density=0.03)
     r, _ = _pose(rng, occ, exp, centred)
     out = mdca(_map(occ, exp), r, P_SMALL)
@@ -386,10 +392,29 @@ def test_mdca_planes_at_nearest_points(seed, centred):
             np.testing.assert_allclose(F[q], ax[q], atol=1e-12)
             np.testing.assert_allclose(f[q], ax[q] @ r + 1.5, atol=1e-12)
             continue
-        p = inq[np.argmin(np.linalg.norm(inq - r, axis=1))]
-        n = (p - r) / np.linalg.norm(p - r)
-        np.testing.assert_allclose(F[q], n, atol=1e-9)
-        np.testing.assert_allclose(f[q], n @ p - MARGIN, atol=1e-9)
+        # the plane of any of the nearest points: several can tie exactly (seed 5086, centred: two at
+        # sqrt(14) voxels), and the implementation may take any one of them
+        assert any(np.allclose(F[q], (p - r) / np.linalg.norm(p - r), atol=1e-9, rtol=0)
+                   and np.isclose(f[q], (p - r) / np.linalg.norm(p - r) @ p - MARGIN, atol=1e-9, rtol=0)
+                   for p in _nearest_ties(inq, r)), q
+
+
+def _nearest_ties(pts, r, tol=1e-9):
+    """Every point of pts whose distance to r is within tol (m) of the minimum (all the tied answers)."""
+    d = np.linalg.norm(pts - r, axis=1)
+    return pts[d <= d.min() + tol]
+
+
+def test_mdca_tie_seed5086_accepts_either_nearest_point():
+    # issue 13 item 6: the old test took np.argmin's point and failed when the implementation took the other
+    rng, occ, exp = _world(5086, density=0.03)
+    r, _ = _pose(rng, occ, exp, True)
+    pts = np.argwhere(occ & exp) * VOX + ORIGIN
+    pts = pts[np.linalg.norm(pts - r, axis=1) <= 1.5]
+    cells = cell_np(pts - r, 8, 4)
+    ties = [q for q in range(32) if (cells == q).sum() > 1 and len(_nearest_ties(pts[cells == q], r)) > 1]
+    assert ties, "seed 5086 has a pyramid with two equally near points"
+    _check_mdca_planes(5086, True)
 
 
 @settings(max_examples=8, deadline=None)
@@ -433,3 +458,30 @@ def test_iris_optional():
     r = ORIGIN + np.array([4, 5, 5]) * VOX
     F, f = iris(_map(occ, np.ones(SHAPE, bool)), r, P_SMALL)
     assert np.all(F @ r <= f)
+
+
+# ----------------------------------------------------------------------------------------------
+# found by the thorough hypothesis profile (issue 13, item 6)
+
+
+def test_lp_active_seed8146_is_optimal_when_converged():
+    # the 12-iteration interior point stopped 2.5e-6 (relative) short of HiGHS' vertex with every row
+    # holding, reported converged; the KKT-verified vertex polish now returns the exact optimum
+    test_lp_active_matches_highs.hypothesis.inner_test(seed=8146, n=6)
+
+
+def test_bubble_bath_seed3664_child_lp_matches_reference(bb):
+    # a child LP ended far from its optimum (q = (1641, 126, 164) vs the reference's (1096, 1.85, 1.02)),
+    # feasible, so "converged", and O_c missed 2 points; the vertex walk from q = hi finds the optimum
+    test_matches_reference.hypothesis.inner_test(bb, seed=3664, centred=True)
+
+
+def test_sampled_body_check_seed4973_has_samples(bb):
+    # a 0.013 m^3 polytope got no sample of the 3 m cube (the test, not Bubble Bath, failed)
+    test_excludes_O_c_body_clear_and_contains_centre.hypothesis.inner_test(bb, seed=4973, centred=True)
+
+
+def test_bubble_bath_seed1521_children_exclude_H(bb):
+    # a child LP ended infeasible after the active-set rounds (MAX_ITERATIONS; child 5 held a point of H,
+    # 0.977 < 1) where the reference solves it; the vertex walk's certified optimum replaces it
+    test_parent_and_children_ellipsoids.hypothesis.inner_test(bb, seed=1521, centred=True)
