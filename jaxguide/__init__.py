@@ -6,7 +6,7 @@ The small public API (``import jaxguide as jg``):
   ``clearance``, ``ParameterError``; status bits: ``Status`` and the one truth test ``ok(status)``;
 * maps and goals: ``VoxelMap``, ``make_map``, ``distance_transform``, ``ray_cast``, ``partition``,
   ``select_goal``;
-* planning: ``astar``, ``lpastar``, ``LPAStar``, ``DStarLite``, ``PlanningError``;
+* planning: ``astar``, ``lpastar``, ``LPAStar``, ``DStarLite``, ``PlanningError``, ``PathExtractionError``;
 * corridors: ``bubble_bath``, ``box_polytope``;
 * dynamics and MPC: ``zeta``, ``discretize``, ``mpc_step``, ``hover_prev``, ``MPCOutput``, ``solve_qp``,
   ``LQProblem``, ``QPSolution``.
@@ -41,6 +41,7 @@ _LAZY = {
     "LPAStar": ("jaxguide.planning", "LPAStar"),
     "DStarLite": ("jaxguide.planning", "DStarLite"),
     "PlanningError": ("jaxguide.planning", "PlanningError"),
+    "PathExtractionError": ("jaxguide.planning", "PathExtractionError"),
     "bubble_bath": ("jaxguide.corridors", "bubble_bath"),
     "box_polytope": ("jaxguide.corridors", "box_polytope"),
     "zeta": ("jaxguide.linearization", "zeta"),

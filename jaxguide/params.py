@@ -488,7 +488,7 @@ SPECS: tuple[Spec, ...] = (
     _b("barrier_weighting", "divide the stage cost by g_barrier (3.44)"),
     _b("attitude_constraints", "tilt-polygon and thrust rows in the QP"),
     _b("erratum15_strict", "erratum 15 with the factor 2 on R~_rl R_l^-1 R~_rl^T"),
-    _i("n_infeas", "consecutive infeasible MPC steps that end a rollout", ">= 1"),
+    _i("n_infeas", "consecutive not-ok MPC steps (status.ok False) that end a rollout", ">= 1"),
     _f("eps_att", G, "attitude margin to pi/2 that ends a rollout", "rad", "(0, pi/2)"),
 )
 SPEC_BY_NAME = {s.name: s for s in SPECS}

@@ -488,7 +488,6 @@ B_PARAMS = {
 }
 
 
-@pytest.mark.xfail(reason="parameter validation: helper B / issue 13 item 3", strict=False)
 @pytest.mark.parametrize("case", sorted(B_PARAMS))
 def test_invalid_parameters_raise_parameter_errors(case):
     for entry in ENTRIES.values():
@@ -496,7 +495,6 @@ def test_invalid_parameters_raise_parameter_errors(case):
             entry(D2, A, B, B_PARAMS[case])
 
 
-@pytest.mark.xfail(reason="parameter validation: helper B / issue 13 item 3", strict=False)
 @pytest.mark.parametrize("case", ["params.connectivity 8", "argument 26.5"])
 def test_connectivity_error_names_the_bad_value(case):
     """A bad connectivity from the params must be named ("got None" today); 26.5 must not pass as 26."""
