@@ -78,14 +78,14 @@ def test_mpc_health_counts_by_ok():
 @pytest.mark.parametrize(
     "args, fragment",
     [
-        (["--scenario", "moon"], "unknown scenario"),
+        (["--scenario", "moon"], "is not one of office"),
         (["--small", "--start", "-50", "0", "1"], "outside"),
     ],
 )
 def test_cli_bad_options(args, fragment, tmp_path):
     res = subprocess.run([sys.executable, "-m", "jaxguide.cli", "fly", "--out", str(tmp_path), "--no-progress", *args],
                          capture_output=True, text=True)
-    assert res.returncode != 0
+    assert res.returncode == 2
     assert fragment in res.stderr.lower(), res.stderr
 
 
