@@ -145,7 +145,9 @@ class QPSolution:
         t: ``[N+1, m]`` elastic slacks of the stage rows (0 on masked rows).  tT: ``[mT]``.
         y: ``[N+1, nx]`` dynamics multipliers (``y_0`` belongs to ``x_0 = x0``).
         z: ``[N+1, m]`` inequality multipliers in ``[0, w]`` (0 on masked rows).  zT: ``[mT]``.
-        objective: the QP objective above (slack penalties included).
+        objective: quadratic + linear terms + the soft rows' ``w t`` (the posed L1 penalty).
+        hard_penalty: the hard rows' elastic term ``w t`` (w as raised by an escalation; ~0 when
+            the hard rows are feasible).
         status: int32 :class:`~jaxguide.status.Status` bits.
         iterations: int32 interior-point iterations (two Riccati solves, one factorization each).
         primal_residual: max abs violation of dynamics and ``s + C x - t - d = 0``.
@@ -161,6 +163,7 @@ class QPSolution:
     z: Any
     zT: Any
     objective: Any
+    hard_penalty: Any
     status: Any
     iterations: Any
     primal_residual: Any
@@ -199,14 +202,23 @@ def _mtv(M, v):
 
 def _spd_inverse(G):
     """Inverse of small SPD matrices ``[..., n, n]`` by an unrolled Cholesky (n static)."""
+    return _spd_inverse_piv(G)[0]
+
+
+def _spd_inverse_piv(G):
+    """:func:`_spd_inverse` and the smallest relative pivot ``acc_i / |G_ii|`` of its Cholesky
+    (``[...]``; <= 0 where a pivot was clamped at finfo.tiny: G is not positive definite)."""
     n = G.shape[-1]
     L = [[None] * n for _ in range(n)]
+    piv = None
     for i in range(n):
         for j in range(i + 1):
             acc = G[..., i, j]
             for k in range(j):
                 acc = acc - L[i][k] * L[j][k]
             if i == j:
+                rel = jnp.where(acc > jnp.finfo(G.dtype).tiny, acc / jnp.maximum(jnp.abs(G[..., i, i]), acc), -1.0)
+                piv = rel if piv is None else jnp.minimum(piv, rel)
                 L[i][i] = jnp.sqrt(jnp.maximum(acc, jnp.finfo(G.dtype).tiny))
             else:
                 L[i][j] = acc / L[j][j]
@@ -221,7 +233,7 @@ def _spd_inverse(G):
             Li[i][j] = -acc * Li[i][i]
     zero = jnp.zeros_like(G[..., 0, 0])
     Lim = jnp.stack([jnp.stack([Li[i][j] if j <= i else zero for j in range(n)], -1) for i in range(n)], -2)
-    return jnp.einsum("...ki,...kj->...ij", Lim, Lim)
+    return jnp.einsum("...ki,...kj->...ij", Lim, Lim), piv
 
 
 # --------------------------------------------------------------------------------------------
@@ -258,6 +270,7 @@ class _Factor(NamedTuple):
     P: Any  # [N+1, nx, nx] cost-to-go Hessians
     K: Any  # [N, nu, nx] feedback gains
     Ginv: Any  # [N, nu, nu] inverse of R + B' P B
+    piv: Any  # [N] smallest relative Cholesky pivot of R + B' P B (<= 0: clamped, not PD)
 
 
 def _factor(Qt, S, R, A, B, ops=_FUSED):
@@ -276,17 +289,17 @@ def _factor(Qt, S, R, A, B, ops=_FUSED):
         PB = mm(P, Bj)
         Guu = Rj + mtm(Bj, PB)
         Gux = Sj.T + mtm(Bj, PA)
-        Ginv = _spd_inverse(0.5 * (Guu + Guu.T))
+        Ginv, piv = _spd_inverse_piv(0.5 * (Guu + Guu.T))
         K = -mm(Ginv, Gux)
         Acl = Aj + mm(Bj, K)
         SK = mm(Sj, K)
         Pn = Qj + SK + SK.T + mtm(K, mm(Rj, K)) + mtm(Acl, mm(P, Acl))
         Pn = 0.5 * (Pn + Pn.T)
-        return Pn, (Pn, K, Ginv)
+        return Pn, (Pn, K, Ginv, piv)
 
     PN = Qt[-1]
-    _, (P, K, Ginv) = lax.scan(step, PN, (Qt[:-1], S, R, A, B), reverse=True)
-    return _Factor(jnp.concatenate([P, PN[None]], 0), K, Ginv)
+    _, (P, K, Ginv, piv) = lax.scan(step, PN, (Qt[:-1], S, R, A, B), reverse=True)
+    return _Factor(jnp.concatenate([P, PN[None]], 0), K, Ginv, piv)
 
 
 def _lq_solve(fac, A, B, gx, gu, f, ops=_FUSED):
@@ -495,6 +508,7 @@ class _State(NamedTuple):
     k: Any  # iterations done
     done: Any  # converged (or non-finite input)
     conv: Any  # converged
+    brk: Any  # a Cholesky pivot was clamped in some iteration (BREAKDOWN)
 
 
 def _amax(*xs):
@@ -522,6 +536,29 @@ def _scales(prob, it):
 
 def _cap_scale(prob):
     return 1.0 + _amax(prob.q, prob.r, prob.row_mask * prob.w, prob.maskT * prob.wT)
+
+
+def _cap_D_rows(prob, it, dmax):
+    """Raise s so that ``D_i <= dmax max(h, z_i) / |C_i|^2`` on every row, h = max|Q, R, q, r|.
+
+    The cap bounds each row's term ``D_i C_i' C_i`` in ``Q + C' D C`` relative to the Hessian's
+    scale, and grows with the row's own multiplier z_i (active rows of softened terminals need
+    ~w there).  The former cap ``dmax (1 + max|q, r, w|)`` scaled every row by the penalty w
+    (1e3..1e5) whatever its multiplier: D ~ 1e13 on rows with z ~ 1 lost the dual residual to
+    rounding (it grew from 1e-12 to 1e-1 once mu < 1e-9), the cause of the stalls of issue 14.
+    """
+    sc = _amax(prob.Q, prob.R, prob.q, prob.r)
+    sc = jnp.where(sc > 0, sc, 1.0)
+    c2 = jnp.sum(prob.C * prob.C, -1)
+    cT2 = jnp.sum(prob.CT * prob.CT, -1)
+
+    def cap(rw, c2):
+        tiny = jnp.finfo(rw.v.dtype).tiny
+        dm = dmax * jnp.maximum(sc, rw.z) / jnp.maximum(c2, tiny)
+        s = jnp.maximum(rw.s, rw.z / dm - rw.t * rw.z / jnp.maximum(rw.v, tiny))
+        return rw._replace(s=s)
+
+    return it._replace(rs=cap(it.rs, c2), rT=cap(it.rT, cT2))
 
 
 def _converged(prob, cfg, it):
@@ -552,7 +589,7 @@ def _ipm_step(prob, cfg, it, res):
     ms, mT = prob.row_mask, prob.maskT
     _, _, mu, nrow = _measures(prob, it, res)
     # cap D (see _cap_D): without it the Riccati products lose all precision near mu ~ 1e-13
-    itc = _cap_D(it, _dmax(it.x.dtype, cfg.dmax) * _cap_scale(prob))
+    itc = _cap_D_rows(prob, it, _dmax(it.x.dtype, cfg.dmax))
     Qt = _qtilde(prob, _row_D(itc.rs, ms), _row_D(itc.rT, mT))
     ops = _ops(cfg.products)
     fac = _factor(Qt, prob.S, prob.R, prob.A, prob.B, ops)
@@ -563,7 +600,8 @@ def _ipm_step(prob, cfg, it, res):
     a_aff = jnp.minimum(_max_step(it.rs, aff.rs, ms), _max_step(it.rT, aff.rT, mT))
     trial = _axpy(a_aff, aff, it)
     mu_aff = (_comp_sum(trial.rs, ms) + _comp_sum(trial.rT, mT)) / nrow
-    sigma = jnp.clip((mu_aff / mu) ** 3, 0.0, 1.0)
+    # no unmasked row (mu = 0, an unconstrained LQ): no centring; 0/0 was NaN and stopped the solve
+    sigma = jnp.where(mu > 0, jnp.clip((mu_aff / jnp.where(mu > 0, mu, 1.0)) ** 3, 0.0, 1.0), 0.0)
     smu = sigma * mu
 
     def target(rw, drw):
@@ -572,21 +610,22 @@ def _ipm_step(prob, cfg, it, res):
     d = _direction(prob, fac, Qt, _N_REFINE, ops, itc, res, target(it.rs, aff.rs), target(it.rT, aff.rT))
     alpha = jnp.minimum(_max_step(it.rs, d.rs, ms), _max_step(it.rT, d.rT, mT))
     alpha = jnp.minimum(1.0, cfg.tau * alpha)
-    return _axpy(alpha, d, it)
+    return _axpy(alpha, d, it), jnp.min(fac.piv, initial=jnp.inf) <= 0
 
 
 def _init_state(prob, cfg, it0, ok):
     conv0, res0, _ = _converged(prob, cfg, it0)
     conv0 = conv0 & ok
-    return _State(it0, res0, jnp.int32(0), conv0 | ~ok, conv0)
+    return _State(it0, res0, jnp.int32(0), conv0 | ~ok, conv0, jnp.asarray(False))
 
 
 def _body(prob, cfg, st):
-    it = _ipm_step(prob, cfg, st.it, st.res)
+    it, clamped = _ipm_step(prob, cfg, st.it, st.res)
     conv, res, finite = _converged(prob, cfg, it)
-    new = _State(it, res, st.k + 1, conv, conv)
+    brk = st.brk | clamped
+    new = _State(it, res, st.k + 1, conv, conv, brk)
     # a non-finite step (numerical breakdown) keeps the last iterate and stops, unconverged
-    stop = _State(st.it, st.res, st.k + 1, jnp.asarray(True), jnp.asarray(False))
+    stop = _State(st.it, st.res, st.k + 1, jnp.asarray(True), jnp.asarray(False), jnp.asarray(True))
     return jax.tree_util.tree_map(lambda a, b: jnp.where(finite, a, b), new, stop)
 
 
@@ -594,7 +633,7 @@ def _run_while(prob, cfg, it0, ok):
     st = lax.while_loop(
         lambda st: (~st.done) & (st.k < cfg.max_iter), partial(_body, prob, cfg), _init_state(prob, cfg, it0, ok)
     )
-    return st.it, st.k, st.conv
+    return st.it, st.k, st.conv, st.brk
 
 
 def _run_scan(prob, cfg, it0, ok):
@@ -603,7 +642,7 @@ def _run_scan(prob, cfg, it0, ok):
         return jax.tree_util.tree_map(lambda a, b: jnp.where(st.done, a, b), st, new), None
 
     st, _ = lax.scan(body, _init_state(prob, cfg, it0, ok), None, length=cfg.max_iter)
-    return st.it, st.k, st.conv
+    return st.it, st.k, st.conv, st.brk
 
 
 # --------------------------------------------------------------------------------------------
@@ -636,7 +675,7 @@ def _solve_implicit_fwd(cfg, prob, it0, ok):
 @_full_precision
 def _solve_implicit_bwd(cfg, resid, cts):
     prob, it = resid
-    bar = cts[0]  # cotangent of the iterate; those of k, conv are float0
+    bar = cts[0]  # cotangent of the iterate; those of k, conv, brk are float0
     ms, mT = prob.row_mask, prob.maskT
     # D ~ z^2 / mu reaches 1e18 on active rows at mu ~ 1e-12, which wipes out the Riccati
     # products in float64 (and D C lambda_x multiplies huge by tiny); capping it is a
@@ -783,10 +822,82 @@ def _check_shapes(prob):
 
 
 def _objective(prob, x, u, t, tT):
+    """(objective, hard_penalty): quadratic + linear terms + the soft rows' ``w t``; the hard rows'
+    elastic term ``w t`` (0 when feasible) separately."""
     J = 0.5 * jnp.einsum("ji,jik,jk->", x, prob.Q, x) + jnp.sum(prob.q * x)
     J += jnp.einsum("ji,jik,jk->", x[:-1], prob.S, u) + 0.5 * jnp.einsum("ji,jik,jk->", u, prob.R, u)
-    J += jnp.sum(prob.r * u) + jnp.sum(prob.w * t) + jnp.sum(prob.wT * tT)
-    return J
+    J += jnp.sum(prob.r * u)
+    hs, hT = prob.hard, prob.hardT
+    J += jnp.sum((1 - hs) * prob.w * t) + jnp.sum((1 - hT) * prob.wT * tT)
+    return J, jnp.sum(hs * prob.w * t) + jnp.sum(hT * prob.wT * tT)
+
+
+#: penalty escalations (static): a converged solve whose hard rows keep a slack is re-solved with
+#: the hard rows' w raised by _ESCALATE_FACTOR, at most this many times (issue 14: feasible
+#: instances whose true multipliers, 1.2e5-4.4e5, exceed w = 1e4 were reported infeasible)
+_N_ESCALATE = 2
+_ESCALATE_FACTOR = 100.0
+
+
+def _hard_slack(prob, it):
+    hs, hT = prob.hard * prob.row_mask, prob.hardT * prob.maskT
+    return jnp.maximum(jnp.max(hs * it.rs.t, initial=0.0), jnp.max(hT * it.rT.t, initial=0.0))
+
+
+def _with_hard_penalty(prob, factor):
+    return dataclasses.replace(
+        prob,
+        w=prob.w * jnp.where(prob.hard > 0, factor, 1.0),
+        wT=prob.wT * jnp.where(prob.hardT > 0, factor, 1.0),
+    )
+
+
+def _escalate(prob, cfg, it, k, conv, brk, ok, thr, warm_floor):
+    """Re-solve (cold) with the hard rows' penalty raised while converged and a hard slack > thr.
+
+    A ``while_loop``: no work unless some member needs it (under ``vmap`` the members that do not
+    are frozen).  Returns the final (it, k, conv, brk, factor)."""
+    one = jnp.ones((), it.x.dtype)
+
+    def need(st):
+        r, it, _, conv, _, _ = st
+        return (r < _N_ESCALATE) & conv & ok & (_hard_slack(prob, it) > thr)
+
+    def body(st):
+        r, _, k, _, brk, fac = st
+        fac = fac * _ESCALATE_FACTOR
+        p = _with_hard_penalty(prob, fac)
+        it, k2, conv, brk2 = _run_while(p, cfg, _initial_iterate(p, None, warm_floor), ok)
+        return r + 1, it, k + k2, conv, brk | brk2, fac
+
+    _, it, k, conv, brk, fac = lax.while_loop(need, body, (jnp.int32(0), it, k, conv, brk, one))
+    return it, k, conv, brk, fac
+
+
+def _nonconvex(prob):
+    """True when some G_j = R_j + B_j' P_{j+1} B_j of the barrier-free Riccati recursion on (Q, S,
+    R, A, B) is not positive definite: the reduced Hessian (on the dynamics' null space) is not PD,
+    so the QP is not strictly convex in u (an indefinite Q with PD G_j is fine)."""
+    fac = _factor(prob.Q, prob.S, prob.R, prob.A, prob.B)
+    return jnp.min(fac.piv, initial=jnp.inf) <= 10 * jnp.finfo(prob.Q.dtype).eps
+
+
+def _is_concrete(a):
+    return not isinstance(a, jax.core.Tracer)
+
+
+def _check_setting(name, value, lo, hi, lo_open=True, hi_open=False):
+    """ValueError for a concrete setting outside its range (traced values are checked in jit)."""
+    if not _is_concrete(value):
+        return
+    v = float(value)
+    bad = not (v > lo if lo_open else v >= lo) or not (v < hi if hi_open else v <= hi)
+    if bad or v != v:
+        rng = f"{'(' if lo_open else '['}{lo}, {hi}{')' if hi_open else ']'}"
+        raise ValueError(f"{name} must be a finite number in {rng}, got {value!r}")
+
+
+_MASKS = ("row_mask", "maskT", "hard", "hardT")
 
 
 @_full_precision
@@ -806,8 +917,12 @@ def solve(
     """Solve the LQ-MPC QP of the module docstring by a Riccati-based interior-point method.
 
     Args:
-        prob: the problem (one instance; ``vmap`` for batches).  float32 or float64.
-        max_iter: maximum interior-point iterations (static; >= 1).
+        prob: the problem (one instance; ``vmap`` for batches).  float32 or float64.  Q and R are
+            used through their symmetric parts ``(M + M')/2`` (the quadratic form defines the QP);
+            row_mask, maskT, hard, hardT must be bool; ``d``/``dT`` may hold ``+inf`` ("no
+            bound": the row is treated as masked), ``-inf`` on an unmasked row is NONFINITE_INPUT.
+        max_iter: maximum interior-point iterations (static; >= 1) per solve (a penalty escalation
+            re-solves: see Status below).
         tol: convergence tolerance: primal residual <= tol (1 + max|x0, c, d|), dual residual <=
             tol (1 + max|q, r, y, z|) (the rows' ``w - z - v`` relative to 1 + max w) and mean
             complementarity (``s z``, ``t v`` over the unmasked rows, in the objective's units) <=
@@ -816,25 +931,49 @@ def solve(
             as many iterations as its slowest member).
         warm: a previous :class:`QPSolution` (primal and dual start) or any object with ``x``
             ``[N+1, nx]`` and ``u`` ``[N, nu]`` (primal start); None = cold start (rollout of
-            u = 0).  Not differentiated.
+            u = 0).  Not differentiated.  A non-finite warm start is replaced by the cold start
+            (WARM_START_REJECTED).
         adjoint: "implicit" (KKT implicit differentiation, default) or "unrolled" (reverse
-            mode through ``max_iter`` frozen iterations; slower, for tests).
-        infeas_tol: a hard row's slack above this sets PRIMAL_INFEASIBLE.
-        soft_tol: a soft row's slack above this sets TERMINAL_SOFTENED.
+            mode through ``max_iter`` frozen iterations; slower, for tests; a penalty-escalated
+            solution is not differentiated there).
+        infeas_tol: a hard row's slack above ``infeas_tol + 10 tol (1 + max|x0, c, d|)`` at
+            convergence sets PRIMAL_INFEASIBLE (> 0; the second term keeps the threshold above the
+            slack's own accuracy: in float32 at tol 1e-4 the slack of a feasible row reaches ~1e-3).
+        soft_tol: a soft row's slack above this sets TERMINAL_SOFTENED (> 0).
         warm_floor: how far a warm start is pushed into the interior (slacks >= floor, duals in
-            ``[floor w, (1 - floor) w]``).
-        tau: fraction-to-the-boundary factor of the step length.
+            ``[floor w, (1 - floor) w]``); in (0, 0.5).
+        tau: fraction-to-the-boundary factor of the step length, in (0, 1).
         products: how the Riccati recursions multiply their small matrices: "fused" (broadcast
             multiply-sums that XLA fuses; the fastest single solve on CPU, ~1.5x at N = 40) or
             "dot" (matrix products; ~1.3x faster than "fused" under ``vmap`` on CPU, where they
             become batched GEMMs).  Same results to rounding.
 
     Returns:
-        :class:`QPSolution`.
+        :class:`QPSolution`.  Test it with ``jaxguide.status.ok(sol.status)`` (SOLVED and no
+        failure bit), never with SOLVED alone.
+
+    Raises:
+        ValueError: bad shapes or dtypes, nu = 0, or a concrete setting out of range (tol, tau,
+        warm_floor, infeas_tol, soft_tol, max_iter, adjoint, products).  Bad *data* (NaN/inf,
+        w <= 0 on an unmasked row) never raises: it is a status bit, so one bad member of a batch
+        leaves the others untouched.
+
+    Status bits (failures make ``ok`` False; advisories do not):
+        SOLVED (tolerances met) or MAX_ITERATIONS (failure).  PRIMAL_INFEASIBLE (failure): at
+        convergence a hard row's slack exceeds the threshold above, after the hard rows' penalty
+        was raised x100 up to twice (a converged but unconverged-slack iterate is never called
+        infeasible); PENALTY_SATURATED (advisory): feasible only after such a raise.  NONCONVEX
+        (failure): some G_j of the barrier-free factorization is not PD.  BREAKDOWN (failure): a
+        Cholesky pivot was clamped in the iterations or a step went non-finite.
+        NONFINITE_INPUT / INVALID_INPUT (failures; every output is zero): NaN/inf data (other than
+        +inf in d, dT), or w <= 0 on an unmasked row, or a traced infeas_tol/soft_tol that is not
+        > 0.  TERMINAL_SOFTENED (advisory): a soft row's slack exceeds ``soft_tol``.
+        WARM_START_REJECTED (advisory).
 
     Example:
+        >>> from jaxguide.status import ok  # doctest: +SKIP
         >>> sol = solve(prob)  # doctest: +SKIP
-        >>> bool(has(sol.status, Status.SOLVED))  # doctest: +SKIP
+        >>> bool(ok(sol.status))  # doctest: +SKIP
         True
     """
     if adjoint not in ("implicit", "unrolled"):
@@ -844,57 +983,98 @@ def solve(
     if int(max_iter) < 1:
         raise ValueError(f"max_iter must be an integer >= 1, got {max_iter}")
     _check_shapes(prob)
+    for name in _MASKS:
+        if jnp.result_type(getattr(prob, name)) != jnp.bool_:
+            raise ValueError(f"LQProblem.{name} must be a bool array, got dtype {jnp.result_type(getattr(prob, name))}")
     dtype = jnp.result_type(prob.Q)
     if not jnp.issubdtype(dtype, jnp.floating):
         raise ValueError(f"LQProblem.Q must be float32 or float64, got {dtype}")
     if tol is None:
         tol = 1e-10 if dtype == jnp.float64 else 1e-4
-    if not tol > 0:
-        raise ValueError(f"tol must be > 0, got {tol}")
+    _check_setting("tol", tol, 0.0, float("inf"), hi_open=True)
+    _check_setting("tau", tau, 0.0, 1.0, hi_open=True)
+    _check_setting("warm_floor", warm_floor, 0.0, 0.5, hi_open=True)
+    _check_setting("infeas_tol", infeas_tol, 0.0, float("inf"), hi_open=True)
+    _check_setting("soft_tol", soft_tol, 0.0, float("inf"), hi_open=True)
     cfg = _Config(int(max_iter), float(tol), float(tau), products=products)
 
     fl = lambda a: jnp.asarray(a, dtype)
     probf = jax.tree_util.tree_map(fl, prob)
-    ok = _all_finite(probf)
+    sym = lambda M: 0.5 * (M + jnp.swapaxes(M, -1, -2))
+    # +inf offsets are "no bound": the row is masked (and its offset made finite)
+    noboundS, noboundT = jnp.isposinf(probf.d), jnp.isposinf(probf.dT)
+    probf = dataclasses.replace(
+        probf, Q=sym(probf.Q), R=sym(probf.R),
+        d=jnp.where(noboundS, 1.0, probf.d), dT=jnp.where(noboundT, 1.0, probf.dT),
+        row_mask=probf.row_mask * ~noboundS, maskT=probf.maskT * ~noboundT,
+    )  # fmt: skip
+    finite = _all_finite(probf)
+    itol, stol = fl(infeas_tol), fl(soft_tol)
+    valid = (jnp.all((probf.w > 0) | (probf.row_mask == 0)) & jnp.all((probf.wT > 0) | (probf.maskT == 0))
+             & (itol > 0) & (stol > 0))  # fmt: skip
+    ok = finite & valid
+    warm_ok = jnp.asarray(True)
     if warm is not None:
         warm = jax.tree_util.tree_map(lambda a: lax.stop_gradient(fl(a)), _WarmView.of(warm))
-        ok = ok & _all_finite(warm)
+        warm_ok = _all_finite(warm)
     safe = _safe_problem(probf)
     # double where: non-finite inputs never reach the numerics (nor their gradients)
     probs = jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), probf, safe)
+    it0 = _initial_iterate(probs, None, warm_floor)
     if warm is not None:
-        warm = jax.tree_util.tree_map(lambda a: jnp.where(ok, a, jnp.zeros_like(a)), warm)
-    it0 = lax.stop_gradient(_initial_iterate(probs, warm, warm_floor))
+        warm = jax.tree_util.tree_map(lambda a: jnp.where(warm_ok, a, jnp.zeros_like(a)), warm)
+        itw = _initial_iterate(probs, warm, warm_floor)
+        it0 = jax.tree_util.tree_map(lambda a, b: jnp.where(warm_ok, a, b), itw, it0)
+    it0 = lax.stop_gradient(it0)
 
+    sp, _ = _scales(probs, it0)
+    thr = lax.stop_gradient(itol + 10.0 * cfg.tol * sp)
+    probs_ng = lax.stop_gradient(probs)
     if adjoint == "implicit":
-        it, k, conv = _solve_implicit(cfg, probs, it0, ok)
+        it, k, conv, brk = _run_while(probs_ng, cfg, it0, ok)
+        it, k, conv, brk, fac = _escalate(probs_ng, cfg, it, k, conv, brk, ok, thr, warm_floor)
+        probs = _with_hard_penalty(probs, fac)
+        # the differentiable pass starts at the solution: no iterations, the VJP at it
+        it, _, _, _ = _solve_implicit(cfg, probs, lax.stop_gradient(it), ok & conv)
     else:
-        it, k, conv = _run_scan(probs, cfg, it0, ok)
+        it, k, conv, brk = _run_scan(probs, cfg, it0, ok)
+        ite, ke, conve, brke, fac = _escalate(probs_ng, cfg, lax.stop_gradient(it), k, conv, brk, ok, thr, warm_floor)
+        esc = fac > 1
+        it = jax.tree_util.tree_map(lambda a, b: jnp.where(esc, a, b), ite, it)
+        k, conv, brk = ke, conve, brke
+        probs = _with_hard_penalty(probs, fac)
 
     ms, mT = probs.row_mask, probs.maskT
     t, tT = ms * it.rs.t, mT * it.rT.t
     z, zT = ms * it.rs.z, mT * it.rT.z
-    J = _objective(probs, it.x, it.u, t, tT)
+    J, Jh = _objective(probs, it.x, it.u, t, tT)
     res = _residuals(probs, lax.stop_gradient(it))
     rprim, rdual, mu, _ = _measures(probs, lax.stop_gradient(it), res)
 
     hard, hardT = probs.hard * ms, probs.hardT * mT
     soft, softT = (1 - probs.hard) * ms, (1 - probs.hardT) * mT
     tt, ttT = lax.stop_gradient(t), lax.stop_gradient(tT)
-    infeas = (jnp.max(hard * tt, initial=0.0) > infeas_tol) | (jnp.max(hardT * ttT, initial=0.0) > infeas_tol)
-    softened = (jnp.max(soft * tt, initial=0.0) > soft_tol) | (jnp.max(softT * ttT, initial=0.0) > soft_tol)
+    # only a converged slack says anything about feasibility (at MAX_ITERATIONS it is unconverged)
+    infeas = conv & ((jnp.max(hard * tt, initial=0.0) > thr) | (jnp.max(hardT * ttT, initial=0.0) > thr))
+    softened = (jnp.max(soft * tt, initial=0.0) > stol) | (jnp.max(softT * ttT, initial=0.0) > stol)
     i32 = lambda flag, bit: jnp.where(flag, jnp.int32(int(bit)), jnp.int32(0))
     status = (
         i32(conv, Status.SOLVED)
         | i32(~conv, Status.MAX_ITERATIONS)
         | i32(infeas, Status.PRIMAL_INFEASIBLE)
         | i32(softened, Status.TERMINAL_SOFTENED)
+        | i32(conv & ~infeas & (fac > 1), Status.PENALTY_SATURATED)
+        | i32(_nonconvex(probs_ng), Status.NONCONVEX)
+        | i32(brk, Status.BREAKDOWN)
+        | i32(~warm_ok, Status.WARM_START_REJECTED)
     )
-    status = jnp.where(ok, status, jnp.int32(int(Status.NONFINITE_INPUT) | int(Status.MAX_ITERATIONS)))
+    bad = jnp.int32(int(Status.MAX_ITERATIONS)) | i32(~finite, Status.NONFINITE_INPUT)
+    bad = bad | i32(finite & ~valid, Status.INVALID_INPUT)
+    status = jnp.where(ok, status, bad)
     zf = lambda a: jnp.where(ok, a, jnp.zeros_like(a))
     return QPSolution(
         x=zf(it.x), u=zf(it.u), t=zf(t), tT=zf(tT), y=zf(it.y), z=zf(z), zT=zf(zT), objective=zf(J),
-        status=status, iterations=jnp.where(ok, k, 0).astype(jnp.int32),
+        hard_penalty=zf(Jh), status=status, iterations=jnp.where(ok, k, 0).astype(jnp.int32),
         primal_residual=zf(rprim), dual_residual=zf(rdual), complementarity=zf(mu),
     )  # fmt: skip
 
