@@ -146,8 +146,7 @@ class QPSolution:
         y: ``[N+1, nx]`` dynamics multipliers (``y_0`` belongs to ``x_0 = x0``).
         z: ``[N+1, m]`` inequality multipliers in ``[0, w]`` (0 on masked rows).  zT: ``[mT]``.
         objective: quadratic + linear terms + the soft rows' ``w t`` (the posed L1 penalty).
-        hard_penalty: the hard rows' elastic term ``w t`` (w as raised by an escalation; ~0 when
-            the hard rows are feasible).
+        hard_penalty: the hard rows' elastic term ``w t`` (~0 when the hard rows are feasible).
         status: int32 :class:`~jaxguide.status.Status` bits.
         iterations: int32 interior-point iterations (two Riccati solves, one factorization each).
         primal_residual: max abs violation of dynamics and ``s + C x - t - d = 0``.
@@ -819,6 +818,8 @@ def _check_shapes(prob):
             )
     if N < 1:
         raise ValueError(f"LQProblem horizon N must be >= 1, got {N}")
+    if nu < 1:
+        raise ValueError(f"LQProblem needs nu >= 1 inputs (B is [N, nx, nu]), got nu = {nu}")
 
 
 def _objective(prob, x, u, t, tT):
@@ -856,22 +857,27 @@ def _escalate(prob, cfg, it, k, conv, brk, ok, thr, warm_floor):
     """Re-solve (cold) with the hard rows' penalty raised while converged and a hard slack > thr.
 
     A ``while_loop``: no work unless some member needs it (under ``vmap`` the members that do not
-    are frozen).  Returns the final (it, k, conv, brk, factor)."""
+    are frozen).  When no raise makes the hard rows feasible, the solve with the posed w is kept
+    (PRIMAL_INFEASIBLE, as before the escalation existed).  Returns (it, k, conv, brk, factor)."""
     one = jnp.ones((), it.x.dtype)
+    infeasible = lambda it, conv: conv & (_hard_slack(prob, it) > thr)
 
     def need(st):
         r, it, _, conv, _, _ = st
-        return (r < _N_ESCALATE) & conv & ok & (_hard_slack(prob, it) > thr)
+        return (r < _N_ESCALATE) & ok & infeasible(it, conv)
 
     def body(st):
-        r, _, k, _, brk, fac = st
+        r, it, k, conv, brk, fac = st
         fac = fac * _ESCALATE_FACTOR
         p = _with_hard_penalty(prob, fac)
         it, k2, conv, brk2 = _run_while(p, cfg, _initial_iterate(p, None, warm_floor), ok)
         return r + 1, it, k + k2, conv, brk | brk2, fac
 
-    _, it, k, conv, brk, fac = lax.while_loop(need, body, (jnp.int32(0), it, k, conv, brk, one))
-    return it, k, conv, brk, fac
+    init = (jnp.int32(0), it, k, conv, brk, one)
+    _, ite, ke, conve, brke, fac = lax.while_loop(need, body, init)
+    use = (fac > 1) & conve & ~infeasible(ite, conve)
+    pick = lambda a, b: jax.tree_util.tree_map(lambda x, y: jnp.where(use, x, y), a, b)
+    return pick(ite, it), ke, jnp.where(use, conve, conv), jnp.where(use, brke, brk), jnp.where(use, fac, one)
 
 
 def _nonconvex(prob):

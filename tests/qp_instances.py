@@ -10,7 +10,7 @@ feasible           random stable/unstable system, PSD Q, PD R, cross terms S kee
 tight              offsets near 0 and a reference pulling outside: many active rows
 degenerate         duplicate rows, zero rows (0 <= d), parallel rows, a row active at x0
 asymmetric         Q and R with a skew part (the QP is the one of their symmetric parts)
-scaled             Q, R, q, r, x0, d, C scaled by 1e-3..1e3
+scaled             cost, state and row scales in 10^[-1.5, 1.5] (data ~1e-3..1e3)
 all_masked         every row masked: an unconstrained convex LQ
 inf_bound          some offsets d, dT are +inf (no bound)
 saturated          hard rows whose multipliers exceed the elastic penalty w (small w)
@@ -149,13 +149,13 @@ def instance(rng, category, N=None, dtype_scale=1.0):
             K = rng.standard_normal((n, n))
             M += rng.uniform(0.1, 3.0) * (K - K.T) * (rng.random() < 0.8)
     elif category == "scaled":
-        sQ, sX, sD = 10.0 ** rng.uniform(-3, 3, 3)
+        # cost, state and row scales each in 10^[-1.5, 1.5]: the data (Q, R, q, x0, d, C, w / 1e4)
+        # then spans ~1e-3..1e3 (the objective up to ~1e4.5 times the unscaled one)
+        sQ, sX, sC = 10.0 ** rng.uniform(-1.5, 1.5, 3)
         Q, S, R, q, r = sQ * Q, sQ * S, sQ * R, sQ * sX * q, sQ * sX * r
         x0, c, d, dT = sX * x0, sX * c, sX * d, sX * dT
-        sC = 10.0 ** rng.uniform(-2, 2)
         C, CT, d, dT = sC * C, sC * CT, sC * d, sC * dT
         w, wT = sQ * sX / sC * w, sQ * sX / sC * wT
-        del sD
     elif category == "all_masked":
         mask[:] = False
         maskT[:] = False

@@ -218,8 +218,10 @@ def mpc_step_numpy(chi0, i, waypoints, waypoint_mask, F, f, plane_mask, r_O, r_O
         dict with ``lam`` [N, 4] and ``chi_pred`` [N + 1, 14] (relative stage j = s - i, clipped, world
         frame), ``x`` [N + 1, 14], ``u`` [N, 4] (absolute stages, error coordinates), ``t`` (all
         slacks), ``t_stage`` [N + 1, m] (stage-row slacks, 0 where absent), ``t_term`` [24],
-        ``objective`` (direct evaluation of the cost incl. constants and slack penalties),
-        ``objective_qp`` (1/2 z'Pz + q'z + const, the same number from the assembled QP),
+        ``objective`` (direct evaluation of the cost incl. constants and the soft rows' slack
+        penalties; the hard rows' elastic term is excluded, as in ``jaxguide.qp``; the hard rows'
+        penalty is raised x100 up to twice while infeasible: PENALTY_SATURATED),
+        ``objective_qp`` (the same number from the assembled QP),
         ``status`` (int Status bits), ``r_ref``, ``psi_ref``, ``a_hat``, ``hold``, ``weights`` [N],
         ``roll``, ``pitch`` [N + 1] (relative stages), ``violation`` (max violation of the QP's
         constraints at the returned z), ``info`` (solver statistics).
@@ -400,10 +402,28 @@ def mpc_step_numpy(chi0, i, waypoints, waypoint_mask, F, f, plane_mask, r_O, r_O
     P = P.tocsc()
     P = 0.5 * (P + P.T)
     Aeq, G = Aeq.tocsc(), G.tocsc()
-    if solver == "proxsuite":
-        z, info = _solve_proxsuite(P, qv, Aeq, beq, G, h, lo)
-    else:
-        z, info = _solve_qpsolvers(P, qv, Aeq, beq, G, h, lo, solver)
+    # the hard rows' elastic penalty is raised x100 up to twice while a hard slack exceeds infeas_tol
+    # (as jaxguide.qp.solve does: feasible instances whose multipliers exceed w are PENALTY_SATURATED)
+    hard_t = np.zeros(nt_all, bool)
+    hard_t[:nS] = True
+    hard_t[nS:] = bool(g.hard_terminal)
+    # (when no raise helps, the solution with the posed penalty is kept: PRIMAL_INFEASIBLE)
+    qv_posed = qv.copy()
+    fac = 1.0
+    for esc in range(3):
+        qv = qv_posed.copy()
+        qv[it0:] = np.where(hard_t, fac * qv_posed[it0:], qv_posed[it0:])
+        if solver == "proxsuite":
+            z, info = _solve_proxsuite(P, qv, Aeq, beq, G, h, lo)
+        else:
+            z, info = _solve_qpsolvers(P, qv, Aeq, beq, G, h, lo, solver)
+        if esc == 0:
+            z_posed, info_posed = z, info
+        if np.max(z[it0:][hard_t], initial=0.0) <= float(g.infeas_tol):
+            break
+        if esc == 2:  # still infeasible: the posed problem's solution
+            z, info, fac, qv = z_posed, info_posed, 1.0, qv_posed
+        fac *= 100.0 if esc < 2 else 1.0
 
     x = z[:nXv].reshape(N + 1, NX)
     u = z[nXv:it0].reshape(N, NU)
@@ -420,8 +440,9 @@ def mpc_step_numpy(chi0, i, waypoints, waypoint_mask, F, f, plane_mask, r_O, r_O
         s = (o + 1) * nt
         e = x[s, 0:3] - wp_e[o + 1]
         J += nu_dis**o * (e @ R_rf @ e + q_psi * x[s, 12] ** 2)
-    J += 0.5 * np.sum(u[:i] ** 2) + qv[it0:] @ t
-    J_qp = 0.5 * z @ (P @ z) + qv @ z + const
+    # the posed objective: the soft rows' L1 penalty, not the hard rows' elastic term (jaxguide.qp's objective)
+    J += 0.5 * np.sum(u[:i] ** 2) + np.where(hard_t, 0.0, qv[it0:]) @ t
+    J_qp = 0.5 * z @ (P @ z) + qv[:it0] @ z[:it0] + np.where(hard_t, 0.0, qv[it0:]) @ t + const
 
     t_stage = np.zeros((N + 1, m_stage))
     hard_max, soft_max = 0.0, 0.0
@@ -439,6 +460,8 @@ def mpc_step_numpy(chi0, i, waypoints, waypoint_mask, F, f, plane_mask, r_O, r_O
     status = int(Status.SOLVED)
     if hard_max > float(g.infeas_tol):
         status |= int(Status.PRIMAL_INFEASIBLE)
+    elif fac > 1.0:
+        status |= int(Status.PENALTY_SATURATED)
     if soft_max > float(g.terminal_tol):
         status |= int(Status.TERMINAL_SOFTENED)
     if bool(np.asarray(clipped)):

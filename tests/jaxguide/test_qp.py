@@ -19,7 +19,7 @@ import pytest
 import scipy.linalg as sla
 
 from jaxguide import qp
-from jaxguide.status import Status
+from jaxguide.status import Status, describe, ok
 
 N, M, MT, NX, NU = 10, 12, 12, 14, 4
 
@@ -431,3 +431,197 @@ def test_grad_under_vmap(grad_case, grad_implicit):
             np.asarray(getattr(gb, name)[0]), np.asarray(getattr(g1, name)), atol=1e-8, rtol=1e-5
         )
     assert np.abs(np.asarray(gb.q[1] - gb.q[0])).max() > 1e-6  # members differ
+
+
+# ------------------------------------------------------------------------------------------
+# issue 14 regressions (each failed before its fix)
+
+
+def _dense_solve_hard(p):
+    """proxsuite on the dense QP with every hard row's slack fixed at 0 (t <= 0 added)."""
+    D = dense_qp(p)
+    rows = [(j, i) for j in range(N + 1) for i in range(M) if p["row_mask"][j, i]]
+    rowsT = [i for i in range(MT) if p["maskT"][i]]
+    hard = [bool(p["hard"][j, i]) for j, i in rows] + [bool(p["hardT"][i]) for i in rowsT]
+    extra = np.zeros((sum(hard), D["n"]))
+    for k, kk in enumerate(np.flatnonzero(hard)):
+        extra[k, D["nz"] + kk] = 1.0
+    D = dict(D, C=np.vstack([D["C"], extra]), l=np.concatenate([D["l"], np.full(len(extra), -1e20)]),
+             u=np.concatenate([D["u"], np.zeros(len(extra))]))  # fmt: skip
+    return proxsuite_solve(D)
+
+
+def test_asymmetric_hessian_is_symmetrized(batch, solve1):
+    """Q and R are used through (M + M')/2: an added skew part changes nothing (it moved the answer)."""
+    p = dict(batch[5])
+    rng = np.random.default_rng(1)
+    K, L = rng.standard_normal((N + 1, NX, NX)), rng.standard_normal((N, NU, NU))
+    pa = dict(p, Q=p["Q"] + (K - K.transpose(0, 2, 1)), R=p["R"] + 0.05 * (L - L.transpose(0, 2, 1)))
+    s, sa = solve1(to_problem(p)), solve1(to_problem(pa))
+    assert ok(int(sa.status))
+    assert np.abs(primal(sa) - primal(s)).max() <= 1e-8 * max(1.0, np.abs(primal(s)).max())
+    assert abs(float(sa.objective) - float(s.objective)) <= 1e-8 * max(1.0, abs(float(s.objective)))
+
+
+def test_nonconvex_flagged(batch, solve1):
+    """An indefinite reduced Hessian sets NONCONVEX (it was reported SOLVED)."""
+    p = dict(batch[2])
+    p["Q"] = p["Q"] - 50.0 * np.eye(NX)[None]
+    s = solve1(to_problem(p))
+    assert Status.NONCONVEX in Status(int(s.status)) and not ok(int(s.status))
+    # an indefinite Q whose reduced Hessian stays PD (R large) is convex: not flagged
+    p2 = dict(batch[2], Q=batch[2]["Q"] - 1e-3 * np.eye(NX)[None], R=batch[2]["R"] + 10.0 * np.eye(NU)[None])
+    s2 = solve1(to_problem(p2))
+    assert not Status.NONCONVEX & Status(int(s2.status)), describe(int(s2.status))
+
+
+def test_nonpositive_penalty_invalid(batch, solve1):
+    """w <= 0 on an unmasked row is INVALID_INPUT (it ran to MAX_ITERATIONS)."""
+    p = dict(batch[1])
+    p["w"] = p["w"].copy()
+    j, i = np.argwhere(p["row_mask"])[3]
+    p["w"][j, i] = 0.0
+    s = solve1(to_problem(p))
+    assert Status.INVALID_INPUT in Status(int(s.status)) and not ok(int(s.status))
+    assert np.all(np.asarray(s.x) == 0)
+
+
+def test_all_rows_masked_unconstrained_lq(batch, solve1):
+    """No unmasked row: the unconstrained LQ is solved (sigma = 0/0 was NaN: one iteration, unsolved)."""
+    p = dict(batch[4], row_mask=np.zeros((N + 1, M), bool), maskT=np.zeros(MT, bool))
+    s = solve1(to_problem(p))
+    assert ok(int(s.status)), describe(int(s.status))
+    D = dense_qp(p)  # no rows: the KKT system of the equality-constrained QP
+    nz, ne = D["nz"], D["A"].shape[0]
+    K = np.block([[D["H"][:nz, :nz], D["A"][:, :nz].T], [D["A"][:, :nz], np.zeros((ne, ne))]])
+    zr = np.linalg.solve(K, np.concatenate([-D["g"][:nz], D["b"]]))[:nz]
+    assert np.abs(primal(s) - zr).max() <= 1e-8 * max(1.0, np.abs(zr).max())
+
+
+def test_max_iterations_is_not_infeasible(batch):
+    """Unconverged slacks at MAX_ITERATIONS do not set PRIMAL_INFEASIBLE (35 of 35 did at max_iter = 1)."""
+    s = jax.jit(jax.vmap(lambda p: qp.solve(p, max_iter=1)))(stack(batch[:10]))
+    st = np.asarray(s.status)
+    assert np.all(st & int(Status.MAX_ITERATIONS))
+    assert not np.any(st & int(Status.PRIMAL_INFEASIBLE))
+
+
+def test_penalty_saturated_resolved(solve1):
+    """Multipliers above w: re-solved with w raised, PENALTY_SATURATED and the hard-constrained answer
+    (it reported PRIMAL_INFEASIBLE on a feasible problem)."""
+    # tight planes (active multipliers); w set to a tenth of the largest (escalations: x100, x1e4)
+    rng = np.random.default_rng(11)
+    for _ in range(10):
+        p = instance(rng, offset=(0.05, 0.3), cross=True)
+        zmax = float(np.asarray(solve1(to_problem(p)).z).max())
+        if zmax > 1e-2:
+            break
+    assert zmax > 1e-2
+    p = dict(p, w=np.full_like(p["w"], 0.1 * zmax))
+    s = solve1(to_problem(p))
+    st = int(s.status)
+    assert ok(st) and Status.PENALTY_SATURATED in Status(st), describe(st)
+    zr, _ = _dense_solve_hard(p)
+    D = dense_qp(p)
+    assert np.abs(primal(s) - zr[: D["nz"]]).max() <= 1e-6 * max(1.0, np.abs(zr[: D["nz"]]).max())
+    # no raise helps a truly infeasible instance: PRIMAL_INFEASIBLE, the posed w's solution kept
+    pi = instance(np.random.default_rng(3), infeasible=True)
+    si = solve1(to_problem(pi))
+    assert Status.PRIMAL_INFEASIBLE in Status(int(si.status)) and not ok(int(si.status))
+    assert Status.PENALTY_SATURATED not in Status(int(si.status))
+
+
+def test_objective_excludes_hard_penalty(solve1):
+    """objective = quadratic + linear + soft w t; the hard rows' w t is hard_penalty (it was included)."""
+    p = instance(np.random.default_rng(3), infeasible=True)
+    s = solve1(to_problem(p))
+    t, tT = np.asarray(s.t), np.asarray(s.tT)
+    hard_pen = np.sum(p["w"] * t * p["hard"]) + np.sum(p["wT"] * tT * p["hardT"])
+    soft_pen = np.sum(p["w"] * t * ~p["hard"]) + np.sum(p["wT"] * tT * ~p["hardT"])
+    D = dense_qp(p)
+    zc = primal(s)
+    J0 = 0.5 * zc @ D["H"][: D["nz"], : D["nz"]] @ zc + D["g"][: D["nz"]] @ zc
+    assert hard_pen > 1.0  # the violated hard row (slack 0.3, w 1e4) carries a large term
+    assert abs(float(s.hard_penalty) - hard_pen) <= 1e-8 * hard_pen
+    assert abs(float(s.objective) - (J0 + soft_pen)) <= 1e-8 * max(1.0, abs(J0))
+
+
+def test_bad_settings_rejected(batch):
+    """Concrete out-of-range settings and wrong dtypes raise, naming the argument (they were accepted)."""
+    prob = to_problem(batch[0])
+    for kw, name in ((dict(infeas_tol=float("nan")), "infeas_tol"), (dict(infeas_tol=0.0), "infeas_tol"),
+                     (dict(tau=0.0), "tau"), (dict(tau=1.5), "tau"), (dict(warm_floor=0.0), "warm_floor"),
+                     (dict(warm_floor=-1.0), "warm_floor"), (dict(soft_tol=-1.0), "soft_tol"),
+                     (dict(tol=float("nan")), "tol")):  # fmt: skip
+        with pytest.raises(ValueError, match=name):
+            qp.solve(prob, **kw)
+    with pytest.raises(ValueError, match="LQProblem.hard must be a bool"):
+        qp.solve(dataclasses.replace(prob, hard=prob.hard.astype(jnp.int32)))
+    p0 = dict(batch[0], B=batch[0]["B"][:, :, :0], S=batch[0]["S"][:, :, :0], R=np.zeros((N, 0, 0)),
+              r=np.zeros((N, 0)))  # fmt: skip
+    with pytest.raises(ValueError, match="nu"):
+        qp.solve(to_problem(p0))
+
+
+def test_traced_infeas_tol_nan_flagged(batch):
+    """A traced NaN infeas_tol is INVALID_INPUT (it silently disabled infeasibility reports)."""
+    p = instance(np.random.default_rng(3), infeasible=True)
+    s = jax.jit(lambda pr, tl: qp.solve(pr, infeas_tol=tl))(to_problem(p), jnp.float64(np.nan))
+    assert Status.INVALID_INPUT in Status(int(s.status)) and not ok(int(s.status))
+
+
+def test_nan_warm_start_falls_back(batch, solve1):
+    """A NaN warm start is replaced by the cold start (WARM_START_REJECTED), the problem still solved
+    (it returned NONFINITE_INPUT and zeros)."""
+    prob = to_problem(batch[3])
+    cold = solve1(prob)
+    bad = dataclasses.replace(cold, x=cold.x.at[2, 1].set(jnp.nan))
+    s = solve1(prob, bad)
+    st = int(s.status)
+    assert ok(st) and Status.WARM_START_REJECTED in Status(st), describe(st)
+    assert np.abs(primal(s) - primal(cold)).max() <= 1e-10 * max(1.0, np.abs(primal(cold)).max())
+
+
+def test_inf_bound_is_no_bound(batch, solve1):
+    """+inf in d / dT means no bound (the row is masked; it was NONFINITE_INPUT); -inf is flagged."""
+    p = dict(batch[7])
+    p["d"], p["dT"] = p["d"].copy(), p["dT"].copy()
+    sel = np.zeros_like(p["row_mask"])
+    sel[1::2, 6:8] = True  # yaw rows at odd stages
+    p["d"][sel] = np.inf
+    p["dT"][:2] = np.inf
+    pm = dict(p, row_mask=p["row_mask"] & ~sel, maskT=p["maskT"].copy())
+    pm["maskT"][:2] = False
+    pm["d"] = np.where(sel, 1.0, p["d"])
+    pm["dT"] = np.where(np.isinf(p["dT"]), 1.0, p["dT"])
+    s, sm = solve1(to_problem(p)), solve1(to_problem(pm))
+    assert ok(int(s.status)), describe(int(s.status))
+    assert np.abs(primal(s) - primal(sm)).max() <= 1e-10 * max(1.0, np.abs(primal(sm)).max())
+    p["d"][3, 0] = -np.inf
+    s = solve1(to_problem(p))
+    assert Status.NONFINITE_INPUT in Status(int(s.status)) and not ok(int(s.status))
+
+
+def test_no_stall_on_random_systems():
+    """Random 6-state instances (tests/qp_instances.py) that stalled at MAX_ITERATIONS with the dual
+    residual stuck at 1e-4..1e1 (the D cap scaled by the penalty w): solved, = Clarabel."""
+    import os
+    import sys
+
+    sys.path.insert(0, os.path.dirname(os.path.dirname(__file__)))
+    import qp_instances as G
+
+    rng = np.random.default_rng(0)
+    insts = [G.instance(rng, "feasible") for _ in range(8)]  # members 0 and 2 stalled before
+    probs = to_problem({k: np.stack([G.pad(p, n, nu)[k] for p, n, nu in insts]) for k in G.pad(*insts[0])})
+    s = jax.tree_util.tree_map(np.asarray, jax.jit(jax.vmap(lambda p: qp.solve(p, max_iter=100)))(probs))
+    n_checked = 0
+    for k, (p, n, nu) in enumerate(insts):
+        tr = G.truth(p, n, nu)
+        if tr["status"] != "solved":
+            continue
+        n_checked += 1
+        assert ok(int(s.status[k])), (k, describe(int(s.status[k])))
+        x, u, *_ = G.unpad({a: getattr(s, a)[k] for a in ("x", "u", "y", "z", "zT")}, n, nu)
+        assert np.abs(u - tr["u"]).max() <= 1e-6 * max(1.0, np.abs(tr["u"]).max())
+    assert n_checked >= 6
