@@ -35,9 +35,12 @@ float32 ~1e-6; see the MPC tests):
 - the row elimination never divides by the elastic slack t (:func:`_row_e`): on inactive rows
   t ~ mu / w, and the textbook form's ``r / t ~ w`` terms cancel to ulp(w), the size of z there;
 - the cost-to-go update is the Joseph form (:func:`_factor`), a sum of PSD terms in rounding;
-- D is capped at 1e8 (float64) or 1e5 (float32) times ``1 + max|q, r, w|`` by raising s
-  (:func:`_cap_D`), and the corrector's Newton solve takes one step of iterative refinement with
-  the same factorization, which recovers the accuracy the cap's conditioning (~1e12) costs.
+- D is capped row by row at 1e8 (float64) or 1e5 (float32) times ``max(h, z_i) / |C_i|^2``
+  (h = max|Q, R, q, r|) by raising s (:func:`_cap_D_rows`), and the corrector's Newton solve takes
+  one step of iterative refinement with the same factorization, which recovers the accuracy the
+  cap's conditioning costs.  (A cap scaled by the penalty w instead, 1e8 (1 + max|q, r, w|), let
+  the rounding of the Newton solves grow the dual residual from 1e-12 to 1e-1 once mu < 1e-9 and
+  stalled 18.5% of random 6-state instances: issue 14.)
 
 Gradients (``adjoint="implicit"``, the default) come from a ``jax.custom_vjp`` that
 differentiates the KKT conditions at the solution (OptNet style): the transposed KKT system has
@@ -46,9 +49,22 @@ the same structure, so the same row elimination and one Riccati solve give the a
 ``adjoint="unrolled"`` differentiates through a fixed number of frozen iterations instead
 (``lax.scan``), for tests.
 
-Status (``jaxguide.status.Status``): SOLVED or MAX_ITERATIONS; PRIMAL_INFEASIBLE when a hard
-row's slack exceeds ``infeas_tol``; TERMINAL_SOFTENED when a soft row's slack exceeds
-``soft_tol``; NONFINITE_INPUT when an input holds NaN/inf (then every output is zero).
+Input conventions: Q and R enter through their symmetric parts ``(M + M')/2`` (an asymmetric
+matrix defines the same quadratic form; the residuals used to take ``Q x`` as given and solved
+another problem); ``+inf`` in ``d``/``dT`` means "no bound" (the row is masked); masks and
+``hard`` are bool.  Convexity means: every ``G_j = R_j + B_j' P_{j+1} B_j`` of the barrier-free
+Riccati recursion is positive definite (the reduced Hessian on the dynamics' null space; Q may be
+indefinite), checked once per solve (NONCONVEX otherwise).
+
+Status (``jaxguide.status``; test a result with ``ok(sol.status)``: SOLVED and no failure bit):
+failures are MAX_ITERATIONS, PRIMAL_INFEASIBLE (converged, and a hard row's slack above
+``infeas_tol + 10 tol (1 + max|x0, c, d|)`` even after raising the hard rows' w x100 twice),
+NONCONVEX, BREAKDOWN (a clamped Cholesky pivot or a non-finite step), NONFINITE_INPUT and
+INVALID_INPUT (w <= 0 on an unmasked row, or a traced infeas_tol/soft_tol not > 0; every output is
+zero); advisories are TERMINAL_SOFTENED (a soft row's slack above ``soft_tol``),
+PENALTY_SATURATED (feasible only with the raised w) and WARM_START_REJECTED (a non-finite warm
+start replaced by the cold start).  ``objective`` is the posed objective (quadratic + linear + the
+soft rows' ``w t``); ``hard_penalty`` is the hard rows' elastic term.
 """
 
 from __future__ import annotations
@@ -662,19 +678,19 @@ def kkt_residual(prob, it):
 
 
 @partial(jax.custom_vjp, nondiff_argnums=(0,))
-def _solve_implicit(cfg, prob, it0, ok):
-    return _run_while(prob, cfg, it0, ok)
+def _at_solution(cfg, prob, it):
+    """The identity on the (already computed) solution ``it`` of ``prob``; its VJP is the implicit
+    one (the iterations run before, without gradients, and the escalation may re-solve)."""
+    return it
 
 
-def _solve_implicit_fwd(cfg, prob, it0, ok):
-    out = _run_while(prob, cfg, it0, ok)
-    return out, (prob, out[0])
+def _at_solution_fwd(cfg, prob, it):
+    return it, (prob, it)
 
 
 @_full_precision
-def _solve_implicit_bwd(cfg, resid, cts):
+def _at_solution_bwd(cfg, resid, bar):
     prob, it = resid
-    bar = cts[0]  # cotangent of the iterate; those of k, conv, brk are float0
     ms, mT = prob.row_mask, prob.maskT
     # D ~ z^2 / mu reaches 1e18 on active rows at mu ~ 1e-12, which wipes out the Riccati
     # products in float64 (and D C lambda_x multiplies huge by tiny); capping it is a
@@ -716,10 +732,10 @@ def _solve_implicit_bwd(cfg, resid, cts):
         hardT=jnp.zeros_like(prob.hardT),
     )
     gprob = dataclasses.replace(gprob, **zero_masks)
-    return gprob, jax.tree_util.tree_map(jnp.zeros_like, it), None
+    return gprob, jax.tree_util.tree_map(jnp.zeros_like, it)
 
 
-_solve_implicit.defvjp(_solve_implicit_fwd, _solve_implicit_bwd)
+_at_solution.defvjp(_at_solution_fwd, _at_solution_bwd)
 
 
 # --------------------------------------------------------------------------------------------
@@ -854,7 +870,7 @@ def _with_hard_penalty(prob, factor):
 
 
 def _escalate(prob, cfg, it, k, conv, brk, ok, thr, warm_floor):
-    """Re-solve (cold) with the hard rows' penalty raised while converged and a hard slack > thr.
+    """Re-solve (warm) with the hard rows' penalty raised while converged and a hard slack > thr.
 
     A ``while_loop``: no work unless some member needs it (under ``vmap`` the members that do not
     are frozen).  When no raise makes the hard rows feasible, the solve with the posed w is kept
@@ -870,7 +886,10 @@ def _escalate(prob, cfg, it, k, conv, brk, ok, thr, warm_floor):
         r, it, k, conv, brk, fac = st
         fac = fac * _ESCALATE_FACTOR
         p = _with_hard_penalty(prob, fac)
-        it, k2, conv, brk2 = _run_while(p, cfg, _initial_iterate(p, None, warm_floor), ok)
+        # warm from the elastic solution (its slacks and duals): ~half the iterations of a cold start
+        ms, mT = p.row_mask, p.maskT
+        warm = _WarmView(it.x, it.u, ms * it.rs.t, mT * it.rT.t, ms * it.rs.z, mT * it.rT.z, it.y)
+        it, k2, conv, brk2 = _run_while(p, cfg, _initial_iterate(p, warm, warm_floor), ok)
         return r + 1, it, k + k2, conv, brk | brk2, fac
 
     init = (jnp.int32(0), it, k, conv, brk, one)
@@ -1040,8 +1059,8 @@ def solve(
         it, k, conv, brk = _run_while(probs_ng, cfg, it0, ok)
         it, k, conv, brk, fac = _escalate(probs_ng, cfg, it, k, conv, brk, ok, thr, warm_floor)
         probs = _with_hard_penalty(probs, fac)
-        # the differentiable pass starts at the solution: no iterations, the VJP at it
-        it, _, _, _ = _solve_implicit(cfg, probs, lax.stop_gradient(it), ok & conv)
+        # the differentiable identity at the solution: the implicit VJP there
+        it = _at_solution(cfg, probs, lax.stop_gradient(it))
     else:
         it, k, conv, brk = _run_scan(probs, cfg, it0, ok)
         ite, ke, conve, brke, fac = _escalate(probs_ng, cfg, lax.stop_gradient(it), k, conv, brk, ok, thr, warm_floor)
