@@ -35,8 +35,9 @@ float32 ~1e-6; see the MPC tests):
 - the row elimination never divides by the elastic slack t (:func:`_row_e`): on inactive rows
   t ~ mu / w, and the textbook form's ``r / t ~ w`` terms cancel to ulp(w), the size of z there;
 - the cost-to-go update is the Joseph form (:func:`_factor`), a sum of PSD terms in rounding;
-- D is capped row by row at 1e8 (float64) or 1e5 (float32) times ``max(h, z_i) / |C_i|^2``
-  (h = max|Q, R, q, r|) by raising s (:func:`_cap_D_rows`), and the corrector's Newton solve takes
+- D is capped row by row at 1e8 (float64) or 1e5 (float32) times
+  ``max(h, z_i |C_i| / xs) / |C_i|^2`` (h = max|Q, R|, xs = 1 + max|x0, c|) by raising s
+  (:func:`_cap_D_rows`), and the corrector's Newton solve takes
   one step of iterative refinement with the same factorization, which recovers the accuracy the
   cap's conditioning costs.  (A cap scaled by the penalty w instead, 1e8 (1 + max|q, r, w|), let
   the rounding of the Newton solves grow the dual residual from 1e-12 to 1e-1 once mu < 1e-9 and
@@ -554,22 +555,25 @@ def _cap_scale(prob):
 
 
 def _cap_D_rows(prob, it, dmax):
-    """Raise s so that ``D_i <= dmax max(h, z_i) / |C_i|^2`` on every row, h = max|Q, R, q, r|.
+    """Raise s so that ``D_i <= dmax max(h, z_i |C_i| / xs) / |C_i|^2`` on every row, with
+    h = max|Q, R| and xs = 1 + max|x0, c|.
 
     The cap bounds each row's term ``D_i C_i' C_i`` in ``Q + C' D C`` relative to the Hessian's
-    scale, and grows with the row's own multiplier z_i (active rows of softened terminals need
-    ~w there).  The former cap ``dmax (1 + max|q, r, w|)`` scaled every row by the penalty w
+    scale (units: both terms are cost / x^2), and grows with the row's own multiplier z_i (active
+    rows of softened terminals need ~w there).  The former cap ``dmax (1 + max|q, r, w|)`` scaled every row by the penalty w
     (1e3..1e5) whatever its multiplier: D ~ 1e13 on rows with z ~ 1 lost the dual residual to
     rounding (it grew from 1e-12 to 1e-1 once mu < 1e-9), the cause of the stalls of issue 14.
     """
-    sc = _amax(prob.Q, prob.R, prob.q, prob.r)
-    sc = jnp.where(sc > 0, sc, 1.0)
+    h = _amax(prob.Q, prob.R)
+    h = jnp.where(h > 0, h, 1.0)
+    xs = 1.0 + _amax(prob.x0, prob.c)
     c2 = jnp.sum(prob.C * prob.C, -1)
     cT2 = jnp.sum(prob.CT * prob.CT, -1)
 
     def cap(rw, c2):
         tiny = jnp.finfo(rw.v.dtype).tiny
-        dm = dmax * jnp.maximum(sc, rw.z) / jnp.maximum(c2, tiny)
+        cn = jnp.sqrt(c2)
+        dm = dmax * jnp.maximum(h, rw.z * cn / xs) / jnp.maximum(c2, tiny)
         s = jnp.maximum(rw.s, rw.z / dm - rw.t * rw.z / jnp.maximum(rw.v, tiny))
         return rw._replace(s=s)
 
