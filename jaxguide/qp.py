@@ -560,8 +560,8 @@ def _cap_D_rows(prob, it, dmax):
 
     The cap bounds each row's term ``D_i C_i' C_i`` in ``Q + C' D C`` relative to the Hessian's
     scale (units: both terms are cost / x^2), and grows with the row's own multiplier z_i (active
-    rows of softened terminals need ~w there).  The former cap ``dmax (1 + max|q, r, w|)`` scaled every row by the penalty w
-    (1e3..1e5) whatever its multiplier: D ~ 1e13 on rows with z ~ 1 lost the dual residual to
+    rows of softened terminals need ~w there).  The former cap ``dmax (1 + max|q, r, w|)`` scaled
+    every row by the penalty w (1e3..1e5) whatever its multiplier: D ~ 1e13 on rows with z ~ 1 lost the dual residual to
     rounding (it grew from 1e-12 to 1e-1 once mu < 1e-9), the cause of the stalls of issue 14.
     """
     h = _amax(prob.Q, prob.R)
