@@ -149,24 +149,47 @@ def test_fuzz_float32():
     assert not failures
 
 
+W_GRAD = np.random.default_rng(3).standard_normal((G.NMAX + 1, G.NX))
+
+
+def _loss(pr):
+    s = qp.solve(pr, max_iter=MAX_ITER)
+    return jnp.sum(W_GRAD * s.x) + jnp.sum(s.u), s.status
+
+
+_GRAD = jax.jit(jax.vmap(jax.grad(_loss, has_aux=True, allow_int=True)))
+
+
+def grad_fuzz(seed, n, batch):
+    """(statuses Counter, members with a NaN/inf gradient and no failure bit, Counter of the categories
+    with one)."""
+    rng = np.random.default_rng(seed)
+    stats, bad, nonfinite = collections.Counter(), [], collections.Counter()
+    for start in range(0, n, batch):
+        insts = generate(rng, min(batch, n - start))
+        g, st = _GRAD(stack([G.pad(p, N, nu) for _, p, N, nu in insts], jnp.float64))
+        leaves = [np.asarray(a) for a in jax.tree_util.tree_leaves(g) if a.dtype.kind == "f"]
+        for i in range(len(insts)):
+            s = int(st[i])
+            stats[(insts[i][0], "ok" if ok(s) else "not ok")] += 1
+            if not all(np.all(np.isfinite(a[i])) for a in leaves):
+                nonfinite[insts[i][0]] += 1
+                if not s & FAIL:
+                    bad.append((insts[i][0], describe(s)))
+    return stats, bad, nonfinite
+
+
 def test_fuzz_gradients():
-    """No NaN/inf gradient without a failure bit (implicit VJP, mixed categories)."""
-    rng = np.random.default_rng(2)
-    insts = generate(rng, 12)  # one per category
-    probs = stack([G.pad(p, N, nu) for _, p, N, nu in insts], jnp.float64)
-    W = np.random.default_rng(3).standard_normal((G.NMAX + 1, G.NX))
+    """No NaN/inf gradient without a failure bit (implicit VJP, one instance per category)."""
+    stats, bad, nonfinite = grad_fuzz(2, 12, 12)
+    print("\ngradient fuzz:", sorted(stats.items()), "non-finite gradients:", dict(nonfinite))
+    assert not bad, bad
 
-    def loss(pr):
-        s = qp.solve(pr, max_iter=MAX_ITER)
-        return jnp.sum(W * s.x) + jnp.sum(s.u), s.status
 
-    g, st = jax.jit(jax.vmap(jax.grad(loss, has_aux=True, allow_int=True)))(probs)
-    bad = []
-    for i in range(len(insts)):
-        fin = all(np.all(np.isfinite(np.asarray(a[i]))) for a in jax.tree_util.tree_leaves(g) if a.dtype.kind == "f")
-        if not fin and not int(st[i]) & FAIL:
-            bad.append((insts[i][0], describe(int(st[i]))))
-    print("\ngradient fuzz statuses:", collections.Counter(describe(int(s)) for s in np.asarray(st)))
+@pytest.mark.slow
+def test_fuzz_gradients_many():
+    stats, bad, nonfinite = grad_fuzz(300, 240, 48)
+    print("\ngradient fuzz (240):", sorted(stats.items()), "non-finite gradients:", dict(nonfinite))
     assert not bad, bad
 
 
