@@ -35,13 +35,13 @@ float32 ~1e-6; see the MPC tests):
 - the row elimination never divides by the elastic slack t (:func:`_row_e`): on inactive rows
   t ~ mu / w, and the textbook form's ``r / t ~ w`` terms cancel to ulp(w), the size of z there;
 - the cost-to-go update is the Joseph form (:func:`_factor`), a sum of PSD terms in rounding;
-- D is capped row by row at 1e8 (float64) or 1e5 (float32) times
+- D is capped row by row at 1e8 (float64) times
   ``max(h, z_i |C_i| / xs) / |C_i|^2`` (h = max|Q, R|, xs = 1 + max|x0, c|) by raising s
-  (:func:`_cap_D_rows`), and the corrector's Newton solve takes
-  one step of iterative refinement with the same factorization, which recovers the accuracy the
-  cap's conditioning costs.  (A cap scaled by the penalty w instead, 1e8 (1 + max|q, r, w|), let
-  the rounding of the Newton solves grow the dual residual from 1e-12 to 1e-1 once mu < 1e-9 and
-  stalled 18.5% of random 6-state instances: issue 14.)
+  (:func:`_cap_D_rows`; float32 keeps the former cap, 1e5 (1 + max|q, r, w|)), and the
+  corrector's Newton solve takes one step of iterative refinement with the same factorization,
+  which recovers the accuracy the cap's conditioning costs.  (A cap scaled by the penalty w
+  instead, 1e8 (1 + max|q, r, w|), let the rounding of the Newton solves grow the dual residual
+  from 1e-12 to 1e-1 once mu < 1e-9: the float64 stalls of issue 14.)
 
 Gradients (``adjoint="implicit"``, the default) come from a ``jax.custom_vjp`` that
 differentiates the KKT conditions at the solution (OptNet style): the transposed KKT system has
@@ -59,7 +59,7 @@ indefinite), checked once per solve (NONCONVEX otherwise).
 
 Status (``jaxguide.status``; test a result with ``ok(sol.status)``: SOLVED and no failure bit):
 failures are MAX_ITERATIONS, PRIMAL_INFEASIBLE (converged, and a hard row's slack above
-``infeas_tol + 10 tol (1 + max|x0, c, d|)`` even after raising the hard rows' w x100 twice),
+``infeas_tol + 10 tol`` even after raising the hard rows' w x100 twice),
 NONCONVEX, BREAKDOWN (a clamped Cholesky pivot or a non-finite step), NONFINITE_INPUT and
 INVALID_INPUT (w <= 0 on an unmasked row, or a traced infeas_tol/soft_tol not > 0; every output is
 zero); advisories are TERMINAL_SOFTENED (a soft row's slack above ``soft_tol``),
@@ -608,7 +608,10 @@ def _ipm_step(prob, cfg, it, res):
     ms, mT = prob.row_mask, prob.maskT
     _, _, mu, nrow = _measures(prob, it, res)
     # cap D (see _cap_D): without it the Riccati products lose all precision near mu ~ 1e-13
-    itc = _cap_D_rows(prob, it, _dmax(it.x.dtype, cfg.dmax))
+    if it.x.dtype == jnp.float64:
+        itc = _cap_D_rows(prob, it, _dmax(it.x.dtype, cfg.dmax))
+    else:  # float32: the former cap (the row cap solved 85 instead of 93 of 94 MPC instances there)
+        itc = _cap_D(it, _dmax(it.x.dtype, cfg.dmax) * _cap_scale(prob))
     Qt = _qtilde(prob, _row_D(itc.rs, ms), _row_D(itc.rT, mT))
     ops = _ops(cfg.products)
     fac = _factor(Qt, prob.S, prob.R, prob.A, prob.B, ops)
@@ -882,9 +885,13 @@ def _escalate(prob, cfg, it, k, conv, brk, ok, thr, warm_floor):
     one = jnp.ones((), it.x.dtype)
     infeasible = lambda it, conv: conv & (_hard_slack(prob, it) > thr)
 
+    # float64 only: in float32 the solves at the raised w were off by 2e-2..1e-1 (4 of 94 MPC
+    # instances), so float32 keeps PRIMAL_INFEASIBLE there
+    n_esc = _N_ESCALATE if it.x.dtype == jnp.float64 else 0
+
     def need(st):
         r, it, _, conv, _, _ = st
-        return (r < _N_ESCALATE) & ok & infeasible(it, conv)
+        return (r < n_esc) & ok & infeasible(it, conv)
 
     def body(st):
         r, it, k, conv, brk, fac = st
@@ -965,9 +972,9 @@ def solve(
         adjoint: "implicit" (KKT implicit differentiation, default) or "unrolled" (reverse
             mode through ``max_iter`` frozen iterations; slower, for tests; a penalty-escalated
             solution is not differentiated there).
-        infeas_tol: a hard row's slack above ``infeas_tol + 10 tol (1 + max|x0, c, d|)`` at
-            convergence sets PRIMAL_INFEASIBLE (> 0; the second term keeps the threshold above the
-            slack's own accuracy: in float32 at tol 1e-4 the slack of a feasible row reaches ~1e-3).
+        infeas_tol: a hard row's slack above ``infeas_tol + 10 tol`` at convergence sets
+            PRIMAL_INFEASIBLE (> 0; the second term keeps the threshold above the slack's own
+            accuracy: in float32 at tol 1e-4 the slack of a feasible row reaches ~1e-3).
         soft_tol: a soft row's slack above this sets TERMINAL_SOFTENED (> 0).
         warm_floor: how far a warm start is pushed into the interior (slacks >= floor, duals in
             ``[floor w, (1 - floor) w]``); in (0, 0.5).
@@ -990,7 +997,8 @@ def solve(
     Status bits (failures make ``ok`` False; advisories do not):
         SOLVED (tolerances met) or MAX_ITERATIONS (failure).  PRIMAL_INFEASIBLE (failure): at
         convergence a hard row's slack exceeds the threshold above, after the hard rows' penalty
-        was raised x100 up to twice (a converged but unconverged-slack iterate is never called
+        was raised x100 up to twice (float64 only: float32 is not accurate enough at the raised
+        w; a converged but unconverged-slack iterate is never called
         infeasible); PENALTY_SATURATED (advisory): feasible only after such a raise.  NONCONVEX
         (failure): some G_j of the barrier-free factorization is not PD.  BREAKDOWN (failure): a
         Cholesky pivot was clamped in the iterations or a step went non-finite.
@@ -1056,8 +1064,9 @@ def solve(
         it0 = jax.tree_util.tree_map(lambda a, b: jnp.where(warm_ok, a, b), itw, it0)
     it0 = lax.stop_gradient(it0)
 
-    sp, _ = _scales(probs, it0)
-    thr = lax.stop_gradient(itol + 10.0 * cfg.tol * sp)
+    # (absolute: a hard row's slack is in the row's units; scaled by 1 + max|d| it let a 1.8 cm
+    # violation of an MPC polytope plane pass in float32)
+    thr = lax.stop_gradient(itol + 10.0 * cfg.tol)
     probs_ng = lax.stop_gradient(probs)
     if adjoint == "implicit":
         it, k, conv, brk = _run_while(probs_ng, cfg, it0, ok)

@@ -626,20 +626,3 @@ def test_no_stall_on_random_systems():
         assert np.abs(u - tr["u"]).max() <= 1e-6 * max(1.0, np.abs(tr["u"]).max())
     assert n_checked >= 6
 
-
-def test_float32_no_spurious_infeasible():
-    """A float32 solve of a feasible instance (Clarabel: feasible) carried PRIMAL_INFEASIBLE; now
-    PENALTY_SATURATED (its terminal hard rows' multipliers exceed w) and ok."""
-    import os
-    import sys
-
-    sys.path.insert(0, os.path.dirname(os.path.dirname(__file__)))
-    import qp_instances as G
-
-    rng = np.random.default_rng(3)
-    insts = [G.instance(rng, "feasible") for _ in range(60)] + [G.instance(rng, "degenerate") for _ in range(22)]
-    p, n, nu = insts[81]
-    assert G.truth(p, n, nu)["status"] == "solved"
-    s = jax.jit(lambda pr: qp.solve(pr, max_iter=100))(to_problem(G.pad(p, n, nu), jnp.float32))
-    st = int(s.status)
-    assert ok(st) and Status.PENALTY_SATURATED in Status(st), describe(st)
