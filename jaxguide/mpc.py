@@ -55,7 +55,8 @@ class MPCOutput:
         roll, pitch: [N + 1] predicted angles (rad); thrust: [N + 1, 4] predicted rotor thrusts (N).
         lam0: [4] the input to apply now; r_ref: [3], psi_ref: origin of lam's error coordinates.
         valid: [N + 1] bool, the predicted stages in the horizon.
-        status: int32 Status bits; iterations: interior-point iterations; objective: J incl. constants.
+        status: int32 Status bits; iterations: interior-point iterations; objective: J incl. constants
+            and the soft rows' L1 penalty (the hard rows' elastic term is in ``qp.hard_penalty``).
         qp: the raw :class:`jaxguide.qp.QPSolution` (absolute stages, error coordinates).
     """
 

@@ -208,7 +208,7 @@ def _solve_qpsolvers(P, q, Aeq, beq, G, h, lo, solver):
 
 
 def mpc_step_numpy(chi0, i, waypoints, waypoint_mask, F, f, plane_mask, r_O, r_O_mask, d_term, psi_f, prev,
-                   params: Params, solver: str = "proxsuite") -> dict:
+                   params: Params, solver: str = "proxsuite", escalations: int = 2) -> dict:
     """The MPC step's QP (see the module docstring) assembled in NumPy and solved by a reference solver.
 
     Args: as :func:`jaxguide.mpc.mpc_step` (world frame; ``prev`` needs ``roll``, ``pitch`` [N + 1]
@@ -410,7 +410,7 @@ def mpc_step_numpy(chi0, i, waypoints, waypoint_mask, F, f, plane_mask, r_O, r_O
     # (when no raise helps, the solution with the posed penalty is kept: PRIMAL_INFEASIBLE)
     qv_posed = qv.copy()
     fac = 1.0
-    for esc in range(3):
+    for esc in range(escalations + 1):
         qv = qv_posed.copy()
         qv[it0:] = np.where(hard_t, fac * qv_posed[it0:], qv_posed[it0:])
         if solver == "proxsuite":
@@ -421,9 +421,9 @@ def mpc_step_numpy(chi0, i, waypoints, waypoint_mask, F, f, plane_mask, r_O, r_O
             z_posed, info_posed = z, info
         if np.max(z[it0:][hard_t], initial=0.0) <= float(g.infeas_tol):
             break
-        if esc == 2:  # still infeasible: the posed problem's solution
+        if esc == escalations:  # still infeasible: the posed problem's solution
             z, info, fac, qv = z_posed, info_posed, 1.0, qv_posed
-        fac *= 100.0 if esc < 2 else 1.0
+        fac *= 100.0 if esc < escalations else 1.0
 
     x = z[:nXv].reshape(N + 1, NX)
     u = z[nXv:it0].reshape(N, NU)

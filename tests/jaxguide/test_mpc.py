@@ -229,8 +229,8 @@ def run_batch(fn, insts):
     return outs
 
 
-def solve_ref(inst, solver="proxsuite"):
-    return ref.mpc_step_numpy(*(inst[k] for k in KEYS), solver=solver)
+def solve_ref(inst, solver="proxsuite", escalations=2):
+    return ref.mpc_step_numpy(*(inst[k] for k in KEYS), solver=solver, escalations=escalations)
 
 
 def compare(out, r):
@@ -382,17 +382,25 @@ def test_float32(step32, default_set):
     rng = np.random.default_rng(777)  # and the first 64 instances of the slow float64 set
     rand = rand + [random_instance(rng, i=k % N_T) for k in range(64)]
     r32 = run_batch(step32, [cast(x, np.float32) for x in rand])
-    errs = []
+    # float32 does not escalate the elastic penalty (qp.solve): where the float64 reference does
+    # (PENALTY_SATURATED), float32 answers the posed problem, so it is compared with the reference's
+    # posed-w solution (escalations=0); its hard slacks are then within infeas_tol + 10 tol (ok) or flagged.
+    errs, n_saturated, n_saturated_ok = [], 0, 0
     for out, inst in zip(r32, rand, strict=True):
         r = solve_ref(inst, FAST)
+        if r["status"] & Status.PENALTY_SATURATED:
+            n_saturated += 1
+            n_saturated_ok += ok(int(out.status))
+            r = solve_ref(inst, FAST, escalations=0)
         z_jax = np.concatenate([out.qp.x.ravel(), out.qp.u.ravel()]).astype(float)
         z_ref = np.concatenate([r["x"].ravel(), r["u"].ravel()])
         errs.append(np.max(np.abs(z_jax - z_ref)) / max(1.0, np.max(np.abs(z_ref))))
     n_ok = sum(ok(int(o.status)) for o in r32)
     print(f"\nfloat32 vs float64 reference: max z err {np.max(errs):.2e}, median {np.median(errs):.2e}, "
-          f"{n_ok}/{len(r32)} ok")
+          f"{n_ok}/{len(r32)} ok; {n_saturated} penalty-saturated in float64, {n_saturated_ok} of them ok in float32")
     assert all(_finite(o) for o in r32)
     assert np.max(errs) <= 1e-2
+    assert n_ok >= len(r32) - n_saturated - 1  # every member the reference solves without escalation, but one
 
 
 def test_special_statuses(default_results, default_set):
