@@ -1,6 +1,9 @@
 """Shared test setup: float64 everywhere, seeded generators."""
 
+import importlib.util
 import os
+import pathlib
+import sys
 
 os.environ.setdefault("JAX_ENABLE_X64", "1")
 os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=1")
@@ -10,6 +13,21 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
+
+
+def _register_helper(name):
+    """Make tests/<name>.py importable as ``name``: pytest's importlib mode puts no test folder on
+    sys.path, and putting tests/ there would shadow the packages ``sims`` and ``jaxguide`` by the
+    test folders of the same names."""
+    if name not in sys.modules:
+        spec = importlib.util.spec_from_file_location(name, pathlib.Path(__file__).parent / f"{name}.py")
+        mod = importlib.util.module_from_spec(spec)
+        sys.modules[name] = mod
+        spec.loader.exec_module(mod)
+
+
+for _name in ("planning_maps", "qp_instances"):  # shared instance generators of the tests
+    _register_helper(_name)
 
 
 @pytest.fixture

@@ -10,13 +10,11 @@ raise); every invalid input must raise a ValueError subclass (PlanningError, Par
 message.  The default run stays well under 60 s; ``-m slow`` runs many more examples.
 """
 
-import importlib.util
 import math
 import re
-import sys
-from pathlib import Path as FsPath
 
 import numpy as np
+import planning_maps as maps  # registered by tests/conftest.py
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -39,20 +37,6 @@ from jaxguide.planning import (
 from jaxguide.planning import _reference as ref
 from jaxguide.status import Status, has, ok
 from jaxguide.voxels import make_map
-
-
-def _tests_module(name):
-    """Import tests/<name>.py by path (pytest's importlib mode puts no test folder on sys.path, and
-    putting tests/ there would shadow the packages ``sims`` and ``jaxguide`` by its test folders)."""
-    if name not in sys.modules:
-        spec = importlib.util.spec_from_file_location(name, FsPath(__file__).resolve().parents[0] / f"{name}.py")
-        mod = importlib.util.module_from_spec(spec)
-        sys.modules[name] = mod
-        spec.loader.exec_module(mod)
-    return sys.modules[name]
-
-
-maps = _tests_module("planning_maps")
 
 PRESETS = maps.PRESETS
 RTOL = 1e-12

@@ -14,16 +14,13 @@ from __future__ import annotations
 import collections
 import json
 import os
-import sys
 import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-
-sys.path.insert(0, os.path.dirname(__file__))
-import qp_instances as G  # noqa: E402
+import qp_instances as G  # registered by tests/conftest.py
 
 from jaxguide import qp  # noqa: E402
 from jaxguide.status import FAILURE, Status, describe, ok  # noqa: E402

@@ -1,13 +1,11 @@
 """Tactical planners: kappa (3.5), A*, LPA*, D* Lite against scipy's Dijkstra and a heapq reference."""
 
-import importlib.util
 import math
-import sys
-from pathlib import Path as FsPath
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+import planning_maps as maps  # registered by tests/conftest.py
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -33,20 +31,6 @@ from jaxguide.planning import (
 from jaxguide.planning import _reference as ref
 from jaxguide.planning.graph import neighbour_offsets
 from jaxguide.status import Status, has, ok
-
-
-def _tests_module(name):
-    """Import tests/<name>.py by path (pytest's importlib mode puts no test folder on sys.path, and
-    putting tests/ there would shadow the packages ``sims`` and ``jaxguide`` by its test folders)."""
-    if name not in sys.modules:
-        spec = importlib.util.spec_from_file_location(name, FsPath(__file__).resolve().parents[1] / f"{name}.py")
-        mod = importlib.util.module_from_spec(spec)
-        sys.modules[name] = mod
-        spec.loader.exec_module(mod)
-    return sys.modules[name]
-
-
-maps = _tests_module("planning_maps")
 
 PRESETS = {"tactical": jaxguide.TACTICAL, "reckless": jaxguide.RECKLESS}
 SHAPE = (12, 9, 7)  # one small shape for the numba kernels' random-map tests

@@ -605,11 +605,7 @@ def test_inf_bound_is_no_bound(batch, solve1):
 def test_no_stall_on_random_systems():
     """Random 6-state instances (tests/qp_instances.py) that stalled at MAX_ITERATIONS with the dual
     residual stuck at 1e-4..1e1 (the D cap scaled by the penalty w): solved, = Clarabel."""
-    import os
-    import sys
-
-    sys.path.insert(0, os.path.dirname(os.path.dirname(__file__)))
-    import qp_instances as G
+    import qp_instances as G  # registered by tests/conftest.py
 
     rng = np.random.default_rng(0)
     insts = [G.instance(rng, "feasible") for _ in range(8)]  # members 0 and 2 stalled before
