@@ -943,6 +943,7 @@ def solve(
     max_iter: int = 50,
     tol: float | None = None,
     warm: Any = None,
+    warm_valid: Any = True,
     adjoint: str = "implicit",
     infeas_tol: Any = 1e-4,
     soft_tol: Any = 1e-3,
@@ -969,6 +970,8 @@ def solve(
             ``[N+1, nx]`` and ``u`` ``[N, nu]`` (primal start); None = cold start (rollout of
             u = 0).  Not differentiated.  A non-finite warm start is replaced by the cold start
             (WARM_START_REJECTED).
+        warm_valid: bool (may be traced): False = ignore ``warm`` and start cold, with no advisory bit
+            (one compiled program for callers whose first step has no warm start, e.g. the MPC).
         adjoint: "implicit" (KKT implicit differentiation, default) or "unrolled" (reverse
             mode through ``max_iter`` frozen iterations; slower, for tests; a penalty-escalated
             solution is not differentiated there).
@@ -1051,17 +1054,19 @@ def solve(
              & (itol > 0) & (stol > 0))  # fmt: skip
     ok = finite & valid
     warm_ok = jnp.asarray(True)
+    use_warm = jnp.asarray(True)
     if warm is not None:
         warm = jax.tree_util.tree_map(lambda a: lax.stop_gradient(fl(a)), _WarmView.of(warm))
-        warm_ok = _all_finite(warm)
+        warm_ok = _all_finite(warm) | ~jnp.asarray(warm_valid, bool)
+        use_warm = warm_ok & jnp.asarray(warm_valid, bool)
     safe = _safe_problem(probf)
     # double where: non-finite inputs never reach the numerics (nor their gradients)
     probs = jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), probf, safe)
     it0 = _initial_iterate(probs, None, warm_floor)
     if warm is not None:
-        warm = jax.tree_util.tree_map(lambda a: jnp.where(warm_ok, a, jnp.zeros_like(a)), warm)
+        warm = jax.tree_util.tree_map(lambda a: jnp.where(use_warm, a, jnp.zeros_like(a)), warm)
         itw = _initial_iterate(probs, warm, warm_floor)
-        it0 = jax.tree_util.tree_map(lambda a, b: jnp.where(warm_ok, a, b), itw, it0)
+        it0 = jax.tree_util.tree_map(lambda a, b: jnp.where(use_warm, a, b), itw, it0)
     it0 = lax.stop_gradient(it0)
 
     # (absolute: a hard row's slack is in the row's units; scaled by 1 + max|d| it let a 1.8 cm

@@ -1,6 +1,6 @@
-"""jaxguide.mpc.mpc_step against the NumPy reference MPC (jaxguide.reference.mpc_numpy).
+"""jaxguide.MPC (its step) against the NumPy reference MPC (jaxguide.reference.mpc_numpy).
 
-One jitted, vmapped mpc_step per dtype (session scope, batch B, N = 40); every default-run batch has
+One jitted, vmapped MPC step per dtype (session scope, batch B, N = 40); every default-run batch has
 the same shapes, so each compiles once.  The reference is solved in a loop: by Clarabel (through
 qpsolvers) in the default run, where proxsuite's sparse solver takes ~8-15 s per instance on the shared
 2-core machine, and by proxsuite (called directly, the brief's settings) on one default instance (also
@@ -24,6 +24,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from jaxguide import mpc
+from jaxguide.corridors import Polytope
 from jaxguide.linearization import discretize
 from jaxguide.params import TACTICAL, Params, validate
 from jaxguide.reference import mpc_numpy as ref
@@ -73,9 +74,35 @@ def _as_float(p: Params, dtype=np.float64) -> Params:
                                   p)
 
 
+_INIT = jax.tree_util.tree_map(np.asarray, mpc.MPC().init(P0, n_planes=N_P))  # hover, no warm start
+
+
 def prev_of(roll, pitch, thrust):
-    h = mpc.hover_prev(P0)
-    return dataclasses.replace(h, roll=np.asarray(roll), pitch=np.asarray(pitch), thrust=np.asarray(thrust))
+    """An MPCState with the given previous predictions (barrier weights) and no warm start."""
+    return dataclasses.replace(_INIT, roll=np.asarray(roll), pitch=np.asarray(pitch), thrust=np.asarray(thrust))
+
+
+def reference(inst):
+    return mpc.MPCReference(inst["i"], inst["waypoints"], inst["waypoint_mask"], inst["r_O"], inst["r_O_mask"],
+                            inst["d_term"], inst["psi_f"])
+
+
+def polytope(inst):
+    return Polytope(inst["F"], inst["f"], inst["plane_mask"], np.int32(0))
+
+
+def step_args(inst):
+    """The five arguments of MPC.step: (state, chi0, reference, polytope, params)."""
+    return inst["prev"], inst["chi0"], reference(inst), polytope(inst), inst["params"]
+
+
+def mpc_step(inst, **settings):
+    """One step (cold: the instance's state has no warm start); returns the MPCOutput."""
+    return mpc.MPC(**settings).step(*step_args(inst))[0]
+
+
+def check(inst):
+    mpc.check_inputs(inst["chi0"], reference(inst), polytope(inst), inst["params"])
 
 
 def hover():
@@ -203,7 +230,7 @@ def cast(inst, dtype):
 
 def _step(inst, *, tol, counter):
     TRACES[counter] += 1  # a Python side effect: runs once per trace
-    return mpc.mpc_step(*(inst[k] for k in KEYS), max_iter=MAX_ITER, tol=tol)
+    return mpc_step(inst, max_iter=MAX_ITER, tol=tol)
 
 
 @pytest.fixture(scope="session")
@@ -510,7 +537,7 @@ def _loss(theta, inst, c):
     TRACES["grad"] += 1
     p = inst["params"].replace(mu13=theta["mu13"], mu14=theta["mu14"], R_r=theta["R_r"])
     args = dict(inst, params=p, waypoints=theta["waypoints"], f=theta["f"])
-    out = mpc.mpc_step(*(args[k] for k in KEYS), max_iter=MAX_ITER, tol=TOL64)
+    out = mpc_step(args, max_iter=MAX_ITER, tol=TOL64)
     return jnp.sum(out.lam0 * c), out
 
 
@@ -615,11 +642,8 @@ def test_vmap_equals_loop(grad_fn, default_set, default_results):
 
 def test_check_inputs_raises():
     inst = random_instance(np.random.default_rng(5), i=3)
-    args = {k: inst[k] for k in KEYS if k != "prev"}
-
     def call(**kw):
-        a = dict(args, **kw)
-        mpc.check_inputs(*(a[k] for k in KEYS if k != "prev"))
+        check(dict(inst, **kw))
 
     call()  # valid
     with pytest.raises(mpc.MPCInputError, match="chi0"):
@@ -699,10 +723,10 @@ def test_mpc_step_raises_on_concrete_bad_inputs(default_set):
     for name, inst in variants:
         frag = next(v for k, v in expect.items() if k in name)
         with pytest.raises(mpc.MPCInputError, match=frag):
-            mpc.mpc_step(*(inst[k] for k in KEYS))
+            mpc_step(inst)
     # the same checks accept the valid edge cases (check_inputs only: no eager solve)
     for _, inst in _valid_edge_cases(base, default_set[1]["hold"]):
-        mpc.check_inputs(*(inst[k] for k in KEYS if k != "prev"))
+        check(inst)
 
 
 def test_invalid_inputs_inside_jit_give_hover(step64, default_set, default_results):
@@ -741,19 +765,20 @@ def test_mpc_step_traces_over_numpy_closure(default_set):
     one raises at trace time (each check runs where its arguments are concrete).  Tracing only here (no
     compile); the slow test below runs it."""
     inst = default_set[1]["base"]
-    args = [inst[k] for k in KEYS]
-    jax.make_jaxpr(lambda c: mpc.mpc_step(c, *args[1:], max_iter=MAX_ITER, tol=TOL64).lam0)(inst["chi0"])
-    jax.make_jaxpr(lambda: mpc.mpc_step(*args, max_iter=MAX_ITER, tol=TOL64).lam0)()
+    M = mpc.MPC(max_iter=MAX_ITER, tol=TOL64)
+    s0, _, ref_, poly, p = step_args(inst)
+    jax.make_jaxpr(lambda c: M.step(s0, c, ref_, poly, p)[0].lam0)(inst["chi0"])
+    jax.make_jaxpr(lambda: M.step(*step_args(inst))[0].lam0)()
     bad = dict(inst, i=np.int32(N_T))
     with pytest.raises(mpc.MPCInputError, match="i = "):
-        jax.make_jaxpr(lambda c: mpc.mpc_step(c, *(bad[k] for k in KEYS[1:])).lam0)(inst["chi0"])
+        jax.make_jaxpr(lambda c: M.step(s0, c, reference(bad), poly, p)[0].lam0)(inst["chi0"])
 
 
 @pytest.mark.slow  # its own (unbatched) compilation
 def test_mpc_step_jit_over_numpy_closure_runs(default_set, default_results):
     inst = default_set[1]["base"]
-    args = [inst[k] for k in KEYS]
-    out = jax.jit(lambda c: mpc.mpc_step(c, *args[1:], max_iter=MAX_ITER, tol=TOL64))(inst["chi0"])
+    s0, _, ref_, poly, p = step_args(inst)
+    out = jax.jit(lambda c: mpc.MPC(max_iter=MAX_ITER, tol=TOL64).step(s0, c, ref_, poly, p)[0])(inst["chi0"])
     ref_o = default_results[1]["base"]
     assert int(out.status) == int(ref_o.status)
     assert np.max(np.abs(np.asarray(out.lam) - ref_o.lam)) <= 1e-10 * max(1.0, np.max(np.abs(ref_o.lam)))
@@ -780,9 +805,10 @@ def test_traced_predicate_agrees_with_check_inputs(i, mask, ties, az, dT, m):
     c = _BASE["chi0"].copy()
     c[8] = az
     inst.update(waypoints=wp, chi0=c, params=_BASE["params"].replace(dT=np.float64(dT), m=np.float64(m)))
-    bad = {k: bool(v) for k, v in mpc.invalid_inputs(c, jnp.int32(i), wp, np.array(mask), inst["params"]).items()}
+    ref_ = dataclasses.replace(reference(inst), i=jnp.int32(i))
+    bad = {k: bool(v) for k, v in mpc.invalid_inputs(c, ref_, inst["params"]).items()}
     try:
-        mpc.check_inputs(*(inst[k] for k in KEYS if k != "prev"))
+        check(inst)
         raised = None
     except mpc.MPCInputError as e:
         raised = str(e)
