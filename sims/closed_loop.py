@@ -65,7 +65,7 @@ def _register(static=()):
     return deco
 
 
-@_register(static=("n_sub",))
+@_register(static=("n_sub", "mapped"))
 @dataclasses.dataclass(frozen=True)
 class LoopState:
     """The closed loop's state (one member; vmap adds a leading axis to every leaf).
@@ -90,6 +90,8 @@ class LoopState:
         goal_time: f first time (s) the goal criterion held (inf if never).
         thrust: f[4] the last rotor command applied (N, before clamping).
         n_sub: static physics steps per MPC step.
+        mapped: static; None for one member, else the names of the fields with a leading batch axis
+            (a batch from :meth:`ClosedLoop.reset` with x0 [B, 12]: the world and the trajectory are shared).
     """
 
     params: Any
@@ -116,6 +118,7 @@ class LoopState:
     goal_time: Any
     thrust: Any
     n_sub: int = 1
+    mapped: tuple | None = None
 
     @property
     def goal(self):
@@ -277,19 +280,28 @@ class ClosedLoop:
                 raise TypeError(f"controller must have init and step methods (jaxguide.control), got "
                                 f"{type(self.controller).__name__}")
 
-    def reset(self, params: Params, x0, traj, world=None, *, delta0=None, goal_hold: float = 2.0) -> LoopState:
+    def reset(self, params: Params, x0, traj, world=None, *, delta0=None, goal_hold: float = 2.0,
+              params_axis: int | None = 0) -> LoopState:
         """The loop state at time 0 (the API boundary: shapes and ranges raise here).
 
         Args:
-            params: :class:`jaxguide.Params` (concrete values are checked; traced ones under vmap are not).
-            x0: f[12] initial plant state (r, roll, pitch, yaw, v world, body rates), e.g. :func:`initial_state`.
+            params: :class:`jaxguide.Params` (concrete values are checked; traced ones are not).
+            x0: f[12] initial plant state (r, roll, pitch, yaw, v world, body rates), e.g. :func:`initial_state`;
+                or f[B, 12] for a batch of B members (then ``run`` vmaps over them).
             traj: a ``jaxguide.Trajectory`` (``waypoints`` f[L_max, 3], ``length``), a planner ``Path`` or an
-                array f[L, 3] (all rows valid).
-            world: the ``jaxguide.World`` (obstacle lookups and Bubble Bath), or None (box corridors only).
-            delta0: f[2] thrust state [u1, du1] (default [m g, 0]).
+                array f[L, 3] (all rows valid); shared by a batch.
+            world: the ``jaxguide.World`` (obstacle lookups and Bubble Bath), or None (box corridors only);
+                shared by a batch (not copied per member).
+            delta0: f[2] (f[B, 2] for a batch) thrust state [u1, du1] (default [m g, 0]).
             goal_hold: seconds to hold the goal before done, > 0 (inf: never done on the goal).
+            params_axis: for a batch, 0 when every leaf of ``params`` has a leading axis B (a parameter
+                sweep: stack presets with ``jax.tree_util.tree_map``), None when they are shared.
         """
-        check(params, None, "ClosedLoop.reset")
+        if np.ndim(x0) == 2 and params_axis == 0:  # a sweep: every member (concrete ones) is checked
+            for b in range(np.shape(x0)[0]):
+                check(jax.tree_util.tree_map(lambda a, b=b: a[b], params), None, f"ClosedLoop.reset (member {b})")
+        else:
+            check(params, None, "ClosedLoop.reset")
         if self.corridors == "bubble_bath" and world is None:
             raise ParameterError("corridors='bubble_bath' needs a world (jaxguide.World); pass world= or use "
                                  "ClosedLoop(..., corridors='box')")
@@ -297,10 +309,32 @@ class ClosedLoop:
             raise ParameterError(f"goal_hold = {goal_hold} must be > 0 s")
         check_x0(x0)
         waypoints, length = _check_waypoints(*_trajectory(traj))
+        n_sub = substeps(params, self.plant)
+        if np.ndim(x0) == 1:
+            return self._init(params, jnp.asarray(x0, waypoints.dtype), delta0, waypoints, length, world,
+                              goal_hold, n_sub, None)
+        if np.ndim(x0) != 2:
+            raise ParameterError(f"x0 must have shape [12] or [B, 12], got {np.shape(x0)}")
+        if params_axis not in (0, None):
+            raise ParameterError(f"params_axis must be 0 or None, got {params_axis!r}")
+        mapped = ("plant", "delta", "lam", "r_ref", "psi_ref", "psi_f", "ctrl", "s", "n_phys", "status", "done",
+                  "not_ok_run", "n_not_ok", "n_infeas", "n_clamped", "goal_time", "thrust")
+        mapped = mapped + (("params",) if params_axis == 0 else ())
+        d_axis = None if delta0 is None else 0
+
+        def one(p, x, d):
+            return self._init(p, x, d, waypoints, length, world, goal_hold, n_sub, mapped)
+
+        axes = _axes(jax.eval_shape(one, *(jax.tree_util.tree_map(lambda a: a[0], t) if ax == 0 else t
+                                           for t, ax in ((params, params_axis), (x0, 0), (delta0, d_axis)))),
+                     mapped)
+        return jax.vmap(one, in_axes=(params_axis, 0, d_axis), out_axes=axes)(
+            params, jnp.asarray(x0, waypoints.dtype), delta0)
+
+    def _init(self, params, x0, delta0, waypoints, length, world, goal_hold, n_sub, mapped) -> LoopState:
         dtype = waypoints.dtype
         g, v = params.guidance, params.vehicle
         n_p = g.n_az * g.n_el
-        x0 = jnp.asarray(x0, dtype)
         if delta0 is None:
             delta0 = jnp.stack([jnp.asarray(v.m * v.g, dtype), jnp.zeros((), dtype)])
         z = jnp.zeros((), dtype)
@@ -312,15 +346,16 @@ class ClosedLoop:
             ctrl=self.controller.init(params, n_planes=n_p, dtype=dtype),
             s=jnp.int32(0), n_phys=jnp.int32(0), status=jnp.int32(0), done=jnp.asarray(False),
             not_ok_run=jnp.int32(0), n_not_ok=jnp.int32(0), n_infeas=jnp.int32(0), n_clamped=jnp.int32(0),
-            goal_time=z + jnp.inf, thrust=jnp.full(4, 0.25, dtype) * (v.m * v.g),
-            n_sub=substeps(params, self.plant),
+            goal_time=z + jnp.inf, thrust=jnp.full(4, 0.25, dtype) * (v.m * v.g), n_sub=n_sub, mapped=mapped,
         )  # fmt: skip
 
     def run(self, state: LoopState, n: int):
         """Advance by n MPC steps (n n_sub physics steps): ``(state, Records)``, jit-compiled once per
         (controller, corridors, record_physics, n, shapes); vmap and grad through it."""
-        return _run(self.plant, state, int(n), controller=self.controller, corridors=self.corridors,
-                    record_physics=self.record_physics)
+        kw = dict(controller=self.controller, corridors=self.corridors, record_physics=self.record_physics)
+        if state.mapped is None:
+            return _run(self.plant, state, int(n), **kw)
+        return _run_batch(self.plant, state, int(n), **kw)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -438,6 +473,21 @@ def _mpc_step(plant: quad.Plant, controller, corridors: str, record_physics: boo
 def _run(plant, state: LoopState, n: int, *, controller, corridors: str, record_physics: bool):
     step = functools.partial(_mpc_step, plant, controller, corridors, record_physics)
     return jax.lax.scan(lambda c, _: step(c), state, None, length=n)
+
+
+def _axes(state: LoopState, mapped):
+    """vmap axes of a LoopState: 0 on the mapped fields, None (shared) on the others."""
+    return dataclasses.replace(state, **{f.name: (0 if f.name in mapped else None) for f in dataclasses.fields(state)
+                                         if f.name not in ("n_sub", "mapped")})
+
+
+@functools.partial(jax.jit, static_argnames=("n", "controller", "corridors", "record_physics"))
+def _run_batch(plant, state: LoopState, n: int, *, controller, corridors: str, record_physics: bool):
+    step = functools.partial(_mpc_step, plant, controller, corridors, record_physics)
+    axes = _axes(state, state.mapped)
+    rec_axes = 0
+    return jax.vmap(lambda c: jax.lax.scan(lambda cc, _: step(cc), c, None, length=n), in_axes=(axes,),
+                    out_axes=(axes, rec_axes))(state)
 
 
 __all__ = ["CORRIDORS", "GOAL_TOL_POS", "GOAL_TOL_VEL", "ClosedLoop", "LoopState", "Records", "check_x0",

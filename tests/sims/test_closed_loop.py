@@ -1,27 +1,38 @@
-"""Closed-loop rollouts: MPC-argument construction, hover, tracking, thrust limits, batching, divergence,
-gradients.  The built-in linear controller is used until jaxguide.mpc lands.
+"""The closed loop (sims.closed_loop): references, hover, tracking, thrust limits, batching, divergence,
+gradients; the linear controller (jaxguide.control.Linear) in the default run, the MPC in slow tests.
 
 Compile budget: one MJX chunk (L_MAX waypoints, CHUNK MPC steps) shared by every MJX test, one
 rigid-body chunk, one batched rigid-body chunk and one gradient; the runs loop over chunks in Python.
 """
 
 import math
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import jaxguide as jg
+from jaxguide.control import Command, Linear
 from jaxguide.params import TACTICAL, ParameterError
 from jaxguide.status import Status, ok
 from jaxguide.voxels import distance_transform_np, make_map
 from sims import quadcopter as quad
-from sims import rollout as ro
+from sims import references as refs
+from sims.closed_loop import ClosedLoop, initial_state, substeps
 
 P = TACTICAL
 V = P.vehicle
 L_MAX = 8
 CHUNK = 20  # MPC steps per chunk (1 s at dT = 0.05 s)
+
+
+class Traj(NamedTuple):
+    """A trajectory as the loop reads it (jaxguide.Trajectory has these fields)."""
+
+    waypoints: Any
+    length: Any
 
 
 def _pad(path):
@@ -30,6 +41,11 @@ def _pad(path):
     out[: len(path)] = path
     out[len(path):] = path[-1]
     return jnp.asarray(out), len(path)
+
+
+def _traj(path):
+    pp, L = _pad(path)
+    return Traj(pp, jnp.int32(L))
 
 
 @pytest.fixture(scope="session")
@@ -42,15 +58,13 @@ def rigid_plant():
     return quad.rigid_plant(V)
 
 
-def _run(plant, params, path, x0, n_chunks, goal_hold=math.inf, controller=ro.LINEAR):
+def _run(plant, params, path, x0, n_chunks, goal_hold=math.inf, controller=Linear()):
     """Run n_chunks chunks of CHUNK MPC steps (one compile per plant kind); records concatenated."""
-    pp, L = _pad(path)
-    problem = ro.make_problem(params, pp, L, goal_hold=goal_hold)
-    carry = ro.init_carry(problem, jnp.asarray(x0), plant, controller)
-    chunk = ro.make_chunk(plant, problem, controller)
+    loop = ClosedLoop(plant, controller, corridors="box")
+    carry = loop.reset(params, jnp.asarray(x0), _traj(path), goal_hold=goal_hold)
     recs = []
     for _ in range(n_chunks):
-        carry, rec = chunk(carry, CHUNK)
+        carry, rec = loop.run(carry, CHUNK)
         recs.append(rec)
     rec = jax.tree_util.tree_map(lambda *a: jnp.concatenate(a), *recs)
     return carry, rec
@@ -76,12 +90,11 @@ def _ref_arguments(path, L, s, psi_prev, nu_s, n_t):
     return k, i, hold, win, mask, psi
 
 
-def test_mpc_arguments_match_reference():
+def test_references_match_numpy():
     g = P.guidance
     path = np.array([[0, 0, 1.0], [0.2, 0, 1], [0.4, 0.2, 1], [0.4, 0.2, 1.2], [0.4, 0.2, 1.4], [0.2, 0.4, 1.4]])
     pp, L = _pad(path)
-    problem = ro.make_problem(P, pp, L)
-    fn = jax.jit(lambda s, psi: ro.mpc_arguments(problem, jnp.zeros(14), s, psi))
+    fn = jax.jit(lambda s, psi: refs.reference_at(pp, L, None, s, psi, P))
     psi_j = psi_r = 0.3
     for s in range(g.n_t * (L - 1) + 12):
         inp, k, hold = fn(jnp.int32(s), psi_j)
@@ -91,30 +104,36 @@ def test_mpc_arguments_match_reference():
         np.testing.assert_allclose(np.asarray(inp.waypoints), wr, atol=0)
         np.testing.assert_allclose(float(inp.psi_f), psi_r, atol=1e-12)
         psi_j = inp.psi_f
-        assert not bool(jnp.any(inp.r_O_mask)) and float(inp.d_term) == ro.NO_WORLD_DISTANCE
-        assert inp.F.shape == (g.n_az * g.n_el, 3) and int(jnp.sum(inp.plane_mask)) == 6
-        # the box contains the whole path with the margin
-        assert bool(jnp.all(jnp.where(inp.plane_mask, pp @ inp.F.T - inp.f <= -1.0 + 1e-12, True)))
+        assert not bool(jnp.any(inp.r_O_mask)) and float(inp.d_term) == refs.NO_WORLD_DISTANCE
     # the one-waypoint path is hold at that point
     pp1, _ = _pad(path[:1])
-    inp, k, hold = ro.mpc_arguments(ro.make_problem(P, pp1, 1), jnp.zeros(14), jnp.int32(3), 0.7)
+    inp, k, hold = refs.reference_at(pp1, 1, None, jnp.int32(3), 0.7, P)
     assert bool(hold) and int(k) == 0 and int(inp.i) == 0 and float(inp.psi_f) == 0.7
     np.testing.assert_array_equal(np.asarray(inp.waypoint_mask), [True] + [False] * (g.nu_s + 1))
 
 
-def test_mpc_arguments_world_lookup(rng):
+def test_box_polytope_contains_trajectory(rigid_plant):
+    """The fixed box: n_az n_el rows, 6 real planes, the whole trajectory inside with the margin."""
+    g = P.guidance
+    pp, L = _pad([[0, 0, 1.0], [0.2, 0, 1], [0.4, 0.2, 1], [0.4, 0.2, 1.4]])
+    st = ClosedLoop(rigid_plant, Linear(), corridors="box").reset(P, initial_state(P, Traj(pp, L)), Traj(pp, L))
+    box = st.box
+    assert box.F.shape == (g.n_az * g.n_el, 3) and int(jnp.sum(box.plane_mask)) == 6
+    assert bool(jnp.all(jnp.where(box.plane_mask, pp @ box.F.T - box.f <= -1.0 + 1e-12, True)))
+
+
+def test_references_world_lookup(rng):
     g = P.guidance
     occ = np.zeros((30, 20, 15), bool)
     occ[20:23, 5:9, 0:10] = True
     occ[3, 15, 7] = True
     vmap = make_map(occ, np.ones_like(occ), origin=(-1.0, -1.0, 0.0), voxel=0.2)
-    world = ro.world_of_map(vmap)
+    world = jg.World.from_map(vmap, P)
     path = np.array([[0, 0, 1.0], [0.4, 0, 1], [0.8, 0.2, 1], [1.2, 0.4, 1.2], [1.6, 0.4, 1.4], [2.0, 0.6, 1.4]])
     pp, L = _pad(path)
-    problem = ro.make_problem(P, pp, L, world=world)
     O = np.argwhere(occ) * 0.2 + np.array([-1.0, -1.0, 0.0])
     for s in (0, 13, 41, 80):
-        inp, _, _ = ro.mpc_arguments(problem, jnp.zeros(14), jnp.int32(s), 0.0)
+        inp, _, _ = refs.reference_at(pp, L, world, jnp.int32(s), 0.0, P)
         win, mask = np.asarray(inp.waypoints), np.asarray(inp.waypoint_mask)
         for l in range(g.nu_s):
             d = np.linalg.norm(O - win[l], axis=1)
@@ -122,28 +141,36 @@ def test_mpc_arguments_world_lookup(rng):
             assert bool(inp.r_O_mask[l]) == (bool(mask[l]) and d.min() <= float(g.sensing_radius))
         j = min(g.nu_s, int(mask.sum()) - 1)
         np.testing.assert_allclose(float(inp.d_term), np.linalg.norm(O - win[j], axis=1).min(), atol=1e-12)
-    # the NumPy distance transform agrees with the one the rollout read
+    # the NumPy distance transform agrees with the one the loop read
     np.testing.assert_allclose(np.asarray(world.d2), distance_transform_np(vmap).d2, atol=1e-12)
 
 
 def test_bad_inputs_raise(mjx_plant):
     pp, L = _pad([[0, 0, 1.0], [1, 0, 1]])
-    with pytest.raises(ParameterError, match="path must have shape"):
-        ro.make_problem(P, np.zeros((4, 2)), 2)
-    with pytest.raises(ParameterError, match="path_len"):
-        ro.make_problem(P, pp, 0)
-    with pytest.raises(ParameterError, match="path_len"):
-        ro.make_problem(P, pp, L_MAX + 1)
+    loop = ClosedLoop(mjx_plant, Linear(), corridors="box")
+    x0 = np.array([0, 0, 1.0] + [0.0] * 9)
+    with pytest.raises(ParameterError, match="waypoints must have shape"):
+        loop.reset(P, x0, Traj(np.zeros((4, 2)), 2))
+    with pytest.raises(ParameterError, match="length"):
+        loop.reset(P, x0, Traj(pp, 0))
+    with pytest.raises(ParameterError, match="length"):
+        loop.reset(P, x0, Traj(pp, L_MAX + 1))
     bad = np.asarray(pp).copy()
     bad[1, 0] = np.nan
     with pytest.raises(ParameterError, match="NaN"):
-        ro.make_problem(P, bad, L)
+        loop.reset(P, x0, Traj(bad, L))
     with pytest.raises(ParameterError, match="x0"):
-        ro.rollout(P, np.full(12, np.nan), pp, L, 1, plant=mjx_plant)
+        loop.reset(P, np.full(12, np.nan), Traj(pp, L))
     with pytest.raises(ParameterError, match="x0"):
-        ro.rollout(P, np.zeros(11), pp, L, 1, plant=mjx_plant)
+        loop.reset(P, np.zeros(11), Traj(pp, L))
     with pytest.raises(ParameterError, match="multiple of the physics step"):
-        ro.substeps(P.replace(dT=0.051), mjx_plant)
+        substeps(P.replace(dT=0.051), mjx_plant)
+    with pytest.raises(ParameterError, match="needs a world"):
+        ClosedLoop(mjx_plant).reset(P, x0, Traj(pp, L))
+    with pytest.raises(ParameterError, match="corridors"):
+        ClosedLoop(mjx_plant, corridors="tube")
+    with pytest.raises(TypeError, match="init and step"):
+        ClosedLoop(mjx_plant, controller=object())
 
 
 # ----------------------------------------------------------------------------------------------
@@ -151,8 +178,7 @@ def test_bad_inputs_raise(mjx_plant):
 
 
 def test_initial_state_yaw_is_first_psi_f():
-    pp, L = _pad([[0, 0, 1.0], [0.2, 0.2, 1], [0.4, 0.4, 1], [0.6, 0.6, 1], [0.8, 0.8, 1]])
-    x0 = ro.initial_state(P, pp, L)
+    x0 = initial_state(P, _traj([[0, 0, 1.0], [0.2, 0.2, 1], [0.4, 0.4, 1], [0.6, 0.6, 1], [0.8, 0.8, 1]]))
     np.testing.assert_allclose(np.asarray(x0), [0, 0, 1, 0, 0, math.pi / 4, 0, 0, 0, 0, 0, 0], atol=1e-15)
 
 
@@ -174,8 +200,7 @@ GENTLE = [[0, 0, 1.0], [0.2, 0, 1.0], [0.4, 0.0, 1.0], [0.6, 0.2, 1.1], [0.6, 0.
 
 @pytest.fixture(scope="session")
 def tracked(mjx_plant):
-    pp, L = _pad(GENTLE)
-    x0 = ro.initial_state(P, pp, L)
+    x0 = initial_state(P, _traj(GENTLE))
     return _run(mjx_plant, P, GENTLE, x0, 7)
 
 
@@ -220,28 +245,29 @@ def test_aggressive_step_is_clamped_and_counted(mjx_plant):
 
 @pytest.fixture(scope="session")
 def batch_setup(rigid_plant):
-    path = GENTLE[:4]
-    pp, L = _pad(path)
-    x0 = np.asarray(ro.initial_state(P, pp, L))
+    traj = _traj(GENTLE[:4])
+    x0 = np.asarray(initial_state(P, traj))
     X0 = np.stack([x0, x0 + np.r_[0.05, -0.03, 0.02, 0.0, 0.0, 0.1, np.zeros(6)], x0.copy()])
     X0[2, 9] = 60.0  # a 60 rad/s roll rate: member 2 leaves the attitude domain
     scales = np.array([1.0, 1.1, 1.0])
     masses = np.array([1.3, 1.25, 1.3])  # member 1's controller model has the wrong mass
     params = jax.tree_util.tree_map(lambda a: jnp.stack([jnp.asarray(a)] * 3), P)
     params = params.replace(m=jnp.asarray(masses), hurwitz_r=jnp.asarray(P.guidance.hurwitz_r)[None] * scales[:, None])
-    carry, rec = ro.batched_rollout(params, X0, pp, L, 2 * CHUNK, plant=rigid_plant, goal_hold=math.inf)
-    return params, X0, pp, L, carry, rec
+    loop = ClosedLoop(rigid_plant, Linear(), corridors="box")
+    carry = loop.reset(params, X0, traj, goal_hold=math.inf)
+    carry, rec = loop.run(carry, 2 * CHUNK)
+    return params, X0, traj, carry, rec
 
 
 def test_batched_equals_single(batch_setup, rigid_plant):
-    params, X0, pp, L, carry, rec = batch_setup
+    params, X0, traj, carry, rec = batch_setup
+    loop = ClosedLoop(rigid_plant, Linear(), corridors="box")
+    assert carry.world is None and carry.waypoints.shape == (L_MAX, 3)  # shared, not copied per member
     for b in range(3):
         pb = jax.tree_util.tree_map(lambda a, b=b: a[b], params)
-        problem = ro.make_problem(pb, pp, L, goal_hold=math.inf)
-        c1 = ro.init_carry(problem, jnp.asarray(X0[b]), rigid_plant)
-        chunk = ro.make_chunk(rigid_plant, problem)
-        c1, r1 = chunk(c1, CHUNK)
-        c1, r2 = chunk(c1, CHUNK)
+        c1 = loop.reset(pb, jnp.asarray(X0[b]), traj, goal_hold=math.inf)
+        c1, r1 = loop.run(c1, CHUNK)
+        c1, r2 = loop.run(c1, CHUNK)
         single = np.concatenate([np.asarray(r1.x), np.asarray(r2.x)])
         np.testing.assert_allclose(np.asarray(rec.x[b]), single, atol=1e-10, rtol=0)
         np.testing.assert_allclose(np.asarray(rec.thrust[b]), np.concatenate([r1.thrust, r2.thrust]), atol=1e-10)
@@ -251,7 +277,7 @@ def test_batched_equals_single(batch_setup, rigid_plant):
 
 
 def test_diverging_member_flagged_and_isolated(batch_setup):
-    params, X0, pp, L, carry, rec = batch_setup
+    params, X0, traj, carry, rec = batch_setup
     st = np.asarray(carry.status)
     assert st[2] & int(Status.DIVERGED) and st[2] & int(Status.DONE) and bool(carry.done[2])
     assert not st[0] & int(Status.DIVERGED) and not st[1] & int(Status.DIVERGED)
@@ -267,34 +293,29 @@ def test_diverging_member_flagged_and_isolated(batch_setup):
     assert np.abs(x2[:, 3:5]).max() < math.pi / 2 - float(P.guidance.eps_att)
 
 
-def _scripted_init(params):
-    return jnp.zeros((), jnp.int32)
-
-
 #: the scripted controller's status at its calls 0, 1, ...: two invalid-input steps, one ok step (advisory
 #: bits only), two unconverged steps, then primal infeasibility for ever
 _SCRIPT = [Status.INVALID_INPUT] * 2 + [Status.SOLVED | Status.TERMINAL_SOFTENED | Status.LIMIT_PREDICTED] + [
     Status.SOLVED | Status.MAX_ITERATIONS] * 2 + [Status.SOLVED | Status.PRIMAL_INFEASIBLE]
 
 
-def _scripted_step(state, inp):
-    lam, r_ref, psi, _, _ = ro._linear_step(state, inp)
-    st = jnp.asarray([int(b) for b in _SCRIPT], jnp.int32)[jnp.minimum(state, len(_SCRIPT) - 1)]
-    return lam, r_ref, psi, st, state + 1
+class Scripted(Linear):
+    """The linear law with the status words of _SCRIPT, one per call (the state counts the calls)."""
 
-
-SCRIPTED = ro.Controller(_scripted_init, _scripted_step, "scripted-status")
+    def step(self, state, chi0, reference, polytope, params):
+        out, _ = super().step(state, chi0, reference, polytope, params)
+        st = jnp.asarray([int(b) for b in _SCRIPT], jnp.int32)[jnp.minimum(state, len(_SCRIPT) - 1)]
+        return Command(out.lam0, out.r_ref, out.psi_ref, st, out.iterations), state + 1
 
 
 def test_consecutive_not_ok_steps_end_member(rigid_plant):
     """n_infeas consecutive MPC steps whose status is not ok (jaxguide.status.ok) end the member: invalid
     input, MAX_ITERATIONS and PRIMAL_INFEASIBLE all count, an ok step with advisory bits resets the run.
     (Before, only PRIMAL_INFEASIBLE counted: the member ended two steps later, at step 9.)"""
-    pp, L = _pad(GENTLE[:3])
-    x0 = ro.initial_state(P, pp, L)
-    problem = ro.make_problem(P, pp, L, goal_hold=math.inf)
-    carry = ro.init_carry(problem, x0, rigid_plant, SCRIPTED)
-    carry, rec = ro.make_chunk(rigid_plant, problem, SCRIPTED)(carry, 10)
+    traj = _traj(GENTLE[:3])
+    loop = ClosedLoop(rigid_plant, Scripted(), corridors="box")
+    carry = loop.reset(P, initial_state(P, traj), traj, goal_hold=math.inf)
+    carry, rec = loop.run(carry, 10)
     n = P.guidance.n_infeas
     assert n == 5
     done = np.asarray(rec.done)
@@ -318,15 +339,15 @@ def test_smoke_gradient_matches_fd(kind, request):
     through mjx.step, ~2 min of compile on a loaded 2-core machine) is marked slow.
     """
     plant = request.getfixturevalue(f"{kind}_plant")
-    pp, L = _pad(GENTLE[:3])
-    x0 = ro.initial_state(P, pp, L)
+    traj = _traj(GENTLE[:3])
+    x0 = initial_state(P, traj)
     target = jnp.asarray(GENTLE[2])
+    loop = ClosedLoop(plant, Linear(), corridors="box")
 
     def loss(m):
         params = P.replace(m=m)
-        problem = ro.make_problem(params, pp, L, goal_hold=math.inf)
-        carry = ro.init_carry(problem, x0, plant, delta0=jnp.stack([jnp.asarray(V.m * V.g), 0.0]))
-        _, rec = ro.run_chunk(plant, problem, carry, 10, n_sub=25)
+        carry = loop.reset(params, x0, traj, delta0=jnp.stack([jnp.asarray(V.m * V.g), 0.0]), goal_hold=math.inf)
+        _, rec = loop.run(carry, 10)
         return jnp.sum((rec.x[:, 0:3] - target) ** 2) + jnp.sum(rec.x[:, 6:9] ** 2)
 
     vg = jax.jit(jax.value_and_grad(loss))
@@ -345,7 +366,7 @@ def test_smoke_gradient_matches_fd(kind, request):
 def _wall_world():
     occ = np.zeros((30, 15, 12), bool)
     occ[:, 10, :] = True  # a wall at y = 1.0 m along the path
-    return ro.world_of_map(make_map(occ, np.ones_like(occ), origin=(-1.0, -1.0, 0.0), voxel=0.2))
+    return jg.World.from_map(make_map(occ, np.ones_like(occ), origin=(-1.0, -1.0, 0.0), voxel=0.2), P)
 
 
 WALL_PATH = [[0.2 * j, 0.0, 1.0] for j in range(8)]
@@ -357,15 +378,14 @@ def test_mpc_gradient_along_wall_matches_fd(kind, request):
     """d loss / d (mu13, R_l scale) through 10 MPC steps along a wall (box polytope) vs central FD."""
     plant = request.getfixturevalue(f"{kind}_plant")
     world = _wall_world()
-    pp, L = _pad(WALL_PATH)
-    x0 = ro.initial_state(P, pp, L)
-    ctrl = ro.mpc_controller()
+    traj = _traj(WALL_PATH)
+    x0 = initial_state(P, traj)
+    loop = ClosedLoop(plant, jg.MPC(), corridors="box")
 
     def loss(mu13, wl):
         params = P.replace(mu13=mu13, R_l=jnp.eye(4) * wl)
-        problem = ro.make_problem(params, pp, L, world=world, goal_hold=math.inf)
-        carry = ro.init_carry(problem, x0, plant, ctrl)
-        _, rec = ro.run_chunk(plant, problem, carry, 10, n_sub=25, controller=ctrl)
+        carry = loop.reset(params, x0, traj, world, goal_hold=math.inf)
+        _, rec = loop.run(carry, 10)
         return jnp.sum((rec.x[:, 1] - 0.5) ** 2) + jnp.sum(rec.x[:, 6:9] ** 2), rec
 
     vg = jax.jit(jax.value_and_grad(lambda a, b: loss(a, b)[0], argnums=(0, 1)))
@@ -385,13 +405,10 @@ def test_mpc_gradient_along_wall_matches_fd(kind, request):
 def test_mpc_closed_loop_along_wall(rigid_plant):
     """The MPC in the loop along a wall: finite, within the attitude limits, moving along the path."""
     world = _wall_world()
-    pp = jnp.asarray([[0.2 * j, 0.0, 1.0] for j in range(20)])  # the 2 s run stays clear of the path end
-    L = 20
-    x0 = ro.initial_state(P, pp, L)
-    ctrl = ro.mpc_controller()
-    problem = ro.make_problem(P, pp, L, world=world, goal_hold=math.inf)
-    carry = ro.init_carry(problem, x0, rigid_plant, ctrl)
-    carry, rec = ro.make_chunk(rigid_plant, problem, ctrl)(carry, 40)
+    traj = Traj(jnp.asarray([[0.2 * j, 0.0, 1.0] for j in range(20)]), 20)  # the 2 s run stays clear of the end
+    loop = ClosedLoop(rigid_plant, jg.MPC(), corridors="bubble_bath")
+    carry = loop.reset(P, initial_state(P, traj), traj, world, goal_hold=math.inf)
+    carry, rec = loop.run(carry, 40)
     assert bool(jnp.all(jnp.isfinite(rec.x)))
     assert float(rec.max_tilt.max()) <= min(float(V.phi_max), float(V.theta_max))
     assert float(rec.x[-1, 0]) > 0.3  # it advanced along the wall
