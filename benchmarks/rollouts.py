@@ -6,8 +6,10 @@ and the linear pole-placement controller), in one process on the same inputs, af
 * ``mjx_raw``: the raw MJX step of the same model and batch (hover thrusts, one jitted scan over
   10 n_sub steps of ``vmap(mjx.step)`` returning the whole final Data; reported per n_sub steps): the
   ceiling;
-* ``mpc_solve``: one batched ``mpc_step`` (vmap) on the rollout's first MPC inputs (from hover);
-* ``closed``: the closed loop, ``n_mpc`` MPC steps x n_sub physics steps in one jitted scan.
+* ``mpc_solve``: one batched MPC step (``jaxguide.MPC``, vmap) on the loop's first MPC inputs (from hover,
+  cold: no warm start yet);
+* ``closed``: the closed loop (``sims.closed_loop.ClosedLoop``), ``n_mpc`` MPC steps x n_sub physics steps in
+  one jitted scan; the MPC warm-starts each solve from the previous step's (``jaxguide.MPC()``'s default).
 
 The implied rate is B n_sub / (t_mpc + n_sub t_mjx) physics steps per second (per MPC interval: one
 solve and n_sub MJX steps, measured separately); the target is closed >= 2/3 implied.  Under vmap
@@ -44,10 +46,14 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 from mujoco import mjx  # noqa: E402
 
+from jaxguide.control import Linear  # noqa: E402
+from jaxguide.mpc import MPC  # noqa: E402
 from jaxguide.params import TACTICAL  # noqa: E402
 from jaxguide.status import ok  # noqa: E402
+from jaxguide.world import World  # noqa: E402
 from sims import quadcopter as quad  # noqa: E402
-from sims import rollout as ro  # noqa: E402
+from sims.closed_loop import ClosedLoop, initial_state  # noqa: E402
+from sims.references import reference_at  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results" / "rollouts.jsonl"
 PATH = np.array([[0.2 * j, 0.0, 1.0] for j in range(8)])  # a straight 1.4 m path, 0.2 m waypoints
@@ -85,7 +91,7 @@ def timed(fn, *args, reps=3, min_total=1.0, max_reps=50):
 def setup(B, dtype, params):
     plant = quad.mjx_plant(params.vehicle, dtype=dtype)
     path = jnp.asarray(PATH, dtype)
-    x0 = np.asarray(ro.initial_state(params, path), float)
+    x0 = np.asarray(initial_state(params, path), float)
     rng = np.random.default_rng(0)
     X0 = np.tile(x0, (B, 1))
     X0[:, 0:3] += 0.02 * rng.standard_normal((B, 3))
@@ -114,17 +120,18 @@ def mpc_solve(params, path, X0, plant, reps=3):
     Under ``vmap`` the interior-point ``while_loop`` runs until its slowest member converges, so the
     batch's time follows the max iteration count, which is reported next to the median.
     """
-    from jaxguide import linearization, mpc
+    from jaxguide import linearization
 
-    problem = ro.make_problem(params, path, len(PATH), goal_hold=math.inf)
+    box = ClosedLoop(plant, Linear(), corridors="box").reset(params, X0[0], path).box
     v = params.vehicle
-    prev = mpc.hover_prev(params, X0.dtype)
+    ctrl = MPC()
+    state0 = ctrl.init(params, dtype=X0.dtype)
 
     def one(x):
         xa = jnp.concatenate([x, jnp.stack([jnp.asarray(v.m * v.g, x.dtype), jnp.zeros((), x.dtype)])])
         chi0 = linearization.chi_of_state(xa, v)
-        inp, _, _ = ro.mpc_arguments(problem, chi0, jnp.int32(0), x[5])
-        out = mpc.mpc_step(*inp[:11], prev, params, max_iter=60)
+        ref, _, _ = reference_at(path, len(PATH), None, jnp.int32(0), x[5], params)
+        out, _ = ctrl.step(state0, chi0, ref, box, params)
         return out.lam0, out.iterations, out.status
 
     c, t, out, n = timed(jax.vmap(one), X0, reps=reps)
@@ -138,14 +145,13 @@ def closed_loop(params, path, X0, plant, controller, n_mpc, reps=2):
 
     The batch max per MPC step is what the vmapped interior-point loop runs for.
     """
-    problem = ro.make_problem(params, path, len(PATH), goal_hold=math.inf)
-    carry = jax.vmap(lambda x: ro.init_carry(problem, x, plant, controller))(X0)
-    # the jitted batched chunk of ro.make_chunk(..., batched=True, problem_axis=None), with the plant and the
-    # problem as arguments (traced, as in a sweep), not as compile-time constants
-    chunk = ro._batched_chunk(controller, ro.substeps(params, plant), False, None)
-    # the carry is returned too, as a chunk does: discarding it would let XLA drop the parts of mjx.step
-    # that only the carry reads (the closed loop then ran faster than the raw MJX step)
-    c, t, (_, rec), n = timed(lambda pl, pr, ca: chunk(pl, pr, ca, n_mpc), plant, problem, carry, reps=reps)
+    loop = ClosedLoop(plant, controller, corridors="box")
+    state = loop.reset(params, X0, path, goal_hold=math.inf, params_axis=None)  # a batch sharing params and path
+    # the plant and the state are arguments (traced, as in a sweep), not compile-time constants; the state
+    # is returned too, as a chunk does: discarding it would let XLA drop the parts of mjx.step that only the
+    # state reads (the closed loop then ran faster than the raw MJX step)
+    c, t, (_, rec), n = timed(lambda pl, st: dataclasses.replace(loop, plant=pl).run(st, n_mpc), plant, state,
+                              reps=reps)
     it = np.asarray(rec.ctrl_iterations)  # [B, n_mpc]
     ok_frac = float(np.mean(np.asarray(ok(rec.ctrl_status))))
     return c, t, float(np.median(it)), float(it.max(axis=0).mean()), n, ok_frac
@@ -157,7 +163,7 @@ def wall_world(dtype):
 
     occ = np.zeros((30, 15, 12), bool)
     occ[:, 10, :] = True  # y = -1 + 10 * 0.2 = 1.0 m
-    w = ro.world_of_map(make_map(occ, np.ones_like(occ), origin=(-1.0, -1.0, 0.0), voxel=0.2))
+    w = World.from_map(make_map(occ, np.ones_like(occ), origin=(-1.0, -1.0, 0.0), voxel=0.2), TACTICAL)
     return jax.tree_util.tree_map(lambda a: a.astype(dtype) if jnp.issubdtype(a.dtype, jnp.floating) else a, w)
 
 
@@ -168,18 +174,16 @@ def gradient_cost(params, path, X0, plant, controller, n_mpc):
     mu13 has no effect: the gradient would be exactly 0); the linear controller ignores mu13, so its
     gradient is taken w.r.t. the controller model's mass instead.
     """
-    is_mpc = controller.name.startswith("mpc")
+    is_mpc = isinstance(controller, MPC)
     world = wall_world(path.dtype) if is_mpc else None
-    problem0 = ro.make_problem(params, path, len(PATH), world=world, goal_hold=math.inf)
-    n_sub = ro.substeps(params, plant)
+    loop = ClosedLoop(plant, controller, corridors="box")
     x0 = X0[0]
     pname = "mu13" if is_mpc else "m"
 
     def loss(val):
         p = params.replace(**{pname: val})
-        problem = dataclasses.replace(problem0, params=p)
-        carry = ro.init_carry(problem, x0, plant, controller)
-        _, rec = ro.run_chunk(plant, problem, carry, n_mpc, controller=controller, n_sub=n_sub)
+        state = loop.reset(p, x0, path, world, goal_hold=math.inf)
+        _, rec = loop.run(state, n_mpc)
         return jnp.sum((rec.x[:, 0:3] - jnp.asarray(PATH[-1], x0.dtype)) ** 2)
 
     obj = params.guidance if pname == "mu13" else params.vehicle
@@ -208,12 +212,7 @@ def main(argv=None):
     params = TACTICAL
     n_sub = 25  # dT = 0.05 s over h = 2 ms
     batches = [4] if args.quick else [1, 64, 1024]
-    controllers = [("linear", ro.LINEAR)]
-    have_mpc = True
-    try:
-        controllers.insert(0, ("mpc", ro.mpc_controller()))
-    except ImportError:
-        have_mpc = False
+    controllers = [("mpc", MPC()), ("linear", Linear())]
     if args.quick:
         controllers = [c for c in controllers if c[0] == "linear"]
     if args.batches:
@@ -319,8 +318,6 @@ def main(argv=None):
         emit(line)
     if out is not None:
         out.close()
-    if not have_mpc:
-        print(json.dumps({"bench": "rollouts", "note": "jaxguide.mpc not available: linear controller only"}))
 
 
 if __name__ == "__main__":

@@ -1,24 +1,22 @@
-"""The first flight: planner -> corridors -> MPC -> MJX on a built-in map (``jaxguide fly``).
+"""The first flight: World -> planner -> trajectory -> closed loop -> Metrics on a built-in map (``jaxguide fly``).
 
 The scenario's map is taken as fully explored (the camera and online replanning come with the
-mission); LPA* plans a tactical path from start to goal; the closed loop of :mod:`sims.rollout`
-flies it with the MPC, a Bubble Bath polytope built at every MPC step from the measured position
-and velocity, the attitude and thrust limits, and holds at the goal.  The flight runs in jitted
-chunks under a progress bar and writes ``trajectory.npz``, ``metrics.json`` and plots.  On the full
-office the default route is :data:`sims.scenarios.OFFICE_BAY_ROUTE` (a hop across the high bay where the
-tactical and reckless presets plan differently, issue 8); elsewhere the scenario's suggested start/goal.
+mission); LPA* plans a tactical path from start to goal on the :class:`jaxguide.World`;
+:func:`jaxguide.schedule` resamples it at the nominal speed; the closed loop of :mod:`sims.closed_loop`
+flies it with the MPC (warm-started from step to step), a Bubble Bath polytope built at every MPC step
+from the measured position and velocity, the attitude and thrust limits, and holds at the goal.  The
+flight runs in jitted chunks under a progress bar and writes ``trajectory.npz``, ``metrics.json`` and
+plots.  On the full office the default route is :data:`sims.scenarios.OFFICE_BAY_ROUTE` (a hop across
+the high bay where the tactical and reckless presets plan differently, issue 8); elsewhere the
+scenario's suggested start/goal.
 
-Metrics (SPEC, Simulation): distance to O = exact distance from the position to the nearest O voxel
-centre, sampled at every physics step (time-weighted mean and std); min clearance = distance to the
-nearest O voxel *box*; the goal is reached when ||r - goal|| <= 0.1 m and |v| <= 0.1 m/s (flight time
-= first such time); MPC solve statistics from re-solving the recorded MPC inputs after the flight; MPC
-step health by the one truth test :func:`jaxguide.status.ok`: ok and not-ok step counts and the failure
-bits of the not-ok steps by name (``mpc_failure_bits``; ``infeasible_mpc_steps`` counts PRIMAL_INFEASIBLE).
+Metrics: :class:`sims.metrics.Metrics` (typed) plus the flight's own facts (path, trajectory, timing:
+``loop_ms_per_mpc_step`` is the wall time of the chunks after the first, which compiles, per MPC step;
+``time_to_first_chunk_s`` runs from the call to the end of the first chunk, compile included).
 """
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
 import pathlib
@@ -26,19 +24,17 @@ import time
 from dataclasses import dataclass
 
 import jax
-import jax.numpy as jnp
 import numpy as np
-from scipy.spatial import cKDTree
 
-from jaxguide import mpc as mpc_mod
-from jaxguide import voxels
-from jaxguide.linearization import chi_of_state
+from jaxguide.mpc import MPC
 from jaxguide.params import ParameterError, Params, preset, validate
 from jaxguide.planning import lpastar
-from jaxguide.status import Status, describe, failures, ok
+from jaxguide.trajectory import schedule
+from jaxguide.world import World
 from sims import quadcopter as quad
-from sims import rollout as ro
 from sims import scenarios
+from sims.closed_loop import ClosedLoop, initial_state
+from sims.metrics import Metrics
 
 
 class FlightError(ValueError):
@@ -47,87 +43,32 @@ class FlightError(ValueError):
 
 @dataclass
 class Flight:
-    """What :func:`fly` returns: the metrics, the arrays written to trajectory.npz, and the paths."""
+    """What :func:`fly` returns: the metrics, the flight's facts, the arrays of trajectory.npz, the folder."""
 
-    metrics: dict
+    metrics: Metrics
+    info: dict
     trajectory: dict
     out_dir: pathlib.Path | None
 
-
-def _obstacle_tree(vm: voxels.VoxelMap):
-    O = np.asarray(voxels.obstacles(vm))
-    idx = np.argwhere(O)
-    centres = np.asarray(vm.origin) + idx * np.asarray(vm.voxel)
-    return cKDTree(centres) if len(centres) else None, centres
+    def to_dict(self) -> dict:
+        """metrics.json's content: the metrics and the flight's facts."""
+        return {**json.loads(self.metrics.to_json()), **self.info}
 
 
-def distance_metrics(positions, vm: voxels.VoxelMap):
-    """Exact distances from positions[T, 3] to O: (to the nearest voxel centre [T], to the nearest voxel box [T])."""
-    tree, centres = _obstacle_tree(vm)
-    if tree is None:
-        inf = np.full(len(positions), np.inf)
-        return inf, inf
-    d_c, _ = tree.query(positions)
-    half = 0.5 * np.asarray(vm.voxel)
-    # the nearest box is among the boxes whose centres lie within d_c + half-diagonal
-    rad = d_c + np.linalg.norm(half) + 1e-9
-    d_box = np.empty(len(positions))
-    for n, (p, r) in enumerate(zip(positions, rad, strict=True)):
-        cand = centres[tree.query_ball_point(p, r)]
-        q = np.maximum(np.abs(cand - p) - half, 0.0)
-        d_box[n] = np.sqrt((q * q).sum(1)).min()
-    return d_c, d_box
-
-
-def _default_steps(params: Params, path_len: int) -> int:
+def _default_steps(params: Params, traj_len: int) -> int:
     g = params.guidance
-    # the nominal schedule (n_t dT per waypoint) plus time to settle and the 2 s hold at the goal
-    return int(g.n_t * max(path_len - 1, 1) + math.ceil(12.0 / float(g.dT)))
+    # the schedule (n_t dT per trajectory row) plus time to settle and the 2 s hold at the goal
+    return int(g.n_t * max(traj_len - 1, 1) + math.ceil(12.0 / float(g.dT)))
 
 
-def plan(vm: voxels.VoxelMap, start, goal, params: Params):
-    """LPA* on the map; named errors for start/goal problems and unreachable goals."""
+def plan(world: World, start, goal, params: Params):
+    """LPA* on the world; named errors for start/goal problems and unreachable goals."""
     from jaxguide.planning import PlanningError
 
     try:
-        return lpastar(vm, np.asarray(start, float), np.asarray(goal, float), params)
+        return lpastar(world, np.asarray(start, float), np.asarray(goal, float), params)
     except PlanningError as e:
         raise FlightError(str(e)) from e
-
-
-@jax.jit
-def _mpc_inputs(problem, xa, s, psi_prev):
-    return ro.mpc_arguments(problem, chi_of_state(xa, problem.params.vehicle), s, psi_prev)[0]
-
-
-_mpc_step_jit = jax.jit(mpc_mod.mpc_step)
-
-
-def resolve_mpc_inputs(problem, records, params: Params, max_steps: int = 300):
-    """Re-solve the recorded MPC inputs in sequence (same prev chain); returns (iterations, times_ms).
-
-    ``problem.params`` builds the inputs (as in the flight), ``params`` solves them.  Module-level jits:
-    flights with equal shapes (e.g. both presets on one map) compile once.
-    """
-    n = min(len(records["t"]), max_steps)
-    step, args_fn = _mpc_step_jit, _mpc_inputs
-    prev = mpc_mod.hover_prev(params)
-    iters, times = [], []
-    for s in range(n):
-        xa = jnp.concatenate([jnp.asarray(records["x"][s]), jnp.asarray(records["delta"][s])])
-        psi_prev = jnp.asarray(records["psi_f_prev"][s])
-        # the polytope is rebuilt from chi0 exactly as in the flight (deterministic)
-        inp = args_fn(problem, xa, jnp.int32(s), psi_prev)
-        args = (inp.chi0, inp.i, inp.waypoints, inp.waypoint_mask, inp.F, inp.f, inp.plane_mask, inp.r_O,
-                inp.r_O_mask, inp.d_term, inp.psi_f, prev, params)
-        t0 = time.perf_counter()
-        out = step(*args)
-        jax.block_until_ready(out.lam)
-        times.append((time.perf_counter() - t0) * 1e3)
-        iters.append(int(out.iterations))
-        prev = dataclasses.replace(out, qp=None)  # the carried prev keeps hover_prev's structure
-    # the first call compiles: drop it from the timing statistics
-    return np.array(iters), np.array(times[1:] if len(times) > 1 else times)
 
 
 def default_route(scenario: str, small: bool = False, sc: scenarios.Scenario | None = None):
@@ -143,17 +84,16 @@ def default_route(scenario: str, small: bool = False, sc: scenarios.Scenario | N
     return np.asarray(sc.start, float), np.asarray(sc.goal, float)
 
 
-def _pad_path(wps, multiple: int = 64):
-    """Pad waypoints to a multiple of rows (the last one repeated; masked by path_len): equal shapes, one compile."""
-    n = len(wps)
-    L = multiple * math.ceil(n / multiple)
-    return np.concatenate([wps, np.repeat(wps[-1:], L - n, axis=0)]), n
+def _rows(n: int, multiple: int = 64) -> int:
+    """Trajectory rows padded to a multiple (equal shapes across flights: one compile)."""
+    return multiple * math.ceil(n / multiple)
+
 
 
 def fly(scenario="office", preset_name: str = "tactical", start=None, goal=None, out_dir="jaxguide_out",
         small: bool = False, max_steps: int | None = None, chunk: int = 40, progress: bool = True,
         polytopes: str = "bubble_bath", params: Params | None = None, plots: bool = True,
-        resolve_steps: int = 300) -> Flight:
+        mpc: MPC | None = None) -> Flight:
     """Fly a tactical path on a built-in scenario closed-loop in MJX with the MPC.
 
     Args:
@@ -164,12 +104,13 @@ def fly(scenario="office", preset_name: str = "tactical", start=None, goal=None,
             :data:`sims.scenarios.OFFICE_BAY_ROUTE`; otherwise the scenario's own).
         out_dir: output folder (None: write nothing).
         small: the scenario's small variant (tests, quick looks).
-        max_steps: MPC steps before the time limit (default: nominal schedule + 12 s), rounded up to
-            whole chunks (every chunk has the same static length: one compile).
+        max_steps: MPC steps before the time limit (default: the trajectory's schedule + 12 s), rounded
+            up to whole chunks (every chunk has the same static length: one compile).
         chunk: MPC steps per jitted chunk (progress granularity).
         polytopes: "bubble_bath" (built at every MPC step from the measured r, v) or "box".
-        resolve_steps: MPC steps re-solved after the flight for the solve-time statistics (0: none;
-            then the iteration statistics come from the flight and the solve times are None).
+        params: parameters (default the preset's).
+        mpc: the controller (default ``jaxguide.MPC()``: warm-started; ``MPC(warm_start=False)`` for cold
+            starts).
     Returns:
         :class:`Flight`.
     Raises:
@@ -177,6 +118,7 @@ def fly(scenario="office", preset_name: str = "tactical", start=None, goal=None,
     """
     from tqdm.auto import tqdm
 
+    t_call = time.perf_counter()
     if isinstance(scenario, scenarios.Scenario):
         sc, scenario = scenario, scenario.name
     elif scenario not in ("office", "building", "house", "random"):
@@ -200,129 +142,66 @@ def fly(scenario="office", preset_name: str = "tactical", start=None, goal=None,
     for name, p in (("start", start), ("goal", goal)):
         if p.shape != (3,) or not np.all(np.isfinite(p)):
             raise FlightError(f"{name} must be 3 finite coordinates (m), got {p}")
-    path = plan(vm, start, goal, params)
-    wps = np.asarray(path.waypoints, float)
-    world = ro.world_of_map(vm)
-    poly = ro.bubble_bath_source(vm, params) if polytopes == "bubble_bath" else None
-    padded, n_wps = _pad_path(wps)
-    problem = ro.make_problem(params, padded, n_wps, world=world, goal_hold=2.0, polytope_source=poly)
+    world = World.from_map(vm, params)
+    path = plan(world, start, goal, params)
+    traj = schedule(path, params)
+    traj = schedule(path, params, max_len=_rows(int(traj.max_len)))  # padded: one compile for equal shapes
+    n_traj = int(traj.length)
+    mpc = MPC() if mpc is None else mpc
     plant = quad.mjx_plant(params.vehicle)
-    ctrl = ro.mpc_controller()
-    x0 = ro.initial_state(params, padded, n_wps, r0=start)
-    carry = ro.init_carry(problem, x0, plant, ctrl)
-    chunk_fn = ro.make_chunk(plant, problem, ctrl, record_physics=True)
-    n_total = int(max_steps or _default_steps(params, len(wps)))
+    loop = ClosedLoop(plant, mpc, corridors=polytopes, record_physics=True)
+    x0 = initial_state(params, traj, r0=start)
+    state = loop.reset(params, x0, traj, world, goal_hold=2.0)
+    n_total = int(max_steps or _default_steps(params, n_traj))
     n_total = chunk * math.ceil(n_total / chunk)
-    recs = []
+    recs, chunk_s = [], []
+    t_first = None
     t_wall = time.perf_counter()
     done_steps = 0
     with tqdm(total=n_total, desc=f"fly {scenario} ({preset_name})", unit="MPC step", disable=not progress) as bar:
         while done_steps < n_total:
-            n = chunk
-            carry, rec = chunk_fn(carry, n)
+            t0 = time.perf_counter()
+            state, rec = loop.run(state, chunk)
             rec = jax.tree_util.tree_map(np.asarray, rec)
+            chunk_s.append(time.perf_counter() - t0)
+            t_first = t_first or time.perf_counter() - t_call
             recs.append(rec)
-            done_steps += n
-            bar.update(n)
-            if bool(carry.done):
+            done_steps += chunk
+            bar.update(chunk)
+            if bool(state.done):
                 break
     wall = time.perf_counter() - t_wall
-    rec = {k: np.concatenate([getattr(r, k) for r in recs]) for k in recs[0]._fields if getattr(recs[0], k) is not None}
-    if rec["done"].any():  # drop the frozen steps after the member is done (end of the hold at the goal)
-        n_keep = int(np.argmax(rec["done"])) + 1
-        rec = {k: v[:n_keep] for k, v in rec.items()}
-    rec["psi_f_prev"] = np.concatenate([[float(x0[5])], rec["psi_f"][:-1]]) if len(rec["psi_f"]) else rec["psi_f"]
-    traj = _trajectory(rec, plant, wps, start, goal)
-    metrics = _metrics(traj, rec, vm, params, carry, wall, path)
-    if resolve_steps > 0:
-        iters, times = resolve_mpc_inputs(problem, rec, params, max_steps=resolve_steps)
-        metrics.update(
-            mpc_iterations_mean=float(iters.mean()), mpc_iterations_max=int(iters.max()),
-            mpc_solve_ms_median=float(np.median(times)), mpc_solve_ms_p95=float(np.percentile(times, 95)),
-            mpc_resolved_steps=int(len(iters)),
-        )
-    else:  # no re-solve: the in-flight iteration counts only
-        it = rec["ctrl_iterations"]
-        metrics.update(mpc_iterations_mean=float(it.mean()), mpc_iterations_max=int(it.max()),
-                       mpc_solve_ms_median=None, mpc_solve_ms_p95=None, mpc_resolved_steps=0)
-    metrics.update(scenario=scenario, preset=preset_name, small=small, polytopes=polytopes,
-                   explored="fully explored (camera and online replanning come with the mission)")
+    rec = jax.tree_util.tree_map(lambda *a: np.concatenate(a), *recs)
+    h = float(np.asarray(plant.h))
+    metrics = Metrics.of(rec, world, params, state, h)
+    act = rec.active.astype(bool)
+    # per-step loop time: chunks after the first (which compiles), per active MPC step
+    later = [(t, int(r.active.sum())) for t, r in zip(chunk_s[1:], recs[1:], strict=True) if r.active.any()]
+    loop_ms = 1e3 * sum(t for t, _ in later) / max(sum(n for _, n in later), 1) if later else None
+    info = {
+        "scenario": scenario, "preset": preset_name, "small": small, "polytopes": polytopes,
+        "explored": "fully explored (camera and online replanning come with the mission)",
+        "path_waypoints": int(len(path)), "path_cost": float(path.cost),
+        "path_length_m": float(np.linalg.norm(np.diff(np.asarray(path.waypoints), axis=0), axis=1).sum()),
+        "trajectory_rows": n_traj, "nominal_speed_mps": float(params.guidance.nominal_speed),
+        "mpc": {"max_iter": mpc.max_iter, "tol": mpc.tol, "warm_start": mpc.warm_start},
+        "loop_ms_per_mpc_step": loop_ms, "time_to_first_chunk_s": float(t_first or 0.0),
+        "wall_time_s": float(wall),
+    }  # fmt: skip
+    traj_out = {
+        "t": h * np.arange(1, int(act.sum()) * rec.phys_x.shape[1] + 1), "x": rec.phys_x[act].reshape(-1, 12),
+        "thrust": rec.phys_thrust[act].reshape(-1, 4), "path": np.asarray(path.waypoints),
+        "trajectory": np.asarray(traj.waypoints)[:n_traj], "start": start, "goal": goal, "mpc_t": rec.t[act],
+        "mpc_status": rec.ctrl_status[act], "mpc_iterations": rec.ctrl_iterations[act], "h": np.array(h),
+    }  # fmt: skip
+    flight = Flight(metrics, info, traj_out, pathlib.Path(out_dir) if out_dir is not None else None)
     if out_dir is not None:
         out = pathlib.Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
-        np.savez_compressed(out / "trajectory.npz", **traj)
-        (out / "metrics.json").write_text(json.dumps(metrics, indent=2, sort_keys=True))
+        np.savez_compressed(out / "trajectory.npz", **traj_out)
+        (out / "metrics.json").write_text(json.dumps(flight.to_dict(), indent=2, sort_keys=True))
         if plots:
             from sims import plots as plotmod
 
-            plotmod.flight_plots(vm, traj, out)
-    return Flight(metrics, traj, pathlib.Path(out_dir) if out_dir is not None else None)
-
-
-def _trajectory(rec, plant, wps, start, goal):
-    h = float(np.asarray(plant.h))
-    px = rec["phys_x"].reshape(-1, 12)
-    pT = rec["phys_thrust"].reshape(-1, 4)
-    n = len(px)
-    return {
-        "t": h * np.arange(1, n + 1), "x": px, "thrust": pT, "path": wps, "start": start, "goal": goal,
-        "mpc_t": rec["t"], "mpc_status": rec["ctrl_status"], "h": np.array(h),
-    }
-
-
-def mpc_health(ctrl_status) -> dict:
-    """MPC step health from the recorded controller status words: ok / not-ok counts (jaxguide.status.ok)
-    and, for the not-ok steps, how many carry each failure bit (by name)."""
-    st = [int(s) for s in np.asarray(ctrl_status).ravel()]
-    bits: dict[str, int] = {}
-    for s in st:
-        # a word without SOLVED and without a failure bit is not ok either: count it by that name
-        for name in failures(s) or ([] if ok(s) else ["NOT_SOLVED"]):
-            bits[name] = bits.get(name, 0) + 1
-    n_ok = sum(ok(s) for s in st)
-    return {"ok_mpc_steps": n_ok, "not_ok_mpc_steps": len(st) - n_ok, "mpc_failure_bits": dict(sorted(bits.items()))}
-
-
-def _metrics(traj, rec, vm, params, carry, wall, path):
-    x, T, t = traj["x"], traj["thrust"], traj["t"]
-    h = float(traj["h"])
-    r = x[:, 0:3]
-    d_c, d_box = distance_metrics(r, vm)
-    speed = np.linalg.norm(x[:, 6:9], axis=1)
-    goal_time = float(np.asarray(carry.goal_time))
-    status = int(np.asarray(carry.status))
-    flown = float(np.linalg.norm(np.diff(np.concatenate([x[:1, 0:3], r]), axis=0), axis=1).sum())
-    v = params.vehicle
-    health = mpc_health(rec["ctrl_status"])
-    return {
-        "reached_goal": bool(np.isfinite(goal_time)),
-        "flight_time_s": goal_time if np.isfinite(goal_time) else None,
-        "simulated_time_s": float(t[-1]) if len(t) else 0.0,
-        "distance_flown_m": flown,
-        "path_length_m": float(np.linalg.norm(np.diff(traj["path"], axis=0), axis=1).sum()),
-        "path_waypoints": int(len(traj["path"])),
-        "path_cost": float(path.cost),
-        "mean_distance_to_O_m": float(np.mean(d_c)),
-        "std_distance_to_O_m": float(np.std(d_c)),
-        "min_clearance_m": float(np.min(d_box)),
-        "uav_radius_m": float(v.radius),
-        "collision": bool(np.min(d_box) <= float(v.radius)),
-        "mean_speed_mps": float(np.mean(speed)),
-        "max_speed_mps": float(np.max(speed)),
-        "max_roll_deg": float(np.degrees(np.max(np.abs(x[:, 3])))),
-        "max_pitch_deg": float(np.degrees(np.max(np.abs(x[:, 4])))),
-        "roll_limit_deg": float(np.degrees(v.phi_max)),
-        "pitch_limit_deg": float(np.degrees(v.theta_max)),
-        "rotor_thrust_min_N": float(T.min()),
-        "rotor_thrust_max_N": float(T.max()),
-        "rotor_thrust_range_allowed_N": [float(v.T_min), float(v.T_max)],
-        "clamped_physics_steps": int(np.asarray(carry.n_clamped)),
-        "infeasible_mpc_steps": int(np.asarray(carry.n_infeas)),  # PRIMAL_INFEASIBLE steps
-        **health,  # ok_mpc_steps, not_ok_mpc_steps, mpc_failure_bits
-        "mpc_steps": int(len(rec["t"])),
-        "physics_steps": int(len(t)),
-        "physics_step_s": h,
-        "final_status": describe(status),
-        "diverged": bool(status & int(Status.DIVERGED)),
-        "wall_time_s": float(wall),
-    }
+            plotmod.flight_plots(vm, traj_out, out)
+    return flight

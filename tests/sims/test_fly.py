@@ -9,16 +9,18 @@ import pytest
 
 from jaxguide.status import Status as S
 from jaxguide.status import ok
+import jaxguide as jg
 from sims import fly as flymod
 from sims import scenarios
+from sims.metrics import mpc_health
 
 
 @pytest.fixture(scope="module")
 def small_flight(tmp_path_factory):
     """`jaxguide fly` end to end (console script entry point) on the small office: a short flight."""
     out = tmp_path_factory.mktemp("fly")
-    res = subprocess.run([sys.executable, "-m", "jaxguide.cli", "fly", "--small", "--out", str(out), "--no-progress",
-                          "--resolve-steps", "20"], capture_output=True, text=True)
+    res = subprocess.run([sys.executable, "-m", "jaxguide.cli", "fly", "--small", "--out", str(out), "--no-progress"],
+                         capture_output=True, text=True)
     assert res.returncode == 0, res.stdout + res.stderr
     assert "fully explored" in res.stdout and "metrics.json" in res.stdout
     return res, out
@@ -52,8 +54,18 @@ def test_metrics_match_trajectory(small_flight):
     centres = np.asarray(sc.map.origin) + O * np.asarray(sc.map.voxel)
     sample = r[:: max(1, len(r) // 50)]
     d = np.sqrt(((sample[:, None, :] - centres[None]) ** 2).sum(-1)).min(1)
-    d_c, _ = flymod.distance_metrics(sample, sc.map.replace(explored=np.ones_like(sc.map.occupied)))
+    world = jg.World.from_map(sc.map.replace(explored=np.ones_like(sc.map.occupied)), jg.TACTICAL)
+    d_c, _ = world.distance_metrics(sample)
     np.testing.assert_allclose(d_c, d, rtol=1e-12)
+    # the metrics' distances are the trajectory's (the file holds the flown physics steps)
+    d_all, _ = world.distance_metrics(r)
+    np.testing.assert_allclose(m["mean_distance_to_O_m"], d_all.mean(), rtol=1e-12)
+    np.testing.assert_allclose(m["mpc_iterations_mean"], tr["mpc_iterations"].mean(), rtol=1e-12)
+    # the flown trajectory was resampled at the nominal speed: rows nominal_speed n_t dT apart but the last
+    g = jg.TACTICAL.guidance
+    gaps = np.linalg.norm(np.diff(tr["trajectory"], axis=0), axis=1)
+    np.testing.assert_allclose(gaps[:-1], g.nominal_speed * g.n_t * g.dT, rtol=1e-9)
+    assert m["warm_started_mpc_steps"] > 0.9 * m["mpc_steps"]
     goal = tr["goal"]
     reach = (np.linalg.norm(r - goal, axis=1) <= 0.1) & (np.linalg.norm(x[:, 6:9], axis=1) <= 0.1)
     np.testing.assert_allclose(m["flight_time_s"], tr["t"][np.argmax(reach)], atol=1e-9)
@@ -70,7 +82,7 @@ def test_mpc_health_counts_by_ok():
     failure bits by name; a word without SOLVED and without a failure bit counts as NOT_SOLVED."""
     words = [S.SOLVED, S.SOLVED | S.TERMINAL_SOFTENED | S.LIMIT_PREDICTED, S.SOLVED | S.PRIMAL_INFEASIBLE,
              S.INVALID_INPUT, 0, S.SOLVED | S.MAX_ITERATIONS | S.PRIMAL_INFEASIBLE]
-    h = flymod.mpc_health(np.array([int(w) for w in words], np.int32))
+    h = mpc_health(np.array([int(w) for w in words], np.int32))
     assert h == {"ok_mpc_steps": 2, "not_ok_mpc_steps": 4,
                  "mpc_failure_bits": {"INVALID_INPUT": 1, "MAX_ITERATIONS": 1, "NOT_SOLVED": 1, "PRIMAL_INFEASIBLE": 2}}
 
@@ -102,8 +114,7 @@ def test_cli_start_in_obstacle(tmp_path):
 def bay_flights():
     """Both presets on the small high bay, in one process (padded paths, whole chunks: one compile for both)."""
     sc = scenarios.high_bay()
-    return sc, {p: flymod.fly(sc, p, out_dir=None, progress=False, plots=False, resolve_steps=0)
-                for p in ("tactical", "reckless")}
+    return sc, {p: flymod.fly(sc, p, out_dir=None, progress=False, plots=False) for p in ("tactical", "reckless")}
 
 
 @pytest.mark.slow
@@ -117,12 +128,12 @@ def test_tactical_hugs_closer_than_reckless_in_the_bay(bay_flights):
     zt, zr = tac.trajectory["path"][:, 2], rec.trajectory["path"][:, 2]
     assert zt.min() < 1.3 and np.allclose(zr, sc.start[2])
     for m in (tac.metrics, rec.metrics):
-        assert m["reached_goal"] and not m["diverged"], m
-        assert not m["collision"] and m["min_clearance_m"] > m["uav_radius_m"]
-        assert m["max_roll_deg"] < m["roll_limit_deg"] and m["max_pitch_deg"] < m["pitch_limit_deg"]
-        assert m["infeasible_mpc_steps"] == 0
-    assert tac.metrics["mean_distance_to_O_m"] + 0.2 < rec.metrics["mean_distance_to_O_m"], (
-        tac.metrics["mean_distance_to_O_m"], rec.metrics["mean_distance_to_O_m"])
+        assert m.reached_goal and not m.diverged, m
+        assert not m.collision and m.min_clearance_m > m.uav_radius_m
+        assert m.max_roll_deg < m.roll_limit_deg and m.max_pitch_deg < m.pitch_limit_deg
+        assert m.infeasible_mpc_steps == 0
+    assert tac.metrics.mean_distance_to_O_m + 0.2 < rec.metrics.mean_distance_to_O_m, (
+        tac.metrics.mean_distance_to_O_m, rec.metrics.mean_distance_to_O_m)
 
 
 def test_office_default_route_is_the_bay_route():
