@@ -460,7 +460,8 @@ SPECS: tuple[Spec, ...] = (
     _f("psi_max", G, "yaw bound about psi_f (3.34)", "rad", "(0, pi]"),
     _f("v_bar", G, "minimum speed in the Bubble Bath radius", "m/s", "> 0"),
     _f("v_cap", G, "maximum speed in the Bubble Bath radius", "m/s", "> 0", also=">= v_bar"),
-    _f("nominal_speed", G, "nominal speed for timing and offline corridors", "m/s", "> 0"),
+    _f("nominal_speed", G, "nominal cruise speed of the trajectory stage (and the corridor benchmark)", "m/s",
+       "> 0", "choice 0.4: 0.2 m per MPC segment", also="<= v_cap"),
     _f("fov_h", G, "camera horizontal field of view (full)", "rad", "(0, pi)"),
     _f("fov_v", G, "camera vertical field of view (full)", "rad", "(0, pi)"),
     _f("cam_range", G, "camera range", "m", "> 0"),
@@ -586,6 +587,10 @@ CROSS: tuple[Cross, ...] = (
                     f"{_short(0.5 * _fl(p, 'voxel'))} m"),
     Cross(("v_bar", "v_cap"), lambda p: bool(np.all(_fl(p, "v_cap") >= _fl(p, "v_bar"))),
           lambda p: f"parameter v_cap = {_short(p.guidance.v_cap)} must be >= v_bar = {_short(p.guidance.v_bar)}"),
+    # the trajectory stage's cruise speed stays within the speed the Bubble Bath radius is sized for
+    Cross(("nominal_speed", "v_cap"), lambda p: bool(np.all(_fl(p, "nominal_speed") <= _fl(p, "v_cap"))),
+          lambda p: f"parameter nominal_speed = {_short(p.guidance.nominal_speed)} must be <= v_cap = "
+                    f"{_short(p.guidance.v_cap)} m/s (range nominal_speed <= v_cap)"),
     _gt("sensing_radius", "radius"),
     # erratum 15: R_l > 0 and the Schur complement R~_r - R~_rl R_l^-1 R~_rl^T > 0 (factor 2 if strict)
     Cross(("R_r", "R_rl", "R_l", "erratum15_strict"), _schur_ok,
