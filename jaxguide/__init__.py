@@ -8,6 +8,7 @@ The small public API (``import jaxguide as jg``):
   ``select_goal``;
 * planning: ``astar``, ``lpastar``, ``LPAStar``, ``DStarLite``, ``PlanningError``, ``PathExtractionError``;
 * corridors: ``bubble_bath``, ``box_polytope``;
+* trajectory: ``schedule``, ``Trajectory`` (the planner's path resampled by arclength for the MPC);
 * dynamics and MPC: ``zeta``, ``discretize``, ``mpc_step``, ``hover_prev``, ``MPCOutput``, ``solve_qp``,
   ``LQProblem``, ``QPSolution``.
 
@@ -44,6 +45,8 @@ _LAZY = {
     "PathExtractionError": ("jaxguide.planning", "PathExtractionError"),
     "bubble_bath": ("jaxguide.corridors", "bubble_bath"),
     "box_polytope": ("jaxguide.corridors", "box_polytope"),
+    "schedule": ("jaxguide.trajectory", "schedule"),
+    "Trajectory": ("jaxguide.trajectory", "Trajectory"),
     "zeta": ("jaxguide.linearization", "zeta"),
     "discretize": ("jaxguide.linearization", "discretize"),
     "mpc_step": ("jaxguide.mpc", "mpc_step"),
