@@ -279,6 +279,17 @@ def test_vmap_over_nominal_speed():
     assert np.all(np.asarray(ok(batch.status)))
 
 
+def test_grad_over_nominal_speed_matches_finite_differences():
+    def f(v):
+        t = schedule(ZIGZAG, P0.replace(nominal_speed=v), max_len=30)
+        return jnp.sum(jnp.where(t.mask[:, None], t.waypoints, 0.0) ** 2)
+
+    v, eps = 0.43, 1e-6
+    g = jax.grad(f)(v)
+    fd = (f(v + eps) - f(v - eps)) / (2 * eps)
+    assert np.isfinite(float(g)) and float(g) == pytest.approx(float(fd), rel=1e-6)
+
+
 # ----------------------------------------------------------------------------------------------
 # overflow and the two tiers of input checks
 
