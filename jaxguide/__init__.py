@@ -9,8 +9,10 @@ The small public API (``import jaxguide as jg``):
 * planning: ``astar``, ``lpastar``, ``LPAStar``, ``DStarLite``, ``PlanningError``, ``PathExtractionError``;
 * corridors: ``bubble_bath``, ``box_polytope``;
 * trajectory: ``schedule``, ``Trajectory`` (the planner's path resampled by arclength for the MPC);
-* dynamics and MPC: ``zeta``, ``discretize``, ``mpc_step``, ``hover_prev``, ``MPCOutput``, ``solve_qp``,
-  ``LQProblem``, ``QPSolution``.
+* dynamics and MPC: ``zeta``, ``discretize``; the controller ``MPC`` (static settings; ``init`` ->
+  ``MPCState``, ``step(state, chi0, MPCReference, polytope, params)`` -> (``MPCOutput``, ``MPCState``)),
+  ``MPCInputError``, the pole-placement controller ``Linear``; the QP ``solve_qp``, ``LQProblem``,
+  ``QPSolution``.
 
 Everything but the parameters is imported lazily on first use (``import jaxguide`` stays cheap).
 """
@@ -49,9 +51,12 @@ _LAZY = {
     "Trajectory": ("jaxguide.trajectory", "Trajectory"),
     "zeta": ("jaxguide.linearization", "zeta"),
     "discretize": ("jaxguide.linearization", "discretize"),
-    "mpc_step": ("jaxguide.mpc", "mpc_step"),
-    "hover_prev": ("jaxguide.mpc", "hover_prev"),
+    "MPC": ("jaxguide.mpc", "MPC"),
+    "MPCState": ("jaxguide.mpc", "MPCState"),
+    "MPCReference": ("jaxguide.mpc", "MPCReference"),
     "MPCOutput": ("jaxguide.mpc", "MPCOutput"),
+    "MPCInputError": ("jaxguide.mpc", "MPCInputError"),
+    "Linear": ("jaxguide.control", "Linear"),
     "solve_qp": ("jaxguide.qp", "solve"),
     "LQProblem": ("jaxguide.qp", "LQProblem"),
     "QPSolution": ("jaxguide.qp", "QPSolution"),
