@@ -21,6 +21,7 @@ import numpy as np
 
 def instances(P, B, dtype, seed=0):
     from jaxguide import dynamics, mpc
+    from jaxguide.corridors import Polytope
     from jaxguide.linearization import chi_of_state
 
     g = P.guidance
@@ -40,11 +41,13 @@ def instances(P, B, dtype, seed=0):
     chi0 = chi0.at[:, 0:3].add(jnp.asarray(rng.uniform(-0.1, 0.1, (B, 3)), dtype))
     chi0 = chi0.at[:, 3:6].add(jnp.asarray(rng.uniform(-0.3, 0.3, (B, 3)), dtype))
     i = jnp.asarray(rng.integers(0, g.n_t, B), jnp.int32)
-    prev = mpc.hover_prev(P, dtype)
+    prev = mpc.MPC().init(P, n_planes=n_p, dtype=dtype)  # hover predictions: the barrier weights of step one
+    poly = Polytope(F, f, pm, jnp.int32(0))
 
     def one(c, ii):
-        prob, _ = mpc.build_qp(c, ii, wps, mask, F, f, pm, rO, rOm, jnp.asarray(1.0, dtype),
-                               jnp.asarray(0.0, dtype), prev, P)
+        ref = mpc.MPCReference(i=ii, waypoints=wps, waypoint_mask=mask, r_O=rO, r_O_mask=rOm,
+                               d_term=jnp.asarray(1.0, dtype), psi_f=jnp.asarray(0.0, dtype))
+        prob, _ = mpc.build_qp(c, ref, poly, prev, P)
         return prob
 
     return jax.jit(jax.vmap(one))(chi0, i)
