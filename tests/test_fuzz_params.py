@@ -14,7 +14,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import jaxguide as jg
-from jaxguide.params import SPECS, ParameterError, _parse_bound, check, validate
+from jaxguide.params import SPECS, ParameterError, check, validate
+from jaxguide.params.specs import _parse_bound
 
 P = jg.TACTICAL
 
