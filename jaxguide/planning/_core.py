@@ -34,11 +34,19 @@ INF = np.inf
 
 
 class PlanningError(ValueError):
-    """Base class of the planners' errors (a ValueError)."""
+    """Base class of the planners' errors (a ValueError).
+
+    ``status`` holds the failure bit a planner called with ``throw=False`` puts in the returned
+    :class:`Path` instead of raising (Status.UNREACHABLE unless a subclass says otherwise).
+    """
+
+    status: int = int(Status.UNREACHABLE)
 
 
 class OutsideMapError(PlanningError):
-    """The start or goal lies outside the map."""
+    """The start or goal lies outside the map (``status``: Status.INVALID_INPUT)."""
+
+    status = int(Status.INVALID_INPUT)
 
 
 class StartInObstacleError(PlanningError):
@@ -76,15 +84,19 @@ class PathExtractionError(PlanningError):
 
 @dataclass(frozen=True)
 class Path:
-    """A planned path.
+    """A planned path, or a failed plan (``throw=False``); test it with ``jaxguide.ok(path.status)``.
 
     Attributes:
         waypoints: float64[L, 3], voxel centres in world coordinates (m), start to goal, no two
-            equal consecutive points (Sect. 3.4.3); L = 1 when start and goal share a voxel.
+            equal consecutive points (Sect. 3.4.3); L = 1 when start and goal share a voxel;
+            L = 0 for a failed plan.
         indices: int64[L, 3], their voxel indices.
-        cost: optimal cost (3.3) of the path (m, kappa-weighted).
-        status: int, jaxguide.status bits (SOLVED, START_SNAPPED).
+        cost: optimal cost (3.3) of the path (m, kappa-weighted); inf for a failed plan.
+        status: int, jaxguide.status bits: SOLVED [| START_SNAPPED] for a path; for a failed plan
+            the error's failure bit (UNREACHABLE: unreachable goal, start or goal in O or off the
+            graph; INVALID_INPUT: start or goal outside the map; PATH_BROKEN) and no SOLVED.
         expanded: number of nodes the search expanded (or re-expanded, for the incremental ones).
+        message: the error message of a failed plan ("" for a path).
     """
 
     waypoints: np.ndarray
@@ -92,9 +104,27 @@ class Path:
     cost: float
     status: int
     expanded: int = 0
+    message: str = ""
 
     def __len__(self) -> int:
         return int(self.waypoints.shape[0])
+
+
+def failed_path(err: PlanningError) -> Path:
+    """The :class:`Path` a planner returns with ``throw=False`` instead of raising ``err``."""
+    return Path(np.zeros((0, 3)), np.zeros((0, 3), np.int64), INF, int(err.status), 0, str(err))
+
+
+def guarded(throw: bool, fn, *args, **kw) -> Path:
+    """``fn(*args, **kw)``; with ``throw=False`` a PlanningError becomes :func:`failed_path`."""
+    if not isinstance(throw, (bool, np.bool_)):
+        raise ValueError(f"throw must be a bool, got {throw!r}")
+    try:
+        return fn(*args, **kw)
+    except PlanningError as e:
+        if throw:
+            raise
+        return failed_path(e)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -113,21 +143,32 @@ def _as_vec3(x, name: str) -> np.ndarray:
     return a
 
 
-def world_inputs(world, voxel=None, origin=None):
-    """(d2 float64[nx, ny, nz], O bool[...], voxel f[3], origin f[3]) from a map or a distance field.
+def world_inputs(world, voxel=None, origin=None, params=None):
+    """(d2 float64[nx, ny, nz], O bool[...], voxel f[3], origin f[3], World or None) for a planner.
 
-    ``world`` is either a VoxelMap-like object (``occupied``, ``explored``, ``origin``, ``voxel``;
-    d2 from scipy's exact EDT with the voxel sampling) or a distance field d2 float[nx, ny, nz] (m,
-    0 on O, inf where O is empty) with ``voxel`` and ``origin`` given separately.
+    ``world`` is a :class:`jaxguide.World` (its cached float64 host field; ``voxel`` / ``origin``
+    must be None or equal its own), a VoxelMap (a World is built from it with ``params``: one
+    distance transform; ``voxel`` / ``origin`` override the map's own), or a distance field d2
+    float[nx, ny, nz] (m, 0 on O, inf where O is empty) with ``voxel`` and ``origin`` given
+    separately (then no World: the field is used as given).
     """
-    if hasattr(world, "occupied") and hasattr(world, "explored"):
-        from scipy import ndimage
+    from jaxguide.world import World
 
-        O = np.asarray(world.occupied, bool) & np.asarray(world.explored, bool)
-        vox = _as_vec3(world.voxel if voxel is None else voxel, "voxel")
-        org = _as_vec3(world.origin if origin is None else origin, "origin")
-        d2 = ndimage.distance_transform_edt(~O, sampling=vox) if O.any() else np.full(O.shape, INF)
-        return np.asarray(d2, float), O, vox, org
+    if isinstance(world, World):
+        hf = world.host_field()
+        for name, given, own in (("voxel", voxel, hf.voxel), ("origin", origin, hf.origin)):
+            if given is not None and not np.array_equal(_as_vec3(given, name), own):
+                raise ValueError(f"{name}={np.asarray(given).tolist()} differs from the World's {own.tolist()}: "
+                                 f"a World fixes its {name}; pass None")
+        return hf.d2, hf.O, hf.voxel.copy(), hf.origin.copy(), world
+    if hasattr(world, "occupied") and hasattr(world, "explored"):
+        if params is None:
+            raise ValueError("params are needed to build a World from a VoxelMap")
+        from jaxguide.voxels import VoxelMap
+
+        m = VoxelMap(world.occupied, world.explored, world.origin if origin is None else _as_vec3(origin, "origin"),
+                     world.voxel if voxel is None else _as_vec3(voxel, "voxel"))
+        return world_inputs(World.from_map(m, params))
     d2 = np.asarray(world, dtype=float)
     if d2.ndim != 3 or min(d2.shape) < 1:
         raise ValueError(f"d2 must be a 3-D distance field [nx, ny, nz] (m), got shape {d2.shape}")
@@ -137,7 +178,7 @@ def world_inputs(world, voxel=None, origin=None):
     if not np.all(vox > 0):
         raise ValueError(f"voxel must be > 0 on every axis (m), got {vox.tolist()}")
     org = _as_vec3(0.0 if origin is None else origin, "origin")
-    return d2, d2 == 0.0, vox, org
+    return d2, d2 == 0.0, vox, org, None
 
 
 #: the parameters a planner consumes: kappa (3.5), the vertical bias (3.6) and the clearance (radius,

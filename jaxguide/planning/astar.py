@@ -20,6 +20,7 @@ from jaxguide.planning._core import (
     Path,
     UnreachableGoalError,
     build_grid,
+    guarded,
     make_path,
     resolve_endpoints,
     world_inputs,
@@ -187,13 +188,14 @@ def astar(
     connectivity: int | None = None,
     danger=None,
     bias_mode: str = "both",
+    throw: bool = True,
 ) -> Path:
     """Optimal tactical path from ``start`` to ``goal`` by A* ((3.2)-(3.5)).
 
     Args:
-        world: a VoxelMap (O = occupied & explored; d2 by scipy's exact EDT) or a distance field
-            d2 float[nx, ny, nz] (m, 0 on O, inf where O is empty), e.g. from
-            ``voxels.distance_transform``.
+        world: a :class:`jaxguide.World` (its distance field; no transform), a VoxelMap (a World
+            is built from it: one transform; O = occupied & explored) or a distance field d2
+            float[nx, ny, nz] (m, 0 on O, inf where O is empty), used as given.
         start, goal: float[3], world positions (m); each maps to the voxel containing it.
         params: jaxguide.Params (mu6, mu7, mu8, clearance, connectivity, M, M1).
         voxel, origin: float[3] (m), needed with a d2 array (defaults 0.2 m and 0); with a map they
@@ -202,13 +204,16 @@ def astar(
         danger: optional bool[nx, ny, nz], Algorithm 3.3's danger set: edges with both ends in it
             use the biased metric (3.6) (see :mod:`jaxguide.planning.safety`).
         bias_mode: ``"both"`` (M), ``"up"`` or ``"down"`` (M1, one-sided).
+        throw: raise the PlanningError (default); with False return a failed :class:`Path`
+            instead (no waypoints, cost inf, the error's failure bit in ``status``, ``ok`` False).
 
     Returns:
         :class:`Path` (waypoints float[L, 3] m, indices, cost, status = SOLVED [| START_SNAPPED]).
 
     Raises:
         OutsideMapError, StartInObstacleError, GoalInObstacleError, GoalOffGraphError,
-        UnreachableGoalError (all PlanningError, a ValueError); ParameterError for bad mu6..mu8.
+        UnreachableGoalError (all PlanningError, a ValueError; only with ``throw``); ParameterError
+        for bad mu6..mu8 and ValueError for malformed arguments (always).
 
     Example:
         >>> import numpy as np, jaxguide
@@ -218,7 +223,11 @@ def astar(
         >>> len(p), round(p.cost, 6)
         (10, 1.8)
     """
-    d2, O, vox, org = world_inputs(world, voxel, origin)
+    d2, O, vox, org, _ = world_inputs(world, voxel, origin, params)
     grid = build_grid(d2, O, vox, org, params, connectivity, danger, bias_mode)
-    s, t, status = resolve_endpoints(grid, start, goal)
-    return astar_grid(grid, s, t, status)
+
+    def run():
+        s, t, status = resolve_endpoints(grid, start, goal)
+        return astar_grid(grid, s, t, status)
+
+    return guarded(throw, run)

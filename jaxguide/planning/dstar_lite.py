@@ -22,6 +22,7 @@ from jaxguide.planning._core import (
     StartInObstacleError,
     UnreachableGoalError,
     extract_path,
+    guarded,
     hdist,
     heap_remove,
     heap_set,
@@ -133,14 +134,15 @@ class DStarLite(_IncrementalBase):
     """Incremental tactical planner with a moving start (D* Lite).
 
     Args:
-        world: VoxelMap or distance field d2 float[nx, ny, nz] (m) (see :func:`astar`).
+        world: a World, a VoxelMap or a distance field d2 float[nx, ny, nz] (m) (see :func:`astar`).
         start, goal: float[3] world positions (m).
         params: jaxguide.Params.
         voxel, origin, connectivity, danger, bias_mode: as in :func:`jaxguide.planning.astar`.
+        throw: raise PlanningErrors (default) or return failed Paths (``ok(path.status)`` False).
 
     :meth:`plan` runs the first search; :meth:`move_start` moves the UAV (a start within the
     clearance snaps to the nearest graph voxel, Status.START_SNAPPED); :meth:`add_obstacles` /
-    :meth:`update` update the capped distance locally and repair.  Each returns the optimal
+    :meth:`update` (a new World or O mask) install the new distance field and repair.  Each returns the optimal
     :class:`Path` from the current start.
 
     Example:
@@ -236,9 +238,13 @@ class DStarLite(_IncrementalBase):
         later calls plan from there, as a fresh search would.
         """
         gr = self.grid
-        si = gr.to_index(new_start, "new_start")
-        s = gr.lin(si)
-        if not gr.free[s]:
-            raise StartInObstacleError(f"new_start {np.asarray(new_start).tolist()} m (voxel {si}) lies in O")
-        self.anchor = int(s)
-        return self.plan()  # checks the goal, snaps the start, moves it (km) and repairs
+
+        def move():
+            si = gr.to_index(new_start, "new_start")
+            s = gr.lin(si)
+            if not gr.free[s]:
+                raise StartInObstacleError(f"new_start {np.asarray(new_start).tolist()} m (voxel {si}) lies in O")
+            self.anchor = int(s)
+            return self.plan()  # checks the goal, snaps the start, moves it (km) and repairs
+
+        return guarded(self.throw, move)

@@ -9,12 +9,12 @@ repairs the search instead of restarting it.
 
 Incremental map updates.  The planner's edge costs and graph membership read only the capped
 distance min(d2, cap), cap = max(mu7, clearance) (kappa = 1 beyond mu7, membership is d2 >
-clearance), stored as d (d = inf where d2 >= cap).  A new obstacle voxel o changes d only at
-voxels within cap of o, where d_new = min(d, ||r - r_o||): this update is exact for the distance to
-a union of voxels, local (a box of +-ceil(cap / voxel) voxels) and gives the exact set of nodes
-whose weight or membership changed.  Removed obstacle voxels (rare: O only grows as the map is
-explored) are handled exactly by re-running scipy's EDT on a window around them that is wide
-enough to contain every obstacle within cap of the affected voxels.
+clearance), stored as d (d = inf where d2 >= cap).  A map change arrives as a new
+:class:`jaxguide.World` (``planner.update(world_new)``; ``add_obstacles`` and an O mask build one):
+its distance field, copied to the host once, gives the new weights on the whole grid in one numba
+pass, and comparing them with the current ones gives the exact set of nodes whose weight or graph
+membership changed (additions, removals and explorations alike).  The World's field is the only
+distance code path.
 
 Exactness.  The loop's stop test treats k1 values within a relative 1e-9 as tied and expands exact
 key ties (``_core.key_not_above``): on a path at the kappa minimum the keys tie analytically and a
@@ -26,8 +26,6 @@ PathExtractionError (Status.PATH_BROKEN) instead of returning a broken path.
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 from numba import njit
 
@@ -36,13 +34,17 @@ from jaxguide.planning._core import (
     INF,
     GoalInObstacleError,
     GoalOffGraphError,
+    OutsideMapError,
     Path,
     PathExtractionError,
+    PlanningError,
     StartInObstacleError,
     UnreachableGoalError,
+    _padded_weights,
     _snap,
     build_grid,
     extract_path,
+    guarded,
     hdist,
     heap_pop,
     heap_remove,
@@ -51,92 +53,13 @@ from jaxguide.planning._core import (
     make_path,
     pad,
     resolve_endpoints,
-    weights,
     world_inputs,
 )
 from jaxguide.status import Status
+from jaxguide.voxels import _as_mask, make_map
+from jaxguide.world import World
 
 __all__ = ["LPAStar", "lpastar"]
-
-
-# ----------------------------------------------------------------------------------------------
-# local distance update (shared with D* Lite)
-
-
-@njit(cache=True, inline="always")
-def _kappa1(a, mu6, mu7, mu8):
-    if a >= mu6 and a <= mu7:
-        return mu8 + 0.5 * (1.0 - mu8) * (1.0 + math.cos(2.0 * math.pi * (a - mu6) / (mu7 - mu6)))
-    return 1.0
-
-
-@njit(cache=True)
-def _add_obstacles_kernel(d, w, free, obst, shape, pshape, r, vox, cap, clear, mu6, mu7, mu8):
-    """Min-update the capped distance d around padded obstacle voxels obst[K] (in place).
-
-    A new O voxel whose six face neighbours are all in O is never the unique nearest O voxel of
-    a free voxel (one step toward that voxel is strictly closer), so its ball is skipped; the
-    ball of the others is scanned row by row over the sphere of radius cap.
-
-    Returns (changed int64[n], member_changed bool[n]): nodes whose weight w changed (possibly
-    repeated), and whether their graph membership changed too.
-    """
-    nx, ny, nz = shape
-    nyz = pshape[1] * pshape[2]
-    pz = pshape[2]
-    out = np.empty(256, np.int64)
-    mem = np.empty(256, np.bool_)
-    n = 0
-    for o in obst:
-        free[o] = False
-    cap2 = cap * cap
-    for o in obst:
-        ox = o // nyz
-        orr = o - ox * nyz
-        oy = orr // pz
-        oz = orr - oy * pz
-        interior = (1 < ox < nx and 1 < oy < ny and 1 < oz < nz and not free[o - 1] and not free[o + 1]
-                    and not free[o - pz] and not free[o + pz] and not free[o - nyz] and not free[o + nyz])
-        if interior:
-            if w[o] != np.inf:
-                if n == out.size:
-                    out = np.concatenate((out, np.empty(out.size, np.int64)))
-                    mem = np.concatenate((mem, np.empty(mem.size, np.bool_)))
-                out[n] = o
-                mem[n] = True
-                n += 1
-                w[o] = np.inf
-            d[o] = 0.0
-            continue
-        for x in range(max(1, ox - r[0]), min(nx, ox + r[0]) + 1):
-            dx = (x - ox) * vox[0]
-            for y in range(max(1, oy - r[1]), min(ny, oy + r[1]) + 1):
-                dy = (y - oy) * vox[1]
-                rem = cap2 - dx * dx - dy * dy
-                if rem < 0.0:
-                    continue
-                hz = min(r[2], int(math.sqrt(rem) / vox[2]) + 1)
-                base = x * nyz + y * pz
-                for z in range(max(1, oz - hz), min(nz, oz + hz) + 1):
-                    dz = (z - oz) * vox[2]
-                    q = dx * dx + dy * dy + dz * dz
-                    v = base + z
-                    dv = d[v]
-                    if q < cap2 and q < dv * dv:
-                        dist = math.sqrt(q)
-                        if dist >= dv:
-                            continue
-                        d[v] = dist
-                        nw = _kappa1(dist, mu6, mu7, mu8) if dist > clear else np.inf
-                        if nw != w[v]:
-                            if n == out.size:
-                                out = np.concatenate((out, np.empty(out.size, np.int64)))
-                                mem = np.concatenate((mem, np.empty(mem.size, np.bool_)))
-                            out[n] = v
-                            mem[n] = (nw == np.inf) != (w[v] == np.inf)
-                            n += 1
-                            w[v] = nw
-    return out[:n], mem[:n]
 
 
 #: Smallest mu8 for which LPA* and D* Lite repair incrementally (below it they restart, see
@@ -148,17 +71,26 @@ class _IncrementalBase:
     """Graph state shared by LPA* and D* Lite: the capped distance, O and the local updates."""
 
     def __init__(self, world, start, goal, params: Params, *, voxel=None, origin=None, connectivity=None,
-                 danger=None, bias_mode="both"):
-        d2, O, vox, org = world_inputs(world, voxel, origin)
+                 danger=None, bias_mode="both", throw: bool = True):
+        if not isinstance(throw, (bool, np.bool_)):
+            raise ValueError(f"throw must be a bool, got {throw!r}")
+        self.throw = bool(throw)
+        d2, O, vox, org, self.world = world_inputs(world, voxel, origin, params)
         self.params = params
         self.grid = build_grid(d2, O, vox, org, params, connectivity, danger, bias_mode)
         gr = self.grid
         self.cap = max(gr.mu[1], gr.clearance)
-        self._r = np.ceil(self.cap / gr.voxel - 1e-12).astype(np.int64)
         self.d = pad(np.where(d2 < self.cap, d2, INF), 0.0).ravel()
         self.O = np.array(O, dtype=bool)
         self.status = 0
-        s, t, self.status = resolve_endpoints(gr, start, goal)
+        try:
+            s, t, self.status = resolve_endpoints(gr, start, goal)
+        except PlanningError as e:
+            # with throw=False the planner is built anyway and plan() reports the error as a failed
+            # Path (the same checks run again there); a point outside the map always raises
+            if self.throw or isinstance(e, OutsideMapError):
+                raise
+            s, t = gr.lin(gr.to_index(start, "start")), gr.lin(gr.to_index(goal, "goal"))
         self.start, self.goal = int(s), int(t)
         # the UAV's own voxel (before any snapping): every repair re-snaps from here, never from a
         # previously snapped start, so the effective start equals a fresh search's on the new map
@@ -179,17 +111,16 @@ class _IncrementalBase:
         self.incremental = gr.mu[2] >= MIN_MU8_INCREMENTAL
 
     def copy(self):
-        """An independent copy of the planner's whole state (e.g. to branch several repairs)."""
+        """An independent copy of the planner's whole state (e.g. to branch several repairs).
+
+        The World (immutable) is shared, not copied.
+        """
         import copy
 
-        return copy.deepcopy(self)
+        memo = {} if self.world is None else {id(self.world): self.world}
+        return copy.deepcopy(self, memo)
 
-    # -- map changes -----------------------------------------------------------------------------
-
-    def _lin_many(self, idx) -> np.ndarray:
-        idx = self._as_idx(idx)
-        p = self.grid.pshape
-        return ((idx[:, 0] + 1) * p[1] + idx[:, 1] + 1) * p[2] + idx[:, 2] + 1
+    # -- map changes: the new World's distance field, copied to the host once per update ------------
 
     def _as_idx(self, idx) -> np.ndarray:
         """Voxel indices int[K, 3] (or int[3]) as int64[K, 3], checked: integers inside the map."""
@@ -199,77 +130,54 @@ class _IncrementalBase:
             a = None
         shape_ok = a is not None and (a.shape == (3,) or (a.ndim == 2 and a.shape[1] == 3))
         if not shape_ok or not np.all(np.isfinite(a)) or not np.all(a == np.round(a)):
-            shown = np.asarray(idx, dtype=object).tolist() if a is None or a.size <= 12 else f"shape {a.shape}"
-            raise ValueError(f"obstacle voxel indices idx must be integers int[K, 3], got {shown!r}")
-        idx = a.astype(np.int64).reshape(-1, 3)
+            raise ValueError(f"obstacle voxel indices idx must be integers int[K, 3], got {np.asarray(idx).tolist()!r}")
+        idx = a.reshape(-1, 3).astype(np.int64)
         n = np.asarray(self.grid.shape)
         if np.any(idx < 0) or np.any(idx >= n):
             raise ValueError(f"obstacle voxel indices idx must lie in [0, {self.grid.shape}) per axis")
         return idx
 
-    def _local_add(self, idx):
-        idx = self._as_idx(idx)
-        lin = self._lin_many(idx)
-        new = ~self.O[idx[:, 0], idx[:, 1], idx[:, 2]] if len(idx) else np.zeros(0, bool)
-        idx, lin = idx[new], lin[new]
-        if len(idx) == 0:
-            return np.zeros(0, np.int64), np.zeros(0, bool)
-        self.O[idx[:, 0], idx[:, 1], idx[:, 2]] = True
+    def _world_of(self, new) -> World:
+        """The World to install: ``new`` itself (checked against the grid) or one for an O mask."""
         gr = self.grid
-        mu6, mu7, mu8 = gr.mu
-        return _add_obstacles_kernel(
-            self.d, gr.w, gr.free, lin, np.asarray(gr.shape, np.int64), np.asarray(gr.pshape, np.int64),
-            self._r, gr.voxel, self.cap, gr.clearance, mu6, mu7, mu8,
-        )
+        if isinstance(new, World):
+            if new.shape != gr.shape:
+                raise ValueError(f"the new World must have the planner's shape {gr.shape}, got {new.shape}")
+            hf = new.host_field()
+            if not (np.array_equal(hf.voxel, gr.voxel) and np.array_equal(hf.origin, gr.origin)):
+                raise ValueError(f"the new World's voxel {hf.voxel.tolist()} / origin {hf.origin.tolist()} differ from "
+                                 f"the planner's {gr.voxel.tolist()} / {gr.origin.tolist()}")
+            return new
+        if np.shape(new) != gr.shape:
+            raise ValueError(f"O_new must be a World or a bool mask of the map's shape {gr.shape}, "
+                             f"got {type(new).__name__} of shape {np.shape(new)}")
+        O_new = _as_mask(new, "O_new")
+        if self.world is None:  # built from a raw d2: a map with everything explored
+            m = make_map(O_new, True, gr.origin, gr.voxel)
+            return World.from_map(m, self.params, window=(1, 1, 1))
+        occ = np.asarray(self.world.map.occupied, bool)
+        exp = np.asarray(self.world.map.explored, bool)
+        # O becomes exactly O_new; occupied-but-unexplored voxels stay as they were
+        return self.world.update(occupied_new=(occ & ~exp) | O_new, explored_new=exp | O_new)
 
-    def _local_remove(self, O_new, removed):
-        """Exact update around removed O voxels: scipy EDT on a window 2 * cap wide around them."""
-        from scipy import ndimage
+    def _install(self, world: World):
+        """Replace the distance field by the World's (host copy); returns (changed nodes, membership changed).
 
+        The weights kappa(d2) (3.5) are recomputed on the whole grid in one numba pass and compared
+        with the current ones: the changed nodes are exactly those whose weight or graph membership
+        changed, whatever the map change (additions, removals, explorations).
+        """
         gr = self.grid
-        shape = np.asarray(gr.shape)
-        lo, hi = removed.min(0), removed.max(0) + 1
-        alo, ahi = np.maximum(lo - self._r, 0), np.minimum(hi + self._r, shape)  # affected voxels
-        wlo, whi = np.maximum(lo - 2 * self._r, 0), np.minimum(hi + 2 * self._r, shape)  # window
-        win = O_new[wlo[0]:whi[0], wlo[1]:whi[1], wlo[2]:whi[2]]
-        if win.any():
-            dw = ndimage.distance_transform_edt(~win, sampling=gr.voxel)
-        else:
-            dw = np.full(win.shape, INF)
-        a = dw[alo[0] - wlo[0]:ahi[0] - wlo[0], alo[1] - wlo[1]:ahi[1] - wlo[1], alo[2] - wlo[2]:ahi[2] - wlo[2]]
-        dnew = np.where(a < self.cap, a, INF)
-        ii = np.indices(dnew.shape).reshape(3, -1).T + alo
-        lin = self._lin_many(ii)
-        mu6, mu7, mu8 = gr.mu
-        wnew = weights(dnew.ravel(), gr.clearance, mu6, mu7, mu8)
-        wold = gr.w[lin]
-        ch = wnew != wold
-        self.d[lin] = dnew.ravel()
-        gr.w[lin] = wnew
-        gr.free[self._lin_many(removed)] = True
-        mem = np.isinf(wnew[ch]) != np.isinf(wold[ch])
-        return lin[ch], mem
-
-    def _map_update(self, O_new):
-        O_new = np.asarray(O_new, dtype=bool)
-        if O_new.shape != self.O.shape:
-            raise ValueError(f"O_new must be a bool mask of the map's shape {self.O.shape}, got {O_new.shape}")
-        removed = np.argwhere(self.O & ~O_new)
-        added = np.argwhere(O_new & ~self.O)
-        chs, mems = [], []
-        if len(removed):
-            self.O = O_new.copy()
-            self.O[tuple(added.T)] = False  # the additions below mark them
-            c, m = self._local_remove(O_new, removed)
-            chs.append(c)
-            mems.append(m)
-        if len(added):
-            c, m = self._local_add(added)
-            chs.append(c)
-            mems.append(m)
-        if not chs:
-            return np.zeros(0, np.int64), np.zeros(0, bool)
-        return np.concatenate(chs), np.concatenate(mems)
+        hf = world.host_field()
+        w_new = _padded_weights(hf.d2, gr.clearance, *gr.mu)
+        ch = np.flatnonzero(w_new != gr.w).astype(np.int64)
+        mem = np.isinf(w_new[ch]) != np.isinf(gr.w[ch])
+        gr.w[:] = w_new
+        gr.free[:] = pad(~hf.O, False).ravel()
+        self.d = pad(np.where(hf.d2 < self.cap, hf.d2, INF), 0.0).ravel()
+        self.O = np.array(hf.O, dtype=bool)
+        self.world = world
+        return ch, mem
 
     def _effective_start(self) -> int:
         """The start a fresh search would use on the current map: the anchor, or its snap.
@@ -314,18 +222,29 @@ class _IncrementalBase:
 
         A repair with no map change: the start is re-derived from the UAV's voxel first, so a
         call after an error (a start in O, a goal off the graph) plans as a fresh search would.
+        With ``throw=False`` (constructor) a PlanningError becomes a failed :class:`Path`.
         """
-        return self.path(self._repair(np.zeros(0, np.int64), np.zeros(0, bool)))
+        return guarded(self.throw, lambda: self.path(self._repair(np.zeros(0, np.int64), np.zeros(0, bool))))
+
+    def update(self, world) -> Path:
+        """Install a new map and repair; return the path.
+
+        Args:
+            world: the updated :class:`jaxguide.World` (same shape, voxel and origin; e.g.
+                ``world.update(occupied_new, explored_new)``), or an O mask bool[nx, ny, nz]
+                (additions and removals; a World is built for it: one distance transform).
+
+        The changed nodes are found by comparing the weights of the new field with the current ones.
+        """
+        new = self._world_of(world)
+        return guarded(self.throw, lambda: self.path(self._repair(*self._install(new))))
 
     def add_obstacles(self, idx) -> Path:
-        """Add O voxels int[K, 3] (indices), update the distance locally, repair; return the path."""
-        ch, mem = self._local_add(idx)
-        return self.path(self._repair(ch, mem))
-
-    def update(self, O_new) -> Path:
-        """Replace O by the mask O_new bool[nx, ny, nz] (additions and removals); repair; return the path."""
-        ch, mem = self._map_update(O_new)
-        return self.path(self._repair(ch, mem))
+        """Add O voxels int[K, 3] (indices; they become occupied and explored), repair; return the path."""
+        idx = self._as_idx(idx)
+        O_new = self.O.copy()
+        O_new[tuple(idx.T)] = True
+        return self.update(O_new)
 
     def set_danger(self, danger) -> Path:
         """Replace Algorithm 3.3's danger set (bool[nx, ny, nz] or None); repair; return the path."""
@@ -336,7 +255,7 @@ class _IncrementalBase:
         diff = np.flatnonzero(new != gr.danger).astype(np.int64)
         gr.danger[:] = new
         # a flag change alters the node's in- and out-edges: treat it like a membership change
-        return self.path(self._repair(diff, np.ones(diff.size, bool)))
+        return guarded(self.throw, lambda: self.path(self._repair(diff, np.ones(diff.size, bool))))
 
 
 def _fmt(idx):
@@ -457,14 +376,16 @@ class LPAStar(_IncrementalBase):
     """Incremental tactical planner (LPA*) with a fixed start and goal and a changing map.
 
     Args:
-        world: VoxelMap or distance field d2 float[nx, ny, nz] (m) (see :func:`astar`).
+        world: a World, a VoxelMap or a distance field d2 float[nx, ny, nz] (m) (see :func:`astar`).
         start, goal: float[3] world positions (m).
         params: jaxguide.Params.
         voxel, origin, connectivity, danger, bias_mode: as in :func:`jaxguide.planning.astar`.
+        throw: raise PlanningErrors (default) or return failed Paths (``ok(path.status)`` False);
+            a start or goal outside the map raises at construction either way.
 
-    Use :meth:`plan` for the first search, then :meth:`add_obstacles` (voxel indices) or
-    :meth:`update` (a new O mask), which update the capped distance field locally and repair the
-    search, and return the new optimal :class:`Path`.  :meth:`set_danger` changes Algorithm 3.3's
+    Use :meth:`plan` for the first search, then :meth:`update` (the updated World, or a new O
+    mask) or :meth:`add_obstacles` (voxel indices), which install the new distance field and repair
+    the search, and return the new optimal :class:`Path`.  :meth:`set_danger` changes Algorithm 3.3's
     danger set (the affected edges are repaired too).
 
     Example:
@@ -547,6 +468,6 @@ class LPAStar(_IncrementalBase):
         return make_path(gr, lins, self.g[self.goal], self.status, expanded)
 
 
-def lpastar(world, start, goal, params: Params, **kw) -> Path:
-    """One LPA* search (equivalent to :func:`astar`); see :class:`LPAStar` for repairs."""
-    return LPAStar(world, start, goal, params, **kw).plan()
+def lpastar(world, start, goal, params: Params, *, throw: bool = True, **kw) -> Path:
+    """One LPA* search (equivalent to :func:`astar`, same arguments); see :class:`LPAStar` for repairs."""
+    return guarded(throw, lambda: LPAStar(world, start, goal, params, throw=throw, **kw).plan())
