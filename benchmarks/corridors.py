@@ -43,8 +43,8 @@ from jaxguide.corridors import (  # noqa: E402
     mdca_path,
     polytope_volume,
     sfc_path,
+    window_halfwidth,
 )
-from jaxguide.corridors.baselines import _window  # noqa: E402
 
 CHAPTER_TABLE_3_1 = {  # slope (ms per waypoint), offset (ms): MATLAB 2021b, i7 4.5 GHz
     "bubble_bath": (8.669, 64.354),
@@ -106,9 +106,9 @@ def main(argv=None):
     g = params.guidance
     speed = float(g.nominal_speed)
     W = bubble_window(params, np.asarray(m.voxel))
-    Wm = _window(m, g.sensing_radius)
+    Wm = window_halfwidth(float(g.sensing_radius), np.asarray(m.voxel, float))
     sfc_radius = 2.0
-    Ws = _window(m, sfc_radius)
+    Ws = window_halfwidth(float(sfc_radius), np.asarray(m.voxel, float))
     paths = scen.paths
     repeats = 1 if args.quick else 3
     lines = []

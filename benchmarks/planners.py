@@ -8,8 +8,11 @@ from the start and the goal), and time
 * ours: ``astar`` from scratch on the new distance field (full call: weights + search), and the
   search alone on prepared weights (``astar_search``, what the peers are given);
 * ``LPAStar.add_obstacles`` / ``DStarLite.add_obstacles`` on a copy of the planner that solved
-  the original map: the exact local update of the capped distance field plus the repair and the
-  path extraction;
+  the original map (built on its ``jaxguide.World``): the World update (one JAX distance
+  transform of the whole map), its host copy, the weights of the whole grid, the repair and the
+  path extraction; and, split, ``World.update`` alone (``world_update``) and
+  ``planner.update(world_new)`` on a prepared World (``*_repair_given_world``: host copy,
+  weights, repair, extraction);
 * peers on the same graph: dijkstra3d with field = kappa * v_min (inf off the graph), anisotropy =
   voxel / v_min (its edge weight is field[destination] * the neighbour distance in anisotropy
   units, so this is exactly (3.3)), in A* (``compass=True``) and plain Dijkstra mode, its
@@ -32,17 +35,15 @@ import time
 from pathlib import Path as FsPath
 
 import dijkstra3d
+import jax
 import numba
 import numpy as np
 from scipy import ndimage
 from scipy.sparse.csgraph import dijkstra as cs_dijkstra
 
 import jaxguide
-from jaxguide.planning import DStarLite, LPAStar, PlanningError, astar
-from jaxguide.planning import _reference as ref
-from jaxguide.planning._core import build_grid, resolve_endpoints
-from jaxguide.planning.astar import astar_grid
-from jaxguide.planning.kappa import kappa
+from jaxguide.planning import DStarLite, LPAStar, PlanningError, astar, astar_grid, build_grid, kappa, resolve_endpoints
+from jaxguide.reference import planning_numpy as ref
 from sims import scenarios
 
 RESULTS = FsPath(__file__).resolve().parent / "results"
@@ -134,23 +135,25 @@ def warmup():
 def run_map(name, m, start, goal, ns, runs, scipy_runs, d3_dijkstra_runs, seed, out_lines, times_by, sink=None):
     vox = np.asarray(m.voxel, float)
     O0 = np.asarray(m.occupied, bool) & np.asarray(m.explored, bool)
-    d20 = edt(O0, vox)
     vmin = float(vox.min())
     aniso = tuple(float(v) for v in vox / vmin)
     for pname, p in PRESETS.items():
         clear = jaxguide.clearance(p)
         mus = tuple(float(getattr(p.guidance, q)) for q in ("mu6", "mu7", "mu8"))
         uav_len = 2.0 * float(p.vehicle.radius)
-        lpa0, t_lpa_init = timed(lambda: LPAStar(d20, start, goal, p))  # noqa: B023
+        world0 = jaxguide.World.from_map(m, p)
+        world0.host_field()
+        lpa0, t_lpa_init = timed(lambda: LPAStar(world0, start, goal, p))  # noqa: B023
         base, t_lpa_plan = timed(lpa0.plan)
-        ds0 = DStarLite(d20, start, goal, p)
+        ds0 = DStarLite(world0, start, goal, p)
         _, t_ds_plan = timed(ds0.plan)
         si, ti = base.indices[0], base.indices[-1]
         rng = np.random.default_rng(seed)
         for n in list(ns) + ["ahead1"]:
             ahead = n == "ahead1"
             nn = 1 if ahead else n
-            T = {k: [] for k in ("astar", "astar_search", "lpastar_repair", "dstar_lite_repair", "d3d_astar",
+            T = {k: [] for k in ("astar", "astar_search", "lpastar_repair", "dstar_lite_repair", "world_update",
+                                 "lpastar_repair_given_world", "dstar_lite_repair_given_world", "d3d_astar",
                                  "d3d_dijkstra", "d3d_bidirectional", "scipy_dijkstra")}
             diff = {k: [] for k in ("d3d_astar", "d3d_dijkstra", "d3d_bidirectional", "scipy_dijkstra",
                                     "lpastar", "dstar_lite")}
@@ -182,6 +185,12 @@ def run_map(name, m, start, goal, ns, runs, scipy_runs, d3_dijkstra_runs, seed, 
                 T["dstar_lite_repair"].append(t)
                 expanded["dstar_lite"].append(pd.expanded)
                 diff["dstar_lite"].append(abs(pd.cost - pa.cost) / pa.cost)
+                wn, t = timed(lambda: jax.block_until_ready(world0.update(occupied_new=O)))  # noqa: B023
+                T["world_update"].append(t)
+                _, t = timed(lpa0.copy().update, wn)  # the copy is made before the clock starts
+                T["lpastar_repair_given_world"].append(t)
+                _, t = timed(ds0.copy().update, wn)
+                T["dstar_lite_repair_given_world"].append(t)
                 kap = np.where(d2 > clear, kappa(d2, *mus), np.inf)
                 field = kap * vmin
                 s3, t3 = tuple(int(i) for i in pa.indices[0]), tuple(int(i) for i in pa.indices[-1])
@@ -218,7 +227,9 @@ def run_map(name, m, start, goal, ns, runs, scipy_runs, d3_dijkstra_runs, seed, 
                          "runs": len(T["astar"]),
                          "placed_mean": float(np.mean(placed)) if placed else 0.0},
                 "ours_ms": ours,
-                "ours": {k: S[k] for k in ("astar", "astar_search", "lpastar_repair", "dstar_lite_repair")},
+                "ours": {k: S[k] for k in ("astar", "astar_search", "lpastar_repair", "dstar_lite_repair",
+                                           "world_update", "lpastar_repair_given_world",
+                                           "dstar_lite_repair_given_world")},
                 "peers_ms": peers,
                 "peers": {k: S[k] for k in peers},
                 "ratio": ratio,

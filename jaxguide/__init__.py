@@ -4,8 +4,9 @@ The small public API (``import jaxguide as jg``):
 
 * parameters: ``Params``, ``Vehicle``, ``Guidance``, ``TACTICAL``, ``RECKLESS``, ``preset``, ``validate``,
   ``clearance``, ``ParameterError``; status bits: ``Status`` and the one truth test ``ok(status)``;
-* maps and goals: ``VoxelMap``, ``make_map``, ``distance_transform``, ``ray_cast``, ``partition``,
-  ``select_goal``;
+* maps and goals: ``VoxelMap``, ``make_map``, ``World`` (a map with its distance field and padded
+  obstacles, built once and read by planners, goals and Bubble Bath), ``distance_transform``,
+  ``ray_cast``, ``partition``, ``select_goal``;
 * planning: ``astar``, ``lpastar``, ``LPAStar``, ``DStarLite``, ``PlanningError``, ``PathExtractionError``;
 * corridors: ``bubble_bath``, ``box_polytope``;
 * dynamics and MPC: ``zeta``, ``discretize``, ``mpc_step``, ``hover_prev``, ``MPCOutput``, ``solve_qp``,
@@ -32,6 +33,7 @@ from jaxguide.status import Status, ok
 _LAZY = {
     "VoxelMap": ("jaxguide.voxels", "VoxelMap"),
     "make_map": ("jaxguide.voxels", "make_map"),
+    "World": ("jaxguide.world", "World"),
     "distance_transform": ("jaxguide.voxels", "distance_transform"),
     "ray_cast": ("jaxguide.voxels", "ray_cast"),
     "partition": ("jaxguide.goals", "partition"),

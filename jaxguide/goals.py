@@ -43,9 +43,10 @@ import jax.numpy as jnp
 import numba
 import numpy as np
 
+from jaxguide import voxels
 from jaxguide.planning.graph import free_mask, neighbour_offsets
 from jaxguide.status import Status
-from jaxguide.voxels import VoxelMap, check_map, distance_transform
+from jaxguide.voxels import VoxelMap, check_map
 
 __all__ = [
     "CountTable",
@@ -555,12 +556,13 @@ class Goal(NamedTuple):
     part: Any
 
 
-def select_goal(m: VoxelMap, r, v, params, d2=None, *, max_depth: int | None = None, v_min: float = 0.05,
+def select_goal(m, r, v, params, d2=None, *, max_depth: int | None = None, v_min: float = 0.05,
                 max_tries: int | None = None) -> Goal:
     """Algorithm 3.1: the next goal point (host-side driver around the jitted pieces).
 
     Args:
-        m: the map.
+        m: a :class:`jaxguide.World` (its distance field: no transform; ``d2`` must be None) or a
+            VoxelMap.
         r, v: f[3] UAV position (m) and velocity (m/s).
         params: :class:`jaxguide.Params` (mu1..mu5, clearance, connectivity).
         d2: f[nx, ny, nz] distance to O (m) from :func:`jaxguide.voxels.distance_transform`
@@ -573,7 +575,13 @@ def select_goal(m: VoxelMap, r, v, params, d2=None, *, max_depth: int | None = N
         :class:`Goal`.
     """
     from jaxguide.params import check, clearance
+    from jaxguide.world import World
 
+    if isinstance(m, World):
+        if d2 is not None:
+            raise ValueError("d2 must be None with a World (the World holds the map's distance field)")
+        d2 = m.host_field().d2
+        m = m.map
     check_map(m)
     check(params, GOAL_FIELDS, "select_goal")
     g = params.guidance
@@ -607,7 +615,7 @@ def select_goal(m: VoxelMap, r, v, params, d2=None, *, max_depth: int | None = N
     if bool(rk.mapped):
         return Goal(nan3, np.full(3, -1), -1, int(Status.MAPPED), -1, -1, nan3, n_parts, 0, 0, part)
     if d2 is None:
-        d2 = distance_transform(m).d2
+        d2 = voxels.distance_transform(m).d2
     free = np.asarray(free_mask(np.asarray(d2), clearance(params)))
     status = 0
     voxel = np.asarray(m.voxel, float)

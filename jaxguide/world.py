@@ -140,10 +140,11 @@ class World:
         occ, exp = voxel_map.occupied, voxel_map.explored
         if not _is_traced(occ, exp):
             occ, exp = voxels._as_mask(occ, "map.occupied"), voxels._as_mask(exp, "map.explored")
-        vox = voxel_map.voxel
-        if not _is_traced(vox):
-            vox = np.asarray(vox, dtype=float)
-        m = VoxelMap(occ, exp, jnp.asarray(voxel_map.origin), jnp.asarray(vox))
+        # concrete origin / voxel stay NumPy float64 (jit converts them; the host views keep full precision)
+        org, vox = voxel_map.origin, voxel_map.voxel
+        org = org if _is_traced(org) else np.asarray(org, dtype=float)
+        vox = vox if _is_traced(vox) else np.asarray(vox, dtype=float)
+        m = VoxelMap(occ, exp, org, vox)
         return World._build(m, W)
 
     @staticmethod
@@ -216,7 +217,9 @@ class World:
         """:class:`HostField` (float64 d2, O, voxel, origin as NumPy), computed once per World.
 
         d2 = ||(i - nearest(i)) voxel|| in float64 from the field's nearest-O index (scipy's own
-        expression, exact whatever the JAX dtype); inf everywhere when O is empty.
+        expression, exact whatever the JAX dtype); inf everywhere when O is empty.  The voxel is
+        the World's own (float64 for a World built eagerly; a World returned from a jit with x64
+        off carries float32 voxel and origin).
         """
         hf = _HOST.get(self)
         if hf is not None:

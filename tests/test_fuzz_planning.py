@@ -5,7 +5,7 @@ Entry points: ``astar``, ``lpastar``, ``LPAStar`` / ``DStarLite`` (``plan``, ``a
 adversarial maps (empty, full, single voxel, thin slabs, the aisle maps of ``planning_maps`` where
 the keys tie, anisotropic voxels, mu8 = 0), endpoints on voxel boundaries, in O, within the
 clearance, outside the map.  Every answer is checked against scipy's Dijkstra on the reference
-graph of ``jaxguide.planning._reference`` (cost to 1e-12, and the error class a fresh search must
+graph of ``jaxguide.reference.planning_numpy`` (cost to 1e-12, and the error class a fresh search must
 raise); every invalid input must raise a ValueError subclass (PlanningError, ParameterError) with a
 message.  The default run stays well under 60 s; ``-m slow`` runs many more examples.
 """
@@ -34,7 +34,7 @@ from jaxguide.planning import (
     lpastar,
     plan_safe,
 )
-from jaxguide.planning import _reference as ref
+from jaxguide.reference import planning_numpy as ref
 from jaxguide.status import Status, has, ok
 from jaxguide.voxels import make_map
 

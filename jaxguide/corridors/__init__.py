@@ -13,6 +13,7 @@ from jaxguide.corridors._common import (
     pad_map,
     pyramid_cell,
     velocity_frame,
+    window_halfwidth,
 )
 from jaxguide.corridors.baselines import iris, is_bounded, mdca, mdca_path, polytope_volume, sfc, sfc_path
 from jaxguide.corridors.bubble_bath import (
@@ -44,4 +45,5 @@ __all__ = [
     "bubble_window",
     "pyramid_cell",
     "velocity_frame",
+    "window_halfwidth",
 ]

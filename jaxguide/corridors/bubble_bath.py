@@ -133,6 +133,13 @@ def _is_map(src):
     return hasattr(src, "occupied") and hasattr(src, "explored")
 
 
+def _unwrap(src):
+    """A World's padded obstacles (built once with the World), else ``src`` itself."""
+    from jaxguide.world import World
+
+    return src.padded if isinstance(src, World) else src
+
+
 def _source(src, params, window, full_set):
     """(Oflat, pshape, W, voxel) for a map / padded map, or Nones for a point list."""
     if isinstance(src, PaddedObstacles):
@@ -318,8 +325,8 @@ def _check(src, r, v, params, rule, children, where="bubble_bath"):
             raise ValueError(f"children must be (gamma_l, eta_l) pairs (rad), got {c!r}")
     check(params, BUBBLE_FIELDS, where)
     if not isinstance(src, (ObstaclePoints, PaddedObstacles)) and not _is_map(src):
-        raise ValueError("map_or_points must be a VoxelMap (occupied, explored, origin, voxel), PaddedObstacles "
-                         "or ObstaclePoints")
+        raise ValueError("map_or_points must be a jaxguide.World, a VoxelMap (occupied, explored, origin, voxel), "
+                         "PaddedObstacles or ObstaclePoints")
 
 
 def _concrete(*xs):
@@ -342,11 +349,13 @@ def bubble_bath(
     """Bubble Bath polytope F x <= f around the UAV at r (3.24)-(3.33); see the module docstring.
 
     Pure and jit/vmap-able (``jax.vmap(bubble_bath, (None, 0, 0, None))`` over the poses of a
-    path; or :func:`bubble_bath_path`, which pads the map once).
+    path; or :func:`bubble_bath_path`, which pads the map once).  A World may be a traced argument:
+    ``jax.jit(lambda w, r, v: bubble_bath(w, r, v, params, throw=False))``.
 
     Args:
-        map_or_points: a ``jaxguide.voxels.VoxelMap`` (O = occupied & explored), the same
-            padded once by :func:`pad_map` (cheaper when many calls share a map), or an
+        map_or_points: a :class:`jaxguide.World` (its padded obstacles: no re-padding; its static
+            window is used and ``window``, if given, must equal it), a ``jaxguide.voxels.VoxelMap``
+            (O = occupied & explored), the same padded once by :func:`pad_map`, or an
             :class:`ObstaclePoints` padded list (ranked by metric distance, ties by row).
         r: f[3] UAV position (m, world frame).  v: f[3] velocity (m/s).
         params: :class:`jaxguide.Params` (guidance n_az, n_el, K_H static; mu11, mu12, v_bar,
@@ -369,6 +378,7 @@ def bubble_bath(
             generated from ``jaxguide.params.SPECS``: concrete values are checked, traced ones skipped);
             touching obstacle (``throw``).
     """
+    map_or_points = _unwrap(map_or_points)
     _check(map_or_points, r, v, params, rule, children)
     children = tuple(tuple(float(a) for a in c) for c in children)
     Oflat, pshape, W, voxel = _source(map_or_points, params, window, full_set)
@@ -391,6 +401,7 @@ def bubble_bath_path(map_or_points, rs, vs, params, *, window=None, **kw) -> Pol
     The map is padded once and the per-pose work is vmapped; jit it with ``params`` and the
     options closed over or static.  Accepts the keyword options of :func:`bubble_bath`.
     """
+    map_or_points = _unwrap(map_or_points)
     rule = kw.get("rule", "pyramid")
     children = tuple(tuple(float(a) for a in c) for c in kw.get("children", DEFAULT_CHILDREN))
     _check(map_or_points, rs[0], vs[0], params, rule, children, "bubble_bath_path")

@@ -80,7 +80,7 @@ class _IncrementalBase:
         self.grid = build_grid(d2, O, vox, org, params, connectivity, danger, bias_mode)
         gr = self.grid
         self.cap = max(gr.mu[1], gr.clearance)
-        self.d = pad(np.where(d2 < self.cap, d2, INF), 0.0).ravel()
+        self._d2 = d2  # the current field (read-only); the capped, padded view is :attr:`d`
         self.O = np.array(O, dtype=bool)
         self.status = 0
         try:
@@ -174,10 +174,15 @@ class _IncrementalBase:
         mem = np.isinf(w_new[ch]) != np.isinf(gr.w[ch])
         gr.w[:] = w_new
         gr.free[:] = pad(~hf.O, False).ravel()
-        self.d = pad(np.where(hf.d2 < self.cap, hf.d2, INF), 0.0).ravel()
+        self._d2 = hf.d2
         self.O = np.array(hf.O, dtype=bool)
         self.world = world
         return ch, mem
+
+    @property
+    def d(self) -> np.ndarray:
+        """float64[prod(pshape)]: the capped distance min(d2, cap) (inf where d2 >= cap), padded and flat."""
+        return pad(np.where(self._d2 < self.cap, self._d2, INF), 0.0).ravel()
 
     def _effective_start(self) -> int:
         """The start a fresh search would use on the current map: the anchor, or its snap.

@@ -132,7 +132,7 @@ def assess(vmap, r, goal, params: Params, *, mode: str = "both") -> SafetyBias:
     """Run Algorithm 3.3 at UAV position r for ``goal`` on a VoxelMap.
 
     Args:
-        vmap: jaxguide.voxels.VoxelMap (occupied, explored, origin, voxel); O = occupied & explored.
+        vmap: a jaxguide.World or a VoxelMap (occupied, explored, origin, voxel); O = occupied & explored.
         r, goal: float[3] (m).
         params: jaxguide.Params (fov_v, theta_max, cone_height, r_danger, h_danger, M, M1, n_rays).
         mode: which vertical moves (3.6) penalizes: ``"both"`` (M), ``"up"`` / ``"down"`` (M1).
@@ -142,7 +142,10 @@ def assess(vmap, r, goal, params: Params, *, mode: str = "both") -> SafetyBias:
         t_max = ||goal - r||).
     """
     from jaxguide.voxels import ray_cast
+    from jaxguide.world import World
 
+    if isinstance(vmap, World):
+        vmap = vmap.map
     _check(params, mode)
     r = np.asarray(r, float)
     goal = np.asarray(goal, float)
@@ -198,11 +201,17 @@ class SafetyMonitor:
 def plan_safe(vmap, start, goal, params: Params, *, planner=None, mode: str = "both", **kw):
     """Plan with Algorithm 3.3: assess, then run ``planner`` (default A*) with the danger set.
 
+    ``vmap`` is a World (read by both stages: no transform) or a VoxelMap (a World is built once
+    for both).  Keyword arguments (e.g. ``throw=False``) go to the planner.
+
     Returns:
         (Path, SafetyBias).
     """
     from jaxguide.planning.astar import astar
+    from jaxguide.world import as_world
 
+    if hasattr(vmap, "occupied") and hasattr(vmap, "explored"):
+        vmap = as_world(vmap, params, where="plan_safe")
     bias = assess(vmap, start, goal, params, mode=mode)
     plan = astar if planner is None else planner
     path = plan(vmap, start, goal, params, danger=bias.danger, bias_mode=mode, **kw)

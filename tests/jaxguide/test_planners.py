@@ -28,8 +28,8 @@ from jaxguide.planning import (
     kappa,
     kappa_jax,
 )
-from jaxguide.planning import _reference as ref
 from jaxguide.planning.graph import neighbour_offsets
+from jaxguide.reference import planning_numpy as ref
 from jaxguide.status import Status, has, ok
 
 PRESETS = {"tactical": jaxguide.TACTICAL, "reckless": jaxguide.RECKLESS}

@@ -1,4 +1,4 @@
-"""Pure-Python / SciPy references for the planners (used by the tests only).
+"""Pure-Python / SciPy references for the planners (tests and benchmarks; independent of jaxguide.planning).
 
 Independent of the numba kernels: an explicit dict graph over voxel tuples built with plain
 loops, Dijkstra with ``heapq``, and the same graph as a scipy.sparse matrix for
