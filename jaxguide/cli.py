@@ -10,6 +10,12 @@ Subcommands:
 A bad argument (or a library error: ParameterError, PlanningError, MPCInputError, FlightError, an
 unwritable --out) exits with code 2 and one line on stderr naming it; ``fly`` checks its arguments
 and that --out is writable before it imports the simulator or flies.
+
+Compilation cache: the subcommands that run JAX (``fly``) keep JAX's persistent compilation cache
+(:func:`jaxguide._cache.enable_compile_cache`), so a second run loads its compiled programs instead of
+compiling them again.  The folder is ``$JAXGUIDE_COMPILE_CACHE`` if set, else ``$JAX_COMPILATION_CACHE_DIR``
+if set, else ``$XDG_CACHE_HOME/jaxguide/jax`` (default ``~/.cache/jaxguide/jax``).  ``--no-compile-cache``
+or ``JAXGUIDE_COMPILE_CACHE=0`` turns it off; an unwritable folder gives one warning line and no cache.
 """
 
 from __future__ import annotations
@@ -63,11 +69,29 @@ def _cmd_params(args) -> int:
     return 0
 
 
+def _compile_cache(args) -> None:
+    """Enable the persistent compilation cache unless ``--no-compile-cache`` (see the module docstring)."""
+    if getattr(args, "no_compile_cache", False):
+        return
+    from jaxguide._cache import enable_compile_cache
+
+    enable_compile_cache()
+
+
+def _add_compile_cache_flag(parser) -> None:
+    """The opt-out flag of every subcommand that runs JAX."""
+    parser.add_argument("--no-compile-cache", action="store_true",
+                        help="do not use JAX's persistent compilation cache (default folder "
+                             "$XDG_CACHE_HOME/jaxguide/jax or ~/.cache/jaxguide/jax; JAXGUIDE_COMPILE_CACHE=DIR "
+                             "chooses it, JAXGUIDE_COMPILE_CACHE=0 also turns it off)")  # fmt: skip
+
+
 def _cmd_fly(args) -> int:
     _check_fly_args(args)
     import jax
 
     jax.config.update("jax_enable_x64", True)  # the flight runs in float64 (MPC to tight tolerances)
+    _compile_cache(args)  # before the first compile (JAX reads the setting once)
     # sims is imported lazily: jaxguide itself never imports it (SPEC, Layout)
     from sims.fly import fly
 
@@ -116,6 +140,7 @@ def build_parser() -> argparse.ArgumentParser:
     fp.add_argument("--resolve-steps", type=int, default=300,
                     help="MPC steps re-solved after the flight for the solve-time statistics (0: skip)")
     fp.add_argument("--no-progress", action="store_true")
+    _add_compile_cache_flag(fp)
     fp.set_defaults(func=_cmd_fly)
     return ap
 
