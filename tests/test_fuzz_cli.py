@@ -17,6 +17,14 @@ from hypothesis import strategies as st
 from jaxguide import cli
 
 
+@pytest.fixture(autouse=True)
+def _no_compile_cache(monkeypatch):
+    """No persistent compilation cache here (in-process or in the subprocesses): the tests must not write
+    to the user's cache folder nor set JAX's cache options for the rest of the session (test_cli_cache.py
+    tests the cache)."""
+    monkeypatch.setenv("JAXGUIDE_COMPILE_CACHE", "0")
+
+
 @pytest.fixture
 def flown(monkeypatch):
     """Replace the flight by a stub; the list records every call (it must stay empty on bad arguments)."""
