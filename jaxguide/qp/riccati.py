@@ -177,7 +177,7 @@ def _lq_residual(Qt, S, R, A, B, gx, gu, f, dx, du, dy):
 
 def _lq_solve_refined(fac, Qt, S, R, A, B, gx, gu, f, n_refine, ops=_FUSED):
     """:func:`_lq_solve` plus ``n_refine`` steps of iterative refinement with the same factorization
-    (see ``_N_REFINE``)."""
+    (see ``jaxguide.qp.ipm._N_REFINE``)."""
     dx, du, dy = _lq_solve(fac, A, B, gx, gu, f, ops)
     for _ in range(n_refine):
         rx, ru, rf = _lq_residual(Qt, S, R, A, B, gx, gu, f, dx, du, dy)
