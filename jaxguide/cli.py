@@ -10,6 +10,12 @@ Subcommands:
 A bad argument (or a library error: ParameterError, PlanningError, MPCInputError, FlightError, an
 unwritable --out) exits with code 2 and one line on stderr naming it; ``fly`` checks its arguments
 and that --out is writable before it imports the simulator or flies.
+
+Compilation cache: the subcommands that run JAX (``fly``) keep JAX's persistent compilation cache
+(:func:`jaxguide._cache.enable_compile_cache`), so a second run loads its compiled programs instead of
+compiling them again.  The folder is ``$JAXGUIDE_COMPILE_CACHE`` if set, else ``$JAX_COMPILATION_CACHE_DIR``
+if set, else ``$XDG_CACHE_HOME/jaxguide/jax`` (default ``~/.cache/jaxguide/jax``).  ``--no-compile-cache``
+or ``JAXGUIDE_COMPILE_CACHE=0`` turns it off; an unwritable folder gives one warning line and no cache.
 """
 
 from __future__ import annotations
@@ -43,8 +49,6 @@ def _check_fly_args(args) -> None:
             raise UsageError(f"argument --{name}: must be 3 finite coordinates X Y Z (m), got {v}")
     if args.max_steps is not None and args.max_steps < 1:
         raise UsageError(f"argument --max-steps: must be an integer >= 1 (MPC steps), got {args.max_steps}")
-    if args.resolve_steps < 0:
-        raise UsageError(f"argument --resolve-steps: must be an integer >= 0 (0: skip), got {args.resolve_steps}")
     # --out: create the folder and a probe file now, not after the whole flight
     try:
         os.makedirs(args.out, exist_ok=True)
@@ -63,34 +67,56 @@ def _cmd_params(args) -> int:
     return 0
 
 
+def _compile_cache(args) -> None:
+    """Enable the persistent compilation cache unless ``--no-compile-cache`` (see the module docstring)."""
+    if getattr(args, "no_compile_cache", False):
+        return
+    from jaxguide._cache import enable_compile_cache
+
+    enable_compile_cache()
+
+
+def _add_compile_cache_flag(parser) -> None:
+    """The opt-out flag of every subcommand that runs JAX."""
+    parser.add_argument("--no-compile-cache", action="store_true",
+                        help="do not use JAX's persistent compilation cache (default folder "
+                             "$XDG_CACHE_HOME/jaxguide/jax or ~/.cache/jaxguide/jax; JAXGUIDE_COMPILE_CACHE=DIR "
+                             "chooses it, JAXGUIDE_COMPILE_CACHE=0 also turns it off)")  # fmt: skip
+
+
 def _cmd_fly(args) -> int:
     _check_fly_args(args)
     import jax
 
     jax.config.update("jax_enable_x64", True)  # the flight runs in float64 (MPC to tight tolerances)
+    _compile_cache(args)  # before the first compile (JAX reads the setting once)
     # sims is imported lazily: jaxguide itself never imports it (SPEC, Layout)
+    from jaxguide.mpc import MPC
     from sims.fly import fly
 
     print(f"jaxguide fly: scenario {args.scenario!r}{' (small)' if args.small else ''}, preset {args.preset!r}; "
           "the map is taken as fully explored (camera and online replanning come with the mission)")
     fl = fly(args.scenario, args.preset, start=args.start, goal=args.goal, out_dir=args.out, small=args.small,
              max_steps=args.max_steps, polytopes=args.polytopes, progress=not args.no_progress,
-             resolve_steps=args.resolve_steps)
-    m = fl.metrics
+             mpc=MPC(warm_start=not args.cold_start))
+    m = fl.to_dict()
     ft = f"{m['flight_time_s']:.2f} s" if m["reached_goal"] else "not reached"
-    print(f"path: {m['path_waypoints']} waypoints, {m['path_length_m']:.2f} m; goal {ft}; "
+    print(f"path: {m['path_waypoints']} waypoints, {m['path_length_m']:.2f} m, flown as {m['trajectory_rows']} "
+          f"trajectory rows at {m['nominal_speed_mps']} m/s; goal {ft}; "
           f"flown {m['distance_flown_m']:.2f} m in {m['simulated_time_s']:.2f} s simulated")
     print(f"distance to O: mean {m['mean_distance_to_O_m']:.3f} m, std {m['std_distance_to_O_m']:.3f} m; "
           f"min clearance {m['min_clearance_m']:.3f} m (UAV radius {m['uav_radius_m']} m)")
     print(f"max roll {m['max_roll_deg']:.2f} deg, max pitch {m['max_pitch_deg']:.2f} deg; rotor thrust "
           f"[{m['rotor_thrust_min_N']:.2f}, {m['rotor_thrust_max_N']:.2f}] N, "
           f"clamped steps {m['clamped_physics_steps']}")
-    ms = lambda v: "n/a" if v is None else f"{v:.2f} ms"  # None: --resolve-steps 0
+    ms = lambda v: "n/a" if v is None else f"{v:.1f} ms"  # None: the flight fit in one (compiling) chunk
     it = m["mpc_iterations_mean"]
-    print(f"MPC: {m['mpc_steps']} steps, {'n/a' if it is None else f'{it:.1f}'} iterations mean, solve median "
-          f"{ms(m['mpc_solve_ms_median'])} (p95 {ms(m['mpc_solve_ms_p95'])}), ok {m['ok_mpc_steps']}, not ok "
-          f"{m['not_ok_mpc_steps']}{''.join(f', {k} {v}' for k, v in m['mpc_failure_bits'].items())}; "
-          f"wall {m['wall_time_s']:.1f} s")
+    print(f"MPC: {m['mpc_steps']} steps ({m['warm_started_mpc_steps']} warm-started), "
+          f"{'n/a' if it is None else f'{it:.2f}'} iterations mean (max {m['mpc_iterations_max']}), ok "
+          f"{m['ok_mpc_steps']}, not ok {m['not_ok_mpc_steps']}"
+          f"{''.join(f', {k} {v}' for k, v in m['mpc_failure_bits'].items())}; loop {ms(m['loop_ms_per_mpc_step'])} "
+          f"per MPC step after compile; first chunk after {m['time_to_first_chunk_s']:.1f} s; "
+          f"flight wall {m['wall_time_s']:.1f} s")
     if fl.out_dir is not None:
         print(f"wrote {fl.out_dir}/trajectory.npz, metrics.json, flight_3d.png, flight_time.png")
     return 0 if m["reached_goal"] and not m["collision"] else 1
@@ -113,9 +139,10 @@ def build_parser() -> argparse.ArgumentParser:
     fp.add_argument("--small", action="store_true", help="the scenario's small variant")
     fp.add_argument("--max-steps", type=int, default=None, help="MPC steps before the time limit")
     fp.add_argument("--polytopes", choices=["bubble_bath", "box"], default="bubble_bath")
-    fp.add_argument("--resolve-steps", type=int, default=300,
-                    help="MPC steps re-solved after the flight for the solve-time statistics (0: skip)")
+    fp.add_argument("--cold-start", action="store_true",
+                    help="start every MPC solve cold (default: warm-started from the previous step's solution)")
     fp.add_argument("--no-progress", action="store_true")
+    _add_compile_cache_flag(fp)
     fp.set_defaults(func=_cmd_fly)
     return ap
 

@@ -17,6 +17,14 @@ from hypothesis import strategies as st
 from jaxguide import cli
 
 
+@pytest.fixture(autouse=True)
+def _no_compile_cache(monkeypatch):
+    """No persistent compilation cache here (in-process or in the subprocesses): the tests must not write
+    to the user's cache folder nor set JAX's cache options for the rest of the session (test_cli_cache.py
+    tests the cache)."""
+    monkeypatch.setenv("JAXGUIDE_COMPILE_CACHE", "0")
+
+
 @pytest.fixture
 def flown(monkeypatch):
     """Replace the flight by a stub; the list records every call (it must stay empty on bad arguments)."""
@@ -50,8 +58,7 @@ BAD = [
     (["fly", "--max-steps", "0"], "--max-steps"),
     (["fly", "--max-steps", "2.5"], "--max-steps"),
     (["fly", "--max-steps", "x"], "--max-steps"),
-    (["fly", "--resolve-steps", "-1"], "--resolve-steps"),
-    (["fly", "--resolve-steps", "nan"], "--resolve-steps"),
+    (["fly", "--cold-start", "yes"], "unrecognized"),
     (["fly", "--scenario", "moon"], "--scenario"),
     (["fly", "--scenario", ""], "--scenario"),
     (["fly", "--preset", "sneaky"], "--preset"),
@@ -109,7 +116,6 @@ _GOOD = {
     "--scenario": ["office", "house"],
     "--preset": ["tactical", "reckless"],
     "--max-steps": ["1", "40"],
-    "--resolve-steps": ["0", "5"],
     "--polytopes": ["box", "bubble_bath"],
     "--start": [["1", "1", "1"]],
     "--goal": [["2", "2", "1.5"]],
@@ -118,7 +124,6 @@ _BADV = {
     "--scenario": ["moon", "Office", "1"],
     "--preset": ["TACTICAL", ""],
     "--max-steps": ["-5", "0", "-1", "1.0", "ten", "nan"],
-    "--resolve-steps": ["-3", "1e3", "x"],
     "--polytopes": ["sphere", ""],
     "--start": [["nan", "0", "0"], ["0", "0"], ["0", "0", "inf"], ["x", "y", "z"]],
     "--goal": [["-inf", "0", "0"], ["1e999", "0", "0"]],
@@ -182,7 +187,7 @@ def test_quiet_filter_drops_only_the_warp_lines(capsys):
 
 @pytest.mark.slow
 def test_real_small_flight(tmp_path):
-    r = _subprocess(["fly", "--small", "--max-steps", "40", "--resolve-steps", "0", "--no-progress", "--out",
+    r = _subprocess(["fly", "--small", "--max-steps", "40", "--no-progress", "--out",
                      str(tmp_path / "o")], tmp_path)
     assert r.returncode in (0, 1), r.stderr  # 1: goal not reached within 40 steps
     assert (tmp_path / "o" / "metrics.json").exists()

@@ -7,9 +7,9 @@ import sys
 import numpy as np
 import pytest
 
+import jaxguide as jg
 from jaxguide.status import Status as S
 from jaxguide.status import ok
-import jaxguide as jg
 from sims import fly as flymod
 from sims import scenarios
 from sims.metrics import mpc_health
