@@ -146,6 +146,25 @@ def test_fuzz_float32():
     assert not failures
 
 
+def test_float32_slack_between_the_two_thresholds_is_feasible():
+    """Issue 14 item 4, float32: a feasible instance (Clarabel solves it) whose float32 hard slack ends at
+    2.8e-4, above infeas_tol = 1e-4 (the old PRIMAL_INFEASIBLE threshold, equal to float32's tolerance: this
+    member was reported infeasible) and below infeas_tol + 10 tol = 1.1e-3 (the threshold now): ok.  The
+    instance is member 292 of the second 500-instance batch of the slow float32 run's seed (200), found by
+    searching that run for ok members with a hard slack above 1e-4 (one of 1,000)."""
+    rng = np.random.default_rng(200)
+    generate(rng, 500)
+    cat, p, N, nu = generate(rng, 500)[292]
+    assert cat == "scaled" and G.truth(p, N, nu)["status"] == "solved"
+    sol = jax.tree_util.tree_map(np.asarray, solver(jnp.float32)(stack([G.pad(p, N, nu)] * 12, jnp.float32)))
+    pp = G.pad(p, N, nu)
+    slack = max(float(np.max(np.where(pp["hard"] & pp["row_mask"], sol.t[0], 0.0))),
+                float(np.max(np.where(pp["hardT"] & pp["maskT"], sol.tT[0], 0.0), initial=0.0)))
+    infeas_tol, tol = 1e-4, 1e-4  # qp.solve's defaults (float32 tol)
+    assert infeas_tol < slack <= infeas_tol + 10 * tol, slack  # the old rule flagged it, the new one does not
+    assert ok(int(sol.status[0])), describe(int(sol.status[0]))
+
+
 W_GRAD = np.random.default_rng(3).standard_normal((G.NMAX + 1, G.NX))
 
 
