@@ -310,44 +310,18 @@ class ClosedLoop:
         check_x0(x0)
         waypoints, length = _check_waypoints(*_trajectory(traj))
         n_sub = substeps(params, self.plant)
-        if np.ndim(x0) == 1:
-            return self._init(params, jnp.asarray(x0, waypoints.dtype), delta0, waypoints, length, world,
-                              goal_hold, n_sub, None)
-        if np.ndim(x0) != 2:
-            raise ParameterError(f"x0 must have shape [12] or [B, 12], got {np.shape(x0)}")
+        x0 = jnp.asarray(x0, waypoints.dtype)
+        static = dict(controller=self.controller, box_margin=float(self.box_margin), n_sub=n_sub)
+        if x0.ndim == 1:  # one jitted program (cached on disk by the CLI), not hundreds of eager ops
+            return _reset(self.plant, params, x0, delta0, waypoints, length, world, goal_hold, mapped=None,
+                          params_axis=None, d_axis=None, **static)
+        if x0.ndim != 2:
+            raise ParameterError(f"x0 must have shape [12] or [B, 12], got {x0.shape}")
         if params_axis not in (0, None):
             raise ParameterError(f"params_axis must be 0 or None, got {params_axis!r}")
-        mapped = ("plant", "delta", "lam", "r_ref", "psi_ref", "psi_f", "ctrl", "s", "n_phys", "status", "done",
-                  "not_ok_run", "n_not_ok", "n_infeas", "n_clamped", "goal_time", "thrust")
-        mapped = mapped + (("params",) if params_axis == 0 else ())
-        d_axis = None if delta0 is None else 0
-
-        def one(p, x, d):
-            return self._init(p, x, d, waypoints, length, world, goal_hold, n_sub, mapped)
-
-        axes = _axes(jax.eval_shape(one, *(jax.tree_util.tree_map(lambda a: a[0], t) if ax == 0 else t
-                                           for t, ax in ((params, params_axis), (x0, 0), (delta0, d_axis)))),
-                     mapped)
-        return jax.vmap(one, in_axes=(params_axis, 0, d_axis), out_axes=axes)(
-            params, jnp.asarray(x0, waypoints.dtype), delta0)
-
-    def _init(self, params, x0, delta0, waypoints, length, world, goal_hold, n_sub, mapped) -> LoopState:
-        dtype = waypoints.dtype
-        g, v = params.guidance, params.vehicle
-        n_p = g.n_az * g.n_el
-        if delta0 is None:
-            delta0 = jnp.stack([jnp.asarray(v.m * v.g, dtype), jnp.zeros((), dtype)])
-        z = jnp.zeros((), dtype)
-        return LoopState(
-            params=params, waypoints=waypoints, length=length, world=world,
-            box=_box(waypoints, length, self.box_margin, n_p), goal_hold=jnp.asarray(goal_hold, dtype),
-            plant=quad.plant_init(self.plant, x0), delta=jnp.asarray(delta0, dtype), lam=jnp.zeros(4, dtype),
-            r_ref=x0[0:3], psi_ref=x0[5], psi_f=x0[5],
-            ctrl=self.controller.init(params, n_planes=n_p, dtype=dtype),
-            s=jnp.int32(0), n_phys=jnp.int32(0), status=jnp.int32(0), done=jnp.asarray(False),
-            not_ok_run=jnp.int32(0), n_not_ok=jnp.int32(0), n_infeas=jnp.int32(0), n_clamped=jnp.int32(0),
-            goal_time=z + jnp.inf, thrust=jnp.full(4, 0.25, dtype) * (v.m * v.g), n_sub=n_sub, mapped=mapped,
-        )  # fmt: skip
+        mapped = _MAPPED + (("params",) if params_axis == 0 else ())
+        return _reset(self.plant, params, x0, delta0, waypoints, length, world, goal_hold, mapped=mapped,
+                      params_axis=params_axis, d_axis=None if delta0 is None else 0, **static)
 
     def run(self, state: LoopState, n: int):
         """Advance by n MPC steps (n n_sub physics steps): ``(state, Records)``, jit-compiled once per
@@ -356,6 +330,43 @@ class ClosedLoop:
         if state.mapped is None:
             return _run(self.plant, state, int(n), **kw)
         return _run_batch(self.plant, state, int(n), **kw)
+
+
+#: the LoopState fields with a batch axis in a batch (params too when they are stacked)
+_MAPPED = ("plant", "delta", "lam", "r_ref", "psi_ref", "psi_f", "ctrl", "s", "n_phys", "status", "done",
+           "not_ok_run", "n_not_ok", "n_infeas", "n_clamped", "goal_time", "thrust")
+
+
+def _init_state(plant, controller, box_margin, params, x0, delta0, waypoints, length, world, goal_hold, n_sub,
+                mapped) -> LoopState:
+    dtype = waypoints.dtype
+    g, v = params.guidance, params.vehicle
+    n_p = g.n_az * g.n_el
+    if delta0 is None:
+        delta0 = jnp.stack([jnp.asarray(v.m * v.g, dtype), jnp.zeros((), dtype)])
+    z = jnp.zeros((), dtype)
+    return LoopState(
+        params=params, waypoints=waypoints, length=length, world=world,
+        box=_box(waypoints, length, box_margin, n_p), goal_hold=jnp.asarray(goal_hold, dtype),
+        plant=quad.plant_init(plant, x0), delta=jnp.asarray(delta0, dtype), lam=jnp.zeros(4, dtype),
+        r_ref=x0[0:3], psi_ref=x0[5], psi_f=x0[5], ctrl=controller.init(params, n_planes=n_p, dtype=dtype),
+        s=jnp.int32(0), n_phys=jnp.int32(0), status=jnp.int32(0), done=jnp.asarray(False),
+        not_ok_run=jnp.int32(0), n_not_ok=jnp.int32(0), n_infeas=jnp.int32(0), n_clamped=jnp.int32(0),
+        goal_time=z + jnp.inf, thrust=jnp.full(4, 0.25, dtype) * (v.m * v.g), n_sub=n_sub, mapped=mapped,
+    )  # fmt: skip
+
+
+@functools.partial(jax.jit, static_argnames=("controller", "box_margin", "n_sub", "mapped", "params_axis", "d_axis"))
+def _reset(plant, params, x0, delta0, waypoints, length, world, goal_hold, *, controller, box_margin, n_sub, mapped,
+           params_axis, d_axis):
+    def one(p, x, d):
+        return _init_state(plant, controller, box_margin, p, x, d, waypoints, length, world, goal_hold, n_sub, mapped)
+
+    if mapped is None:
+        return one(params, x0, delta0)
+    first = lambda t, ax: jax.tree_util.tree_map(lambda a: a[0], t) if ax == 0 else t
+    axes = _axes(jax.eval_shape(one, first(params, params_axis), x0[0], first(delta0, d_axis)), mapped)
+    return jax.vmap(one, in_axes=(params_axis, 0, d_axis), out_axes=axes)(params, x0, delta0)
 
 
 # ----------------------------------------------------------------------------------------------
