@@ -191,7 +191,8 @@ def fly(scenario="office", preset_name: str = "tactical", start=None, goal=None,
     traj_out = {
         "t": h * np.arange(1, int(act.sum()) * rec.phys_x.shape[1] + 1), "x": rec.phys_x[act].reshape(-1, 12),
         "thrust": rec.phys_thrust[act].reshape(-1, 4), "path": np.asarray(path.waypoints),
-        "trajectory": np.asarray(traj.waypoints)[:n_traj], "start": start, "goal": goal, "mpc_t": rec.t[act],
+        "trajectory": np.asarray(traj.waypoints)[:n_traj], "trajectory_s": np.asarray(traj.arclength)[:n_traj],
+        "start": start, "goal": goal, "mpc_t": rec.t[act],
         "mpc_status": rec.ctrl_status[act], "mpc_iterations": rec.ctrl_iterations[act], "h": np.array(h),
     }  # fmt: skip
     flight = Flight(metrics, info, traj_out, pathlib.Path(out_dir) if out_dir is not None else None)

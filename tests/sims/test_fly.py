@@ -61,10 +61,14 @@ def test_metrics_match_trajectory(small_flight):
     d_all, _ = world.distance_metrics(r)
     np.testing.assert_allclose(m["mean_distance_to_O_m"], d_all.mean(), rtol=1e-12)
     np.testing.assert_allclose(m["mpc_iterations_mean"], tr["mpc_iterations"].mean(), rtol=1e-12)
-    # the flown trajectory was resampled at the nominal speed: rows nominal_speed n_t dT apart but the last
+    # the flown trajectory was resampled at the nominal speed: rows nominal_speed n_t dT apart in arclength
+    # but the last (chords at the planner's corners are shorter), on the planned path
     g = jg.TACTICAL.guidance
+    spacing = g.nominal_speed * g.n_t * g.dT
+    np.testing.assert_allclose(np.diff(tr["trajectory_s"])[:-1], spacing, rtol=1e-9)
     gaps = np.linalg.norm(np.diff(tr["trajectory"], axis=0), axis=1)
-    np.testing.assert_allclose(gaps[:-1], g.nominal_speed * g.n_t * g.dT, rtol=1e-9)
+    assert np.all(gaps <= spacing * (1 + 1e-9)) and np.median(gaps) == pytest.approx(spacing, rel=1e-9)
+    np.testing.assert_allclose(tr["trajectory"][[0, -1]], tr["path"][[0, -1]], atol=1e-12)
     assert m["warm_started_mpc_steps"] > 0.9 * m["mpc_steps"]
     goal = tr["goal"]
     reach = (np.linalg.norm(r - goal, axis=1) <= 0.1) & (np.linalg.norm(x[:, 6:9], axis=1) <= 0.1)
