@@ -17,8 +17,8 @@ def test_readme_python_example_runs():
     assert len(ns["path"].waypoints) >= 2 and jg.ok(ns["path"].status)
     g = ns["p"].guidance
     wp = np.asarray(traj.waypoints)[: int(traj.length)]
-    np.testing.assert_allclose(np.linalg.norm(np.diff(wp, axis=0), axis=1)[:-1], g.nominal_speed * g.n_t * g.dT,
-                               rtol=1e-9)
+    np.testing.assert_allclose(np.diff(np.asarray(traj.arclength)[: int(traj.length)])[:-1],
+                               g.nominal_speed * g.n_t * g.dT, rtol=1e-9)  # rows equally spaced in arclength
     # 40 MPC steps flown, every one ok, all but the first warm-started; the UAV moved toward the goal
     assert int(state.s) == 40 and bool(np.all(jg.ok(records.ctrl_status)))
     assert int(np.sum(records.warm_started)) == 39
