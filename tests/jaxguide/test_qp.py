@@ -190,9 +190,9 @@ def violation(p, sol, i):
 TRACES = {"n": 0}
 
 
-def _solve1(p, w=None):
+def _solve1(p, w=None, valid=True):
     TRACES["n"] += 1  # runs at trace time only
-    return qp.solve(p, warm=w)
+    return qp.solve(p, warm=w, warm_valid=valid)
 
 
 @pytest.fixture(scope="session")
@@ -319,6 +319,21 @@ def test_warm_start(batch, solve1):
     print(f"\ncold {int(cold.iterations)} iterations, warm {int(warm.iterations)}")
     assert int(warm.iterations) < int(cold.iterations)
     assert np.abs(primal(warm) - primal(cold)).max() <= 1e-7
+
+
+def test_warm_valid_false_is_the_cold_start(batch, solve1):
+    """warm_valid (traced, one compiled program): False ignores the warm start (bit-identical to the cold
+    solve, no WARM_START_REJECTED: the MPC's first step), True uses it (the warm solve)."""
+    p = batch[3]
+    s0 = solve1(to_problem(p))
+    p1 = dict(p, x0=p["x0"] + 0.02)
+    cold, warm = solve1(to_problem(p1)), solve1(to_problem(p1), s0)
+    off, on = (solve1(to_problem(p1), s0, jnp.asarray(v)) for v in (False, True))
+    for a, b in ((off, cold), (on, warm)):
+        for name in ("x", "u", "y", "z", "t", "status", "iterations"):
+            np.testing.assert_array_equal(np.asarray(getattr(a, name)), np.asarray(getattr(b, name)), err_msg=name)
+    assert not int(off.status) & int(Status.WARM_START_REJECTED) and ok(int(off.status))
+    assert int(on.iterations) < int(off.iterations)
 
 
 def test_bad_input_raises(batch):

@@ -220,6 +220,19 @@ def test_waypoints_tracked(tracked):
     np.testing.assert_array_equal(np.asarray(rec.k)[:: P.guidance.n_t][:6], np.arange(6))
 
 
+def test_new_trajectory_and_params_reuse_the_compiled_loop(tracked, mjx_plant):
+    """The trajectory and the parameters are loop state: another path of the same L_max, and new parameter
+    values, run on the compiled loop (no new trace of the jitted run or reset)."""
+    from sims import closed_loop as CL
+
+    n_run, n_reset = CL._run._cache_size(), CL._reset._cache_size()
+    other = [[0.1, 0.1, 1.2], [0.3, 0.1, 1.2], [0.5, 0.2, 1.2]]
+    carry, rec = _run(mjx_plant, P.replace(mu13=0.7, R_l=2e-2 * np.eye(4)), other,
+                      initial_state(P, _traj(other)), 1)
+    assert bool(jnp.all(jnp.isfinite(rec.x)))
+    assert (CL._run._cache_size(), CL._reset._cache_size()) == (n_run, n_reset)
+
+
 def test_gentle_sequence_within_thrust_limits(tracked):
     """On the gentle sequence every rotor command stays in [T_min, T_max] and nothing is clamped."""
     carry, rec = tracked
@@ -399,6 +412,27 @@ def test_mpc_gradient_along_wall_matches_fd(kind, request):
         assert abs(float(g) - float(fd)) <= 1e-3 * abs(float(fd)) + 1e-6, (float(g), float(fd))
     rec = jax.jit(loss)(mu, wl)[1]
     assert all(ok(int(s)) for s in np.asarray(rec.ctrl_status))
+
+
+@pytest.mark.slow
+def test_warm_start_same_flight_fewer_iterations(rigid_plant):
+    """Warm-started MPC (the default) against cold starts on the same closed loop along the wall, with Bubble
+    Bath: the same states to 1e-7 m (both solve to the default tolerance), and fewer interior-point
+    iterations (measured on the 2 s run: about 0.6x)."""
+    world = _wall_world()
+    traj = Traj(jnp.asarray([[0.2 * j, 0.0, 1.0] for j in range(20)]), 20)
+    out = {}
+    for warm in (True, False):
+        loop = ClosedLoop(rigid_plant, jg.MPC(warm_start=warm), corridors="bubble_bath")
+        carry = loop.reset(P, initial_state(P, traj), traj, world, goal_hold=math.inf)
+        out[warm] = loop.run(carry, 40)[1]
+    w, c = out[True], out[False]
+    assert all(ok(int(x)) for x in np.asarray(w.ctrl_status)) and all(ok(int(x)) for x in np.asarray(c.ctrl_status))
+    assert int(np.sum(w.warm_started)) == 39 and int(np.sum(c.warm_started)) == 0
+    np.testing.assert_allclose(np.asarray(w.x), np.asarray(c.x), atol=1e-7)
+    ratio = float(np.mean(w.ctrl_iterations)) / float(np.mean(c.ctrl_iterations))
+    print(f"\nwarm / cold interior-point iterations: {ratio:.3f}")
+    assert ratio <= 0.8, ratio
 
 
 @pytest.mark.slow
