@@ -4,7 +4,7 @@ One jitted, vmapped MPC step per dtype (session scope, batch B, N = 40); every d
 the same shapes, so each compiles once.  The reference is solved in a loop: by Clarabel (through
 qpsolvers) in the default run, where proxsuite's sparse solver takes ~8-15 s per instance on the shared
 2-core machine, and by proxsuite (called directly, the brief's settings) on one default instance (also
-checked against Clarabel) and on every fourth slow instance.  The float32 comparison is marked slow
+checked against Clarabel) and on every 16th slow instance.  The float32 comparison is marked slow
 (a second compilation).  Tolerances (float64): max_j |z_jax - z_ref| / max(1, |z_ref|_inf) <= 1e-6 for
 z = (chi, lambda), |J_jax - J_ref| <= 1e-8 max(1, |J_ref|), constraint violation <= 1e-8; float32
 <= 1e-2 (measured and printed).
@@ -399,8 +399,10 @@ def test_random_instances_float64_many(step64):
     rng = np.random.default_rng(777)
     insts = [random_instance(rng, i=k % N_T) for k in range(224)]
     outs = run_batch(step64, insts)
-    # proxsuite (~10 s per instance here) on every fourth instance, Clarabel on the others
-    _check_against_reference(outs, insts, ["proxsuite" if k % 4 == 0 else FAST for k in range(len(insts))])
+    # proxsuite (its sparse solver takes ~10-40 s per instance on the shared 2-core machine, and a reference
+    # re-solve with a raised penalty repeats it) on every 16th instance, Clarabel on the others (the two agree to
+    # ~1e-11 where both run: test_reference_solvers_agree); every fourth made this test run for over an hour
+    _check_against_reference(outs, insts, ["proxsuite" if k % 16 == 0 else FAST for k in range(len(insts))])
 
 
 @pytest.mark.slow  # its own compilation (~40-90 s on the shared 2-core machine)
