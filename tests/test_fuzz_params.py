@@ -174,15 +174,19 @@ def test_every_entry_rejects_bad_values_of_the_fields_it_consumes():
     assert n > 300
 
 
-def test_make_problem_rejects_bad_params():
-    ro = pytest.importorskip("sims.rollout")
+def test_closed_loop_reset_rejects_bad_params():
+    from jaxguide.control import Linear
+    from sims.closed_loop import ClosedLoop
+
+    loop = ClosedLoop(None, Linear(), corridors="box")  # reset checks the parameters before it reads the plant
     path = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 1.0]])
+    x0 = np.array([0.0, 0.0, 1.0] + [0.0] * 9)
     n = 0
     for name in ("mu13", "n_t", "nu_s", "hard_terminal", "R_l", "dT", "m", "n_az"):
         for v in _few(name):
             with pytest.raises(ParameterError) as e:
-                ro.make_problem(_with(name, v), path, 2)
-            _assert_names(e, name, "make_problem")
+                loop.reset(_with(name, v), x0, path)
+            _assert_names(e, name, "ClosedLoop.reset")
             n += 1
     assert n == 24
 
