@@ -27,7 +27,9 @@ Example:
 
 from __future__ import annotations
 
+import dataclasses
 import functools
+import math
 import weakref
 from dataclasses import dataclass
 from typing import Any, NamedTuple
@@ -35,11 +37,12 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from numba import njit
 
 from jaxguide import voxels
 from jaxguide.voxels import DistanceField, VoxelMap
 
-__all__ = ["World", "HostField"]
+__all__ = ["World", "HostField", "local_cap"]
 
 
 class HostField(NamedTuple):
@@ -61,6 +64,31 @@ class HostField(NamedTuple):
 #: per-World caches of host-side views (keyed by the World object; entries die with it)
 _HOST: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 _TREE: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+#: the cap (m) of a World's local updates (recorded by from_map, handed on by update)
+_CAP: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+#: a World's exactness cap (m): min(d2, cap) is exact (absent: the field is exact everywhere)
+_EXACT: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+#: a locally updated World -> (weakref to the World it was updated from, changed voxels as flat
+#: C-order indices int64[K]): consumers holding the old World (the planners) update only those
+_DELTA: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+#: site distances one local update may evaluate, per map voxel (and at least LOCAL_BUDGET_MIN), before it
+#: gives up for the full transform
+LOCAL_BUDGET_PER_VOXEL = 8
+LOCAL_BUDGET_MIN = 1 << 18
+
+
+def local_cap(params) -> float:
+    """Cap (m) of :meth:`World.update`'s local update: max(sensing radius, mu7, planner clearance).
+
+    Everything that reads the distance field reads it below this cap: the planners' weights (kappa
+    is 1 beyond mu7) and graph membership (d2 > clearance), the nearest obstacle within the sensing
+    radius (the MPC reference).
+    """
+    from jaxguide.params import clearance
+
+    g = params.guidance
+    return max(float(g.sensing_radius), float(g.mu7), float(clearance(params)))
 
 
 def _is_traced(*xs) -> bool:
@@ -145,7 +173,13 @@ class World:
         org = org if _is_traced(org) else np.asarray(org, dtype=float)
         vox = vox if _is_traced(vox) else np.asarray(vox, dtype=float)
         m = VoxelMap(occ, exp, org, vox)
-        return World._build(m, W)
+        w = World._build(m, W)
+        if isinstance(params, Params) and not _is_traced(params.guidance.sensing_radius, params.guidance.mu7):
+            try:
+                _CAP[w] = local_cap(params)
+            except (TypeError, ValueError):  # a parameter that is not a scalar: no local updates
+                pass
+        return w
 
     @staticmethod
     def _build(m: VoxelMap, W) -> World:
@@ -155,24 +189,132 @@ class World:
         O = voxels.obstacles(m)
         return World(m, O, field, pad_map(m, W))
 
-    def update(self, occupied_new=None, explored_new=None) -> World:
+    def update(self, occupied_new=None, explored_new=None, *, cap=None) -> World:
         """A new World for the same grid with new occupancy and / or exploration masks.
 
-        Shapes, origin, voxel and window are kept, so nothing that consumes a World recompiles;
-        one distance transform.  Works under ``jax.jit`` (masks may be traced).  O usually only
-        grows during a mission (explored grows), but any masks are allowed.
+        Shapes, origin, voxel and window are kept, so nothing that consumes a World recompiles.
+        Works under ``jax.jit`` (masks may be traced).  O usually only grows during a mission
+        (explored grows), but any masks are allowed.
+
+        Local update.  When O only grows and everything is concrete, the field is updated locally
+        (numba) instead of transformed again: the nearest index changes only at voxels within
+        ``cap`` of an added O voxel that is strictly nearer than the current nearest (exact ties
+        keep it), so min(d2, cap) equals a full recompute's exactly (host d2 bit for bit, nearest
+        indices up to ties; beyond the cap d2 may stay above the true distance) and every reader
+        of the field reads it below the cap (:func:`local_cap`).  The padded obstacles and the
+        cached host field are updated at the changed voxels only.  :meth:`exact_cap` tells how far
+        a World's field is exact.  A removal, an empty old O, traced masks, no recorded cap, or
+        more site distances than ``LOCAL_BUDGET_PER_VOXEL`` per map voxel (at least
+        ``LOCAL_BUDGET_MIN``) fall back to one full
+        transform.
 
         Args:
             occupied_new, explored_new: bool[nx, ny, nz] (or exactly 0 / 1), or None to keep the
                 current one.
+            cap: cap (m) of the local update; default the one recorded by :meth:`from_map`
+                (:func:`local_cap` of its params) and handed on by every update; ``math.inf``
+                forces the full transform.
 
         Raises:
-            ValueError: a mask of another shape or with values other than 0 / 1.
+            ValueError: a mask of another shape or with values other than 0 / 1, or a cap that is
+                not a number > 0.
         """
         m = self.map
         occ = m.occupied if occupied_new is None else _mask(occupied_new, "occupied_new", self.shape)
         exp = m.explored if explored_new is None else _mask(explored_new, "explored_new", self.shape)
-        return World._build(m.replace(occupied=occ, explored=exp), self.window)
+        c = _CAP.get(self) if cap is None else cap
+        if c is not None:
+            try:
+                c = float(c)
+            except (TypeError, ValueError):
+                c = None
+            if c is None or not c > 0:
+                raise ValueError(f"cap must be a distance > 0 (m) or math.inf, got {cap!r}")
+        m2 = m.replace(occupied=occ, explored=exp)
+        w = None
+        if c is not None and math.isfinite(c) and not _is_traced(self, occ, exp):
+            w = self._local_update(m2, c)
+        if w is None:
+            w = World._build(m2, self.window)
+        if c is not None:
+            _CAP[w] = c
+        return w
+
+    def exact_cap(self) -> float:
+        """min(d2, exact_cap()) is exact: inf for a transformed field, the cap after local updates."""
+        return _EXACT.get(self, math.inf)
+
+    def _local_update(self, m2: VoxelMap, cap: float):
+        """The World of map m2 by a local update of this World's field (see :meth:`update`), or None."""
+        if not bool(np.asarray(self.field.has_O)):
+            return None
+        O_old = np.ascontiguousarray(self.O, dtype=bool)
+        O_new = np.ascontiguousarray(np.asarray(m2.occupied, dtype=bool) & np.asarray(m2.explored, dtype=bool))
+        added, removed = _added(O_old, O_new)
+        if removed:
+            return None
+        vox = np.asarray(self.voxel, dtype=np.float64)
+        shape = self.shape
+        N = int(np.prod(shape))
+        near = np.array(self.field.nearest, dtype=np.int32)  # a writable host copy
+        mark = np.zeros(N, np.bool_)
+        changed = np.empty(N, np.int64)
+        nchg = 0
+        if len(added):
+            flat = np.ravel_multi_index(tuple(added.T), shape).astype(np.int64)
+            near.reshape(-1, 3)[flat] = added  # an added voxel is its own nearest
+            mark[flat] = True
+            changed[: len(flat)] = flat
+            nchg = len(flat)
+            sites = _boundary(O_new, added)
+            budget = max(LOCAL_BUDGET_PER_VOXEL * N, LOCAL_BUDGET_MIN)
+            work = 0
+            if len(sites):
+                labels, n = _cluster_sites(sites, np.asarray(shape, np.int64))
+                order = np.argsort(labels, kind="stable")
+                bounds = np.searchsorted(labels[order], np.arange(n + 1))
+                for c in range(n):
+                    sc = np.ascontiguousarray(sites[order[bounds[c]:bounds[c + 1]]])
+                    nchg, wk = _local_nearest(near, vox, sc, sc.min(0), sc.max(0), cap, budget - work, changed, nchg,
+                                              mark)
+                    if wk < 0:
+                        return None
+                    work += wk
+        changed = changed[:nchg].copy()
+        # the d2 leaf at the changed voxels, in the field's dtype (the transform's own expression
+        # for isotropic voxels: sqrt of the integer squared count times the voxel edge)
+        near_c = near.reshape(-1, 3)[changed]
+        idx_c = np.stack(np.unravel_index(changed, shape), -1)
+        diff = (near_c - idx_c).astype(np.float64) * vox
+        dsq = diff[:, 0] * diff[:, 0] + diff[:, 1] * diff[:, 1] + diff[:, 2] * diff[:, 2]
+        d2 = np.array(self.field.d2)
+        dt = d2.dtype
+        if vox[0] == vox[1] == vox[2]:
+            isq = ((near_c - idx_c).astype(np.int64) ** 2).sum(1)
+            vals = np.sqrt(isq.astype(dt)) * dt.type(vox[0])
+        else:
+            vals = np.sqrt(dsq).astype(dt)
+        d2.reshape(-1)[changed] = vals
+        field = voxels.DistanceField(_to_jax(d2), _to_jax(near), self.field.has_O)
+        # padded O: set the added voxels
+        pd = self.padded
+        flat_p = np.array(pd.flat)
+        if len(added):
+            off = np.array([2 * w + 1 for w in pd.window])
+            flat_p[np.ravel_multi_index(tuple((added + off).T), pd.pshape)] = True
+        padded = dataclasses.replace(pd, flat=_to_jax(flat_p))
+        w = World(m2, _to_jax(O_new), field, padded)
+        hf = _HOST.get(self)
+        if hf is not None:  # the cached host field, at the changed voxels only
+            hd = hf.d2.copy()
+            hd.reshape(-1)[changed] = np.sqrt(dsq)
+            O_h = O_new.copy()
+            for x in (hd, O_h):
+                x.setflags(write=False)
+            _HOST[w] = HostField(hd, O_h, hf.voxel, hf.origin)
+        _EXACT[w] = min(cap, self.exact_cap())
+        _DELTA[w] = (weakref.ref(self), changed)
+        return w
 
     # -- accessors -------------------------------------------------------------------------------
 
@@ -304,3 +446,184 @@ def as_world(src, params, *, where: str = "planning") -> World:
     if isinstance(src, VoxelMap) or (hasattr(src, "occupied") and hasattr(src, "explored")):
         return World.from_map(src, params)
     raise ValueError(f"{where}: the map must be a jaxguide.World or a VoxelMap, got {type(src).__name__}")
+
+
+# ----------------------------------------------------------------------------------------------
+# local distance update for added obstacles (numba)
+
+
+def _to_jax(a: np.ndarray):
+    """An uncommitted JAX array of a NumPy array this module owns and never writes again (like the
+    transform's outputs, so a jitted consumer does not recompile; ``may_alias`` skips the slow copy path)."""
+    return jax.device_put(a, may_alias=True)
+
+
+@njit(cache=True)
+def _added(O_old, O_new):
+    """(voxels in O_new but not O_old int64[m, 3], whether some O_old voxel is missing from O_new)."""
+    nx, ny, nz = O_old.shape
+    n = 0
+    removed = False
+    for x in range(nx):
+        for y in range(ny):
+            for z in range(nz):
+                if O_new[x, y, z] != O_old[x, y, z]:
+                    if O_new[x, y, z]:
+                        n += 1
+                    else:
+                        removed = True
+    out = np.empty((n, 3), np.int64)
+    i = 0
+    if n:
+        for x in range(nx):
+            for y in range(ny):
+                for z in range(nz):
+                    if O_new[x, y, z] and not O_old[x, y, z]:
+                        out[i, 0], out[i, 1], out[i, 2] = x, y, z
+                        i += 1
+    return out, removed
+
+
+@njit(cache=True)
+def _cluster_sites(sites, shape):
+    """Connected components (26-neighbourhood) of the sites int64[m, 3]: labels int64[m], count.
+
+    A dense id grid over the sites' bounding box and a union-find over face/edge/corner neighbours.
+    """
+    m = sites.shape[0]
+    lo = np.empty(3, np.int64)
+    hi = np.empty(3, np.int64)
+    for a in range(3):
+        lo[a] = sites[0, a]
+        hi[a] = sites[0, a]
+    for i in range(m):
+        for a in range(3):
+            lo[a] = min(lo[a], sites[i, a])
+            hi[a] = max(hi[a], sites[i, a])
+    bx, by, bz = hi[0] - lo[0] + 1, hi[1] - lo[1] + 1, hi[2] - lo[2] + 1
+    ids = np.full((bx, by, bz), -1, np.int64)
+    for i in range(m):
+        ids[sites[i, 0] - lo[0], sites[i, 1] - lo[1], sites[i, 2] - lo[2]] = i
+    parent = np.arange(m)
+    for i in range(m):
+        x, y, z = sites[i, 0] - lo[0], sites[i, 1] - lo[1], sites[i, 2] - lo[2]
+        for dx in range(-1, 2):
+            for dy in range(-1, 2):
+                for dz in range(-1, 2):
+                    xx, yy, zz = x + dx, y + dy, z + dz
+                    if xx < 0 or yy < 0 or zz < 0 or xx >= bx or yy >= by or zz >= bz:
+                        continue
+                    j = ids[xx, yy, zz]
+                    if j < 0:
+                        continue
+                    a, b = i, j
+                    while parent[a] != a:
+                        a = parent[a]
+                    while parent[b] != b:
+                        b = parent[b]
+                    if a != b:
+                        parent[max(a, b)] = min(a, b)
+    labels = np.empty(m, np.int64)
+    root_label = np.full(m, -1, np.int64)
+    n = 0
+    for i in range(m):
+        r = i
+        while parent[r] != r:
+            r = parent[r]
+        if root_label[r] < 0:
+            root_label[r] = n
+            n += 1
+        labels[i] = root_label[r]
+    return labels, n
+
+
+@njit(cache=True)
+def _local_nearest(near, vox, sites, lo, hi, cap, budget, changed, nchg, mark):
+    """Lower the nearest-O index ``near`` (in place) to the sites where a site is strictly nearer.
+
+    ``sites`` int64[m, 3] is one cluster with bounding box [lo, hi]; only voxels within ``cap`` (m)
+    of it are visited (the box grown by cap; rows and voxels whose distance to the bounding box
+    already reaches cap or the current distance are skipped).  Distances are compared as the float64
+    sum of squares sum_a ((near_a - i_a) vox_a)^2, the expression of the host field, so an exact tie
+    keeps the current index.  Changed voxels (flat C-order indices) are appended to ``changed``
+    once (``mark``).  Returns (nchg, work) with work the site distances evaluated, or work = -1 when
+    ``budget`` is exceeded (the caller then recomputes the whole field).
+    """
+    nx, ny, nz = near.shape[0], near.shape[1], near.shape[2]
+    vx, vy, vz = vox[0], vox[1], vox[2]
+    cap2 = cap * cap
+    r = np.empty(3, np.int64)
+    for a in range(3):
+        r[a] = int(math.floor(cap / vox[a])) + 1
+    x0, x1 = max(lo[0] - r[0], 0), min(hi[0] + r[0], nx - 1)
+    y0, y1 = max(lo[1] - r[1], 0), min(hi[1] + r[1], ny - 1)
+    z0, z1 = max(lo[2] - r[2], 0), min(hi[2] + r[2], nz - 1)
+    m = sites.shape[0]
+    work = 0
+    for x in range(x0, x1 + 1):
+        ex = (lo[0] - x) * vx if x < lo[0] else ((x - hi[0]) * vx if x > hi[0] else 0.0)
+        for y in range(y0, y1 + 1):
+            ey = (lo[1] - y) * vy if y < lo[1] else ((y - hi[1]) * vy if y > hi[1] else 0.0)
+            lxy = ex * ex + ey * ey
+            if lxy > cap2:
+                continue
+            for z in range(z0, z1 + 1):
+                ez = (lo[2] - z) * vz if z < lo[2] else ((z - hi[2]) * vz if z > hi[2] else 0.0)
+                lb = lxy + ez * ez  # squared distance to the bounding box: a lower bound
+                if lb > cap2:
+                    continue
+                dx = (near[x, y, z, 0] - x) * vx
+                dy = (near[x, y, z, 1] - y) * vy
+                dz = (near[x, y, z, 2] - z) * vz
+                cur = dx * dx + dy * dy + dz * dz
+                if lb >= cur:
+                    continue
+                best, bi = cur, -1
+                for i in range(m):
+                    dx = (sites[i, 0] - x) * vx
+                    dy = (sites[i, 1] - y) * vy
+                    dz = (sites[i, 2] - z) * vz
+                    s = dx * dx + dy * dy + dz * dz
+                    if s < best:
+                        best, bi = s, i
+                work += m
+                if work > budget:
+                    return nchg, -1
+                if bi >= 0 and best <= cap2:
+                    near[x, y, z, 0] = sites[bi, 0]
+                    near[x, y, z, 1] = sites[bi, 1]
+                    near[x, y, z, 2] = sites[bi, 2]
+                    f = (x * ny + y) * nz + z
+                    if not mark[f]:
+                        mark[f] = True
+                        changed[nchg] = f
+                        nchg += 1
+    return nchg, work
+
+
+@njit(cache=True)
+def _boundary(O, added):
+    """The added O voxels int64[m, 3] with a face neighbour inside the grid that is not in O.
+
+    Only those can be strictly nearest to a voxel outside O: from any other one a face step toward
+    the voxel stays inside the grid and in O and is strictly closer.
+    """
+    nx, ny, nz = O.shape
+    keep = np.zeros(added.shape[0], np.bool_)
+    for i in range(added.shape[0]):
+        x, y, z = added[i, 0], added[i, 1], added[i, 2]
+        b = False
+        if x > 0 and not O[x - 1, y, z]:
+            b = True
+        elif x < nx - 1 and not O[x + 1, y, z]:
+            b = True
+        elif y > 0 and not O[x, y - 1, z]:
+            b = True
+        elif y < ny - 1 and not O[x, y + 1, z]:
+            b = True
+        elif z > 0 and not O[x, y, z - 1]:
+            b = True
+        elif z < nz - 1 and not O[x, y, z + 1]:
+            b = True
+        keep[i] = b
+    return added[keep]

@@ -4,6 +4,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 from scipy import ndimage
 
 import jaxguide
@@ -84,7 +86,7 @@ def test_update_equals_from_map_of_updated_map(world):
     occ = np.asarray(world.map.occupied) | (rng.random(SHAPE) < 0.03)
     occ[0, 0, 0] = False  # a removal too
     exp = np.asarray(world.map.explored) | (rng.random(SHAPE) < 0.3)
-    new = world.update(occupied_new=occ, explored_new=exp)
+    new = world.update(occupied_new=occ, explored_new=exp, cap=np.inf)  # the full transform
     fresh = World.from_map(world.map.replace(occupied=occ, explored=exp), P)
     for a, b in zip(jax.tree_util.tree_leaves(new), jax.tree_util.tree_leaves(fresh), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
@@ -174,11 +176,17 @@ def test_transforms_are_counted_once(monkeypatch):
     occ2 = occ.copy()
     occ2[7, 5, 1] = True
     w2 = w.update(occupied_new=occ2)
-    assert calls == {"jax": 2, "scipy": 0}  # one per update
+    assert calls == {"jax": 1, "scipy": 0}  # an addition: the local update, no transform
     lpa.update(w2), ds.update(w2)
+    assert calls == {"jax": 1, "scipy": 0}
+    lpa.add_obstacles([[7, 5, 7]])  # the planner builds the updated World locally too
+    assert calls == {"jax": 1, "scipy": 0}
+    w.update(occupied_new=occ2, cap=np.inf)  # forced full transform
     assert calls == {"jax": 2, "scipy": 0}
-    lpa.add_obstacles([[7, 5, 7]])  # the planner builds the updated World: one transform
-    assert calls == {"jax": 3, "scipy": 0}
+    occ3 = occ2.copy()
+    occ3[7, 5, 3] = False  # a removal: one full transform
+    w3 = w2.update(occupied_new=occ3)
+    assert calls == {"jax": 3, "scipy": 0} and w3.exact_cap() == np.inf
 
 
 # ----------------------------------------------------------------------------------------------
@@ -329,3 +337,99 @@ def test_boundary_errors(world):
         from jaxguide.world import as_world
 
         as_world(np.zeros(SHAPE), P)
+
+
+# ----------------------------------------------------------------------------------------------
+# the local update for added obstacles (issue 20): min(d2, cap) equals scipy's EDT of the new O
+
+
+def _check_local(w_new, O_new, vox, cap):
+    want = _edt(O_new, vox)
+    hf = w_new.host_field()
+    assert w_new.exact_cap() <= cap
+    np.testing.assert_array_equal(np.asarray(w_new.obstacles), O_new)
+    np.testing.assert_allclose(np.minimum(hf.d2, cap), np.minimum(want, cap), rtol=0, atol=1e-12)
+    # the host field a fresh World would derive from the nearest index equals the cached one
+    near = np.asarray(w_new.field.nearest)
+    idx = np.indices(O_new.shape).transpose(1, 2, 3, 0)
+    np.testing.assert_array_equal(np.sqrt((((near - idx) * vox) ** 2).sum(-1)), hf.d2)
+    assert O_new[tuple(near.reshape(-1, 3).T)].all()  # nearest indices reach O (ties: any tied voxel)
+    d = np.asarray(w_new.d2)
+    np.testing.assert_allclose(np.minimum(d, cap), np.minimum(want, cap), rtol=1e-6, atol=1e-12)
+    pm = pad_map(w_new.map, w_new.window)
+    np.testing.assert_array_equal(np.asarray(w_new.padded.flat), np.asarray(pm.flat))
+    assert jax.tree_util.tree_structure(w_new) == jax.tree_util.tree_structure(
+        World.from_map(w_new.map, P, window=w_new.window))
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(seed=st.integers(0, 2**31 - 1), iso=st.booleans(), cap=st.sampled_from([0.2, 0.45, 0.8, 1.6, 5.0]),
+       kind=st.sampled_from(["cube", "voxels", "slab", "corner", "lattice"]), steps=st.integers(1, 3))
+def test_local_update_equals_scipy_within_cap(seed, iso, cap, kind, steps):
+    """Adversarial additions: cubes, single voxels, slabs, map corners and a regular lattice (many exact
+    ties in the nearest index), isotropic and anisotropic voxels, caps at voxel multiples (ties at the cap),
+    and successive updates (each exact within the cap of the one before)."""
+    rng = np.random.default_rng(seed)
+    shape = [(9, 7, 5), (11, 10, 8), (3, 12, 6)][int(rng.integers(3))]  # few shapes: few compiles
+    vox = np.full(3, 0.2) if iso else np.array([0.2, 0.25, 0.15])
+    O = rng.random(shape) < rng.choice([0.0, 0.01, 0.05])
+    O[tuple(rng.integers(0, shape))] = True  # O is not empty (else the full transform runs)
+    w = World.from_map(jaxguide.make_map(O, True, voxel=vox), P, window=(1, 1, 1))
+    if rng.random() < 0.5:
+        w.host_field()  # the cached host field is updated locally too
+    for _ in range(steps):
+        add = np.zeros(shape, bool)
+        c = rng.integers(0, shape)
+        if kind == "cube":
+            add[tuple(slice(max(ci - 1, 0), ci + 2) for ci in c)] = True
+        elif kind == "voxels":
+            add[tuple(rng.integers(0, shape, (int(rng.integers(1, 6)), 3)).T)] = True
+        elif kind == "slab":
+            a = int(rng.integers(3))
+            sl = [slice(None)] * 3
+            sl[a] = slice(c[a], c[a] + 1)
+            add[tuple(sl)] = True
+        elif kind == "corner":
+            add[tuple(rng.choice([0, -1], 3))] = True
+        else:
+            add[::3, ::3, ::3] = True
+        O = O | add
+        w = w.update(occupied_new=O, cap=cap)
+        _check_local(w, O, vox, cap)
+    assert w.exact_cap() == cap
+
+
+def test_local_update_default_cap_and_fallbacks(world):
+    from jaxguide.world import local_cap
+
+    cap = local_cap(P)
+    assert cap == max(float(P.guidance.sensing_radius), float(P.guidance.mu7), jaxguide.clearance(P))
+    occ = np.asarray(world.map.occupied).copy()
+    exp = np.asarray(world.map.explored)
+    occ[2:5, 2:5, 2:5] = True
+    w2 = world.update(occupied_new=occ)  # the cap recorded by from_map
+    assert w2.exact_cap() == cap
+    _check_local(w2, occ & exp, VOX, cap)
+    w3 = w2.update(explored_new=exp | (occ & ~exp))  # exploring reveals more O: local again
+    assert w3.exact_cap() == cap
+    _check_local(w3, occ, VOX, cap)
+    # nothing added: the same field
+    w4 = w3.update(occupied_new=occ)
+    np.testing.assert_array_equal(np.asarray(w4.field.nearest), np.asarray(w3.field.nearest))
+    # an empty old O or a budget overrun: the full transform (exact everywhere)
+    empty = World.from_map(jaxguide.make_map(np.zeros(SHAPE, bool), True, voxel=0.2), P)
+    one = np.zeros(SHAPE, bool)
+    one[3, 3, 3] = True
+    assert empty.update(occupied_new=one).exact_cap() == np.inf
+    import jaxguide.world as jw
+
+    old = jw.LOCAL_BUDGET_PER_VOXEL, jw.LOCAL_BUDGET_MIN
+    try:
+        jw.LOCAL_BUDGET_PER_VOXEL = jw.LOCAL_BUDGET_MIN = 0
+        w5 = world.update(occupied_new=occ)
+    finally:
+        jw.LOCAL_BUDGET_PER_VOXEL, jw.LOCAL_BUDGET_MIN = old
+    assert w5.exact_cap() == np.inf
+    np.testing.assert_allclose(w5.host_field().d2, _edt(occ & exp, VOX), rtol=0, atol=1e-12)
+    with pytest.raises(ValueError, match="cap must be a distance > 0"):
+        world.update(occupied_new=occ, cap=0.0)
