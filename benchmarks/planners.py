@@ -8,11 +8,14 @@ from the start and the goal), and time
 * ours: ``astar`` from scratch on the new distance field (full call: weights + search), and the
   search alone on prepared weights (``astar_search``, what the peers are given);
 * ``LPAStar.add_obstacles`` / ``DStarLite.add_obstacles`` on a copy of the planner that solved
-  the original map (built on its ``jaxguide.World``): the World update (one JAX distance
-  transform of the whole map), its host copy, the weights of the whole grid, the repair and the
-  path extraction; and, split, ``World.update`` alone (``world_update``) and
-  ``planner.update(world_new)`` on a prepared World (``*_repair_given_world``: host copy,
-  weights, repair, extraction);
+  the original map (built on its ``jaxguide.World``): the World update (the local update of the
+  field within its cap, issue 20), the weights of the changed voxels, the repair and the path
+  extraction; and, split, ``World.update`` alone (``world_update``; ``world_update_full``: the full
+  JAX transform it replaced, 3 runs) and ``planner.update(world_new)`` on a prepared World
+  (``*_repair_given_world``); the planners' own breakdown (``repair_breakdown_median``: World
+  update, re-weighting, re-keying, search, extraction ms, changed / re-keyed / expanded nodes) and
+  process CPU ms beside wall ms (``cpu_ms_median``); rows for 0-12 obstacles anywhere on the path
+  and 1-12 obstacles 1.2-3 m ahead of the start (no Dijkstra / scipy peers there);
 * peers on the same graph: dijkstra3d with field = kappa * v_min (inf off the graph), anisotropy =
   voxel / v_min (its edge weight is field[destination] * the neighbour distance in anisotropy
   units, so this is exactly (3.3)), in A* (``compass=True``) and plain Dijkstra mode, its
@@ -61,10 +64,17 @@ def machine() -> str:
             f"numba {numba.__version__}, dijkstra3d {d3}, cpu")
 
 
+_CPU: dict = {}
+
+
 def timed(f, *a, **k):
+    """(f(*a, **k), wall ms); the process CPU ms of the same call is left in ``_CPU["last"]``."""
+    c0 = time.process_time()
     t0 = time.perf_counter()
     out = f(*a, **k)
-    return out, (time.perf_counter() - t0) * 1e3
+    t = (time.perf_counter() - t0) * 1e3
+    _CPU["last"] = (time.process_time() - c0) * 1e3
+    return out, t
 
 
 def edt(O, vox):
@@ -132,7 +142,8 @@ def warmup():
     return time.perf_counter() - t0
 
 
-def run_map(name, m, start, goal, ns, runs, scipy_runs, d3_dijkstra_runs, seed, out_lines, times_by, sink=None):
+def run_map(name, m, start, goal, ns, ahead_ns, runs, scipy_runs, d3_dijkstra_runs, seed, out_lines, times_by,
+            sink=None):
     vox = np.asarray(m.voxel, float)
     O0 = np.asarray(m.occupied, bool) & np.asarray(m.explored, bool)
     vmin = float(vox.min())
@@ -149,12 +160,16 @@ def run_map(name, m, start, goal, ns, runs, scipy_runs, d3_dijkstra_runs, seed, 
         _, t_ds_plan = timed(ds0.plan)
         si, ti = base.indices[0], base.indices[-1]
         rng = np.random.default_rng(seed)
-        for n in list(ns) + ["ahead1"]:
-            ahead = n == "ahead1"
-            nn = 1 if ahead else n
+        for n in [("anywhere", k) for k in ns] + [("ahead", k) for k in ahead_ns]:
+            ahead = n[0] == "ahead"
+            nn = n[1]
             T = {k: [] for k in ("astar", "astar_search", "lpastar_repair", "dstar_lite_repair", "world_update",
-                                 "lpastar_repair_given_world", "dstar_lite_repair_given_world", "d3d_astar",
-                                 "d3d_dijkstra", "d3d_bidirectional", "scipy_dijkstra")}
+                                 "world_update_full", "lpastar_repair_given_world", "dstar_lite_repair_given_world",
+                                 "d3d_astar", "d3d_dijkstra", "d3d_bidirectional", "scipy_dijkstra")}
+            C = {k: [] for k in ("astar_search", "dstar_lite_repair", "dstar_lite_repair_given_world",
+                                 "lpastar_repair_given_world", "world_update", "d3d_astar")}
+            B = {}  # the planners' own breakdown of a repair (planner.timing)
+            d3_runs, sp_runs = (0, 0) if ahead else (d3_dijkstra_runs, scipy_runs)
             diff = {k: [] for k in ("d3d_astar", "d3d_dijkstra", "d3d_bidirectional", "scipy_dijkstra",
                                     "lpastar", "dstar_lite")}
             expanded = {k: [] for k in ("astar", "lpastar", "dstar_lite")}
@@ -176,35 +191,50 @@ def run_map(name, m, start, goal, ns, runs, scipy_runs, d3_dijkstra_runs, seed, 
                 s, tt, st = resolve_endpoints(grid, start, goal)
                 _, t = timed(astar_grid, grid, s, tt, st)
                 T["astar_search"].append(t)
+                C["astar_search"].append(_CPU["last"])
                 lpa, ds = lpa0.copy(), ds0.copy()
                 pl, t = timed(lpa.add_obstacles, cubes)
                 T["lpastar_repair"].append(t)
+                for key, v in lpa.timing.items():
+                    B.setdefault(f"lpastar.{key}", []).append(v)
                 expanded["lpastar"].append(pl.expanded)
                 diff["lpastar"].append(abs(pl.cost - pa.cost) / pa.cost)
                 pd, t = timed(ds.add_obstacles, cubes)
                 T["dstar_lite_repair"].append(t)
+                C["dstar_lite_repair"].append(_CPU["last"])
+                for key, v in ds.timing.items():
+                    B.setdefault(f"dstar_lite.{key}", []).append(v)
                 expanded["dstar_lite"].append(pd.expanded)
                 diff["dstar_lite"].append(abs(pd.cost - pa.cost) / pa.cost)
                 wn, t = timed(lambda: jax.block_until_ready(world0.update(occupied_new=O)))  # noqa: B023
                 T["world_update"].append(t)
-                _, t = timed(lpa0.copy().update, wn)  # the copy is made before the clock starts
+                C["world_update"].append(_CPU["last"])
+                if r < 3:  # before: the full transform of the whole map (cap = inf)
+                    _, t = timed(lambda: jax.block_until_ready(world0.update(occupied_new=O, cap=np.inf)))  # noqa: B023
+                    T["world_update_full"].append(t)
+                lc = lpa0.copy()  # the copy is made before the clock starts
+                _, t = timed(lc.update, wn)
                 T["lpastar_repair_given_world"].append(t)
-                _, t = timed(ds0.copy().update, wn)
+                C["lpastar_repair_given_world"].append(_CPU["last"])
+                dc = ds0.copy()
+                _, t = timed(dc.update, wn)
                 T["dstar_lite_repair_given_world"].append(t)
+                C["dstar_lite_repair_given_world"].append(_CPU["last"])
                 kap = np.where(d2 > clear, kappa(d2, *mus), np.inf)
                 field = kap * vmin
                 s3, t3 = tuple(int(i) for i in pa.indices[0]), tuple(int(i) for i in pa.indices[-1])
                 path3, t = timed(dijkstra3d.dijkstra, field, s3, t3, connectivity=26, compass=True, anisotropy=aniso)
                 T["d3d_astar"].append(t)
+                C["d3d_astar"].append(_CPU["last"])
                 diff["d3d_astar"].append((d3d_cost(path3, d2, vox, p, clear) - pa.cost) / pa.cost)
-                if r < d3_dijkstra_runs:
+                if r < d3_runs:
                     path3, t = timed(dijkstra3d.dijkstra, field, s3, t3, connectivity=26, anisotropy=aniso)
                     T["d3d_dijkstra"].append(t)
                     diff["d3d_dijkstra"].append((d3d_cost(path3, d2, vox, p, clear) - pa.cost) / pa.cost)
                     path3, t = timed(dijkstra3d.dijkstra, field, s3, t3, connectivity=26, bidirectional=True)
                     T["d3d_bidirectional"].append(t)
                     diff["d3d_bidirectional"].append((d3d_cost(path3, d2, vox, p, clear) - pa.cost) / pa.cost)
-                if r < scipy_runs:
+                if r < sp_runs:
                     A = ref.csgraph_matrix(d2, vox, clear, *mus)
                     src = int(np.ravel_multi_index(s3, m.shape))
                     D, t = timed(cs_dijkstra, A, indices=src)
@@ -220,6 +250,12 @@ def run_map(name, m, start, goal, ns, runs, scipy_runs, d3_dijkstra_runs, seed, 
             for rep in ("lpastar_repair", "dstar_lite_repair"):
                 ratio[f"{rep}_over_d3d_astar"] = (med[rep] / med["d3d_astar"] if med[rep] and med["d3d_astar"]
                                                   else None)
+            # acceptance (issue 20): a repair <= 1/3 of a fresh A* search; the planner's own work (given the
+            # new World, which every planner needs) and the whole add_obstacles call (World update included)
+            for rep in ("lpastar_repair_given_world", "dstar_lite_repair_given_world", "lpastar_repair",
+                        "dstar_lite_repair"):
+                ratio[f"{rep}_over_astar_search"] = (med[rep] / med["astar_search"]
+                                                     if med[rep] and med["astar_search"] else None)
             line = {
                 "bench": "planners",
                 "case": {"map": name, "shape": list(m.shape), "preset": pname, "n_obstacles": nn,
@@ -228,8 +264,11 @@ def run_map(name, m, start, goal, ns, runs, scipy_runs, d3_dijkstra_runs, seed, 
                          "placed_mean": float(np.mean(placed)) if placed else 0.0},
                 "ours_ms": ours,
                 "ours": {k: S[k] for k in ("astar", "astar_search", "lpastar_repair", "dstar_lite_repair",
-                                           "world_update", "lpastar_repair_given_world",
+                                           "world_update", "world_update_full", "lpastar_repair_given_world",
                                            "dstar_lite_repair_given_world")},
+                "cpu_ms_median": {k: stats(v)["median"] for k, v in C.items()},
+                "repair_breakdown_median": {k: float(np.median(v)) for k, v in sorted(B.items())},
+                "loadavg": list(os.getloadavg()),
                 "peers_ms": peers,
                 "peers": {k: S[k] for k in peers},
                 "ratio": ratio,
@@ -243,7 +282,8 @@ def run_map(name, m, start, goal, ns, runs, scipy_runs, d3_dijkstra_runs, seed, 
             if sink is not None:
                 sink.write(json.dumps(line) + "\n")
                 sink.flush()
-            times_by[(name, pname, n)] = {k: T[k] for k in ("astar", "lpastar_repair", "dstar_lite_repair")}
+            if not ahead:
+                times_by[(name, pname, nn)] = {k: T[k] for k in ("astar", "lpastar_repair", "dstar_lite_repair")}
 
 
 def plot(times_by, name, pname, ns, path):
@@ -278,10 +318,10 @@ def main(argv=None):
                       "compile_s": t_compile, "machine": machine()}), flush=True)
     if args.quick:
         maps = [("office_small", scenarios.office(small=True)), ("random_small", scenarios.random_cubes(0, small=True))]
-        ns, runs, scipy_runs, d3r = (0, 1, 4), 3, 1, 2
+        ns, ahead_ns, runs, scipy_runs, d3r = (0, 1, 4), (1, 4), 3, 1, 2
     else:
         maps = [("office", scenarios.office()), ("random300k", scenarios.random_cubes(0))]
-        ns, runs, scipy_runs, d3r = tuple(range(13)), args.runs, 3, 10
+        ns, ahead_ns, runs, scipy_runs, d3r = tuple(range(13)), tuple(range(1, 13)), args.runs, 3, 10
     lines, times_by = [], {}
     sink = None
     if not args.quick:  # written line by line, so a partial run keeps its cases
@@ -289,7 +329,7 @@ def main(argv=None):
         sink = open(RESULTS / "planners.jsonl", "w")
     for name, sc in maps:
         m = sc.map.replace(explored=np.ones(sc.map.shape, bool))  # the fully mapped world
-        run_map(name, m, sc.start, sc.goal, ns, runs, scipy_runs, d3r, 0, lines, times_by, sink)
+        run_map(name, m, sc.start, sc.goal, ns, ahead_ns, runs, scipy_runs, d3r, 0, lines, times_by, sink)
     if not args.quick:
         sink.close()
         for name, _ in maps:

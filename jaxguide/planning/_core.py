@@ -307,6 +307,21 @@ def _padded_weights(d2, clear, mu6, mu7, mu8):
     return w
 
 
+@njit(cache=True)
+def _voxel_weights(d, clear, mu6, mu7, mu8):
+    """The node weights of :func:`_padded_weights` for the distances d float64[K] (the same expression)."""
+    w = np.full(d.size, np.inf)
+    for i in range(d.size):
+        a = d[i]
+        if a > clear:
+            if a >= mu6 and a <= mu7:
+                c = math.cos(2.0 * math.pi * (a - mu6) / (mu7 - mu6))
+                w[i] = mu8 + 0.5 * (1.0 - mu8) * (1.0 + c)
+            else:
+                w[i] = 1.0
+    return w
+
+
 def build_grid(d2, O, voxel, origin, params: Params, connectivity=None, danger=None, bias_mode="both"):
     """The planner's graph for distance field d2 (m), obstacle mask O and the given parameters."""
     mu6, mu7, mu8 = check_params(params)

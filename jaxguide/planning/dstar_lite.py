@@ -12,6 +12,8 @@ the verified path extraction (PathExtractionError) are the ones described there 
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 from numba import njit
 
@@ -183,6 +185,7 @@ class DStarLite(_IncrementalBase):
                   self.km, *self._geo)
 
     def _repair(self, changed, member) -> int:
+        t0 = time.perf_counter()
         if changed.size and not self.incremental:
             # zero-cost edges (mu8 = 0): a repair is not exact, restart (before the start check, which
             # may raise: the fresh search is valid for any start and the next call completes it)
@@ -199,10 +202,15 @@ class DStarLite(_IncrementalBase):
             nodes = np.unique(np.concatenate([preds, changed[member]]))
             _ds_update_nodes(gr.w, gr.danger, gr.offs, gr.L, gr.LD, self.g, self.rhs, self.k1, self.k2,
                              self.heap, self.pos, self.hn, nodes, self.start, self.goal, self.km, *self._geo)
+            self._note(rekeyed=int(nodes.size))
+        self._note(rekey_ms=(time.perf_counter() - t0) * 1e3)
         s_eff = self._effective_start()  # re-snap from the UAV's voxel, not the previous snap
         if s_eff != self.start:
             self._move_to(s_eff)
-        return self._compute()
+        t1 = time.perf_counter()
+        e = self._compute()
+        self._note(search_ms=(time.perf_counter() - t1) * 1e3)
+        return e
 
     def _move_to(self, s_new: int):
         gr = self.grid

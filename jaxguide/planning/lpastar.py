@@ -10,11 +10,12 @@ repairs the search instead of restarting it.
 Incremental map updates.  The planner's edge costs and graph membership read only the capped
 distance min(d2, cap), cap = max(mu7, clearance) (kappa = 1 beyond mu7, membership is d2 >
 clearance), stored as d (d = inf where d2 >= cap).  A map change arrives as a new
-:class:`jaxguide.World` (``planner.update(world_new)``; ``add_obstacles`` and an O mask build one):
-its distance field, copied to the host once, gives the new weights on the whole grid in one numba
-pass, and comparing them with the current ones gives the exact set of nodes whose weight or graph
-membership changed (additions, removals and explorations alike).  The World's field is the only
-distance code path.
+:class:`jaxguide.World` (``planner.update(world_new)``; ``add_obstacles`` and an O mask build one).
+When the new World is a local update of the planner's own World (``World.update`` adding O, exact
+within its cap >= this cap), only the voxels whose nearest obstacle changed are re-weighted;
+otherwise its distance field gives the new weights on the whole grid in one numba pass.  Comparing
+them with the current ones gives the exact set of nodes whose weight or graph membership changed
+(additions, removals and explorations alike).  The World's field is the only distance code path.
 
 Exactness.  The loop's stop test treats k1 values within a relative 1e-9 as tied and expands exact
 key ties (``_core.key_not_above``): on a path at the kappa minimum the keys tie analytically and a
@@ -25,6 +26,8 @@ PathExtractionError (Status.PATH_BROKEN) instead of returning a broken path.
 """
 
 from __future__ import annotations
+
+import time
 
 import numpy as np
 from numba import njit
@@ -42,6 +45,7 @@ from jaxguide.planning._core import (
     UnreachableGoalError,
     _padded_weights,
     _snap,
+    _voxel_weights,
     build_grid,
     extract_path,
     guarded,
@@ -57,7 +61,7 @@ from jaxguide.planning._core import (
 )
 from jaxguide.status import Status
 from jaxguide.voxels import _as_mask, make_map
-from jaxguide.world import World
+from jaxguide.world import _DELTA, World
 
 __all__ = ["LPAStar", "lpastar"]
 
@@ -104,6 +108,7 @@ class _IncrementalBase:
         self.pos = np.full(N, -1, np.int64)
         self.hn = np.zeros(1, np.int64)
         self.expanded_total = 0
+        self.timing: dict = {}
         # Repairs are exact only while every edge costs more than the rounding of g: an
         # underconsistent node's stale g must key strictly below the rhs it hands on.  With kappa's
         # minimum mu8 = 0 (kappa = 0 at the kappa minimum) a plateau of zero-cost edges can keep a
@@ -168,12 +173,28 @@ class _IncrementalBase:
         changed, whatever the map change (additions, removals, explorations).
         """
         gr = self.grid
+        if world.exact_cap() < self.cap:
+            raise ValueError(f"the new World's distance field is exact only below {world.exact_cap()} m; the planner "
+                             f"reads it up to max(mu7, clearance) = {self.cap} m (update it with a larger cap)")
         hf = world.host_field()
-        w_new = _padded_weights(hf.d2, gr.clearance, *gr.mu)
-        ch = np.flatnonzero(w_new != gr.w).astype(np.int64)
-        mem = np.isinf(w_new[ch]) != np.isinf(gr.w[ch])
-        gr.w[:] = w_new
-        gr.free[:] = pad(~hf.O, False).ravel()
+        delta = _DELTA.get(world)
+        if delta is not None and self.world is not None and delta[0]() is self.world:
+            # a local World update from the planner's own World: only its changed voxels can change
+            vox = delta[1]
+            xyz = np.unravel_index(vox, gr.shape)
+            lin = np.ravel_multi_index(tuple(a + 1 for a in xyz), gr.pshape).astype(np.int64)
+            w_c = _voxel_weights(hf.d2.reshape(-1)[vox], gr.clearance, *gr.mu)
+            keep = w_c != gr.w[lin]
+            ch, w_c = lin[keep], w_c[keep]
+            mem = np.isinf(w_c) != np.isinf(gr.w[ch])
+            gr.w[ch] = w_c
+            gr.free[lin] = ~hf.O.reshape(-1)[vox]
+        else:
+            w_new = _padded_weights(hf.d2, gr.clearance, *gr.mu)
+            ch = np.flatnonzero(w_new != gr.w).astype(np.int64)
+            mem = np.isinf(w_new[ch]) != np.isinf(gr.w[ch])
+            gr.w[:] = w_new
+            gr.free[:] = pad(~hf.O, False).ravel()
         self._d2 = hf.d2
         self.O = np.array(hf.O, dtype=bool)
         self.world = world
@@ -183,6 +204,14 @@ class _IncrementalBase:
     def d(self) -> np.ndarray:
         """float64[prod(pshape)]: the capped distance min(d2, cap) (inf where d2 >= cap), padded and flat."""
         return pad(np.where(self._d2 < self.cap, self._d2, INF), 0.0).ravel()
+
+    def _note(self, **kw):
+        """Record per-call figures in :attr:`timing` (world_ms, install_ms, rekey_ms, search_ms, extract_ms,
+        changed, rekeyed, expanded: where a repair's work goes)."""
+        t = getattr(self, "timing", None)
+        if t is None:
+            t = self.timing = {}
+        t.update(kw)
 
     def _effective_start(self) -> int:
         """The start a fresh search would use on the current map: the anchor, or its snap.
@@ -229,7 +258,8 @@ class _IncrementalBase:
         call after an error (a start in O, a goal off the graph) plans as a fresh search would.
         With ``throw=False`` (constructor) a PlanningError becomes a failed :class:`Path`.
         """
-        return guarded(self.throw, lambda: self.path(self._repair(np.zeros(0, np.int64), np.zeros(0, bool))))
+        self.timing = {"world_ms": 0.0, "install_ms": 0.0, "changed": 0}
+        return guarded(self.throw, lambda: self._timed_path(self._repair(np.zeros(0, np.int64), np.zeros(0, bool))))
 
     def update(self, world) -> Path:
         """Install a new map and repair; return the path.
@@ -241,8 +271,20 @@ class _IncrementalBase:
 
         The changed nodes are found by comparing the weights of the new field with the current ones.
         """
+        t0 = time.perf_counter()
         new = self._world_of(world)
-        return guarded(self.throw, lambda: self.path(self._repair(*self._install(new))))
+        t1 = time.perf_counter()
+        changed = self._install(new)
+        t2 = time.perf_counter()
+        self.timing = {"world_ms": (t1 - t0) * 1e3, "install_ms": (t2 - t1) * 1e3, "changed": int(changed[0].size)}
+        return guarded(self.throw, lambda: self._timed_path(self._repair(*changed)))
+
+    def _timed_path(self, expanded: int) -> Path:
+        t0 = time.perf_counter()
+        p = self.path(expanded)
+        self.timing["extract_ms"] = (time.perf_counter() - t0) * 1e3
+        self.timing["expanded"] = int(expanded)
+        return p
 
     def add_obstacles(self, idx) -> Path:
         """Add O voxels int[K, 3] (indices; they become occupied and explored), repair; return the path."""
@@ -436,6 +478,7 @@ class LPAStar(_IncrementalBase):
         self._queue(self.start)
 
     def _repair(self, changed, member) -> int:
+        t0 = time.perf_counter()
         # queue the changed nodes first: if the start check below raises, the map change is already
         # in the search state and the next repair completes it
         if changed.size and not self.incremental:
@@ -445,12 +488,17 @@ class LPAStar(_IncrementalBase):
             nodes = _dedupe(changed, member, gr.offs, +1)
             _lpa_update_nodes(gr.w, gr.danger, gr.offs, gr.L, gr.LD, self.g, self.rhs, self.k1, self.k2,
                               self.heap, self.pos, self.hn, nodes, self.start, self.goal, *self._geo)
+            self._note(rekeyed=int(nodes.size))
+        self._note(rekey_ms=(time.perf_counter() - t0) * 1e3)
         s_eff = self._effective_start()
         if s_eff != self.start:
             # the effective start moved (the UAV's voxel lost or regained its clearance, or its
             # nearest graph voxel changed): LPA*'s start is fixed, so restart from the new one
             self._reset(s_eff)
-        return self._compute()
+        t1 = time.perf_counter()
+        e = self._compute()
+        self._note(search_ms=(time.perf_counter() - t1) * 1e3)
+        return e
 
     def path(self, expanded: int = 0) -> Path:
         """The current optimal path (after :meth:`plan` or a repair).
