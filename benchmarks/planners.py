@@ -11,7 +11,7 @@ from the start and the goal), and time
   the original map (built on its ``jaxguide.World``): the World update (the local update of the
   field within its cap, issue 20), the weights of the changed voxels, the repair and the path
   extraction; and, split, ``World.update`` alone (``world_update``; ``world_update_full``: the full
-  JAX transform it replaced, 3 runs) and ``planner.update(world_new)`` on a prepared World
+  JAX transform it replaced, 2 runs) and ``planner.update(world_new)`` on a prepared World
   (``*_repair_given_world``); the planners' own breakdown (``repair_breakdown_median``: World
   update, re-weighting, re-keying, search, extraction ms, changed / re-keyed / expanded nodes) and
   process CPU ms beside wall ms (``cpu_ms_median``); rows for 0-12 obstacles anywhere on the path
@@ -45,7 +45,18 @@ from scipy import ndimage
 from scipy.sparse.csgraph import dijkstra as cs_dijkstra
 
 import jaxguide
-from jaxguide.planning import DStarLite, LPAStar, PlanningError, astar, astar_grid, build_grid, kappa, resolve_endpoints
+from jaxguide.planning import (
+    CostModel,
+    DStarLite,
+    LPAStar,
+    PlanningError,
+    Replanner,
+    astar,
+    astar_grid,
+    build_grid,
+    kappa,
+    resolve_endpoints,
+)
 from jaxguide.reference import planning_numpy as ref
 from sims import scenarios
 
@@ -158,6 +169,8 @@ def run_map(name, m, start, goal, ns, ahead_ns, runs, scipy_runs, d3_dijkstra_ru
         base, t_lpa_plan = timed(lpa0.plan)
         ds0 = DStarLite(world0, start, goal, p)
         _, t_ds_plan = timed(ds0.plan)
+        fd0 = Replanner(world0, start, goal, p, model=CostModel())  # the front door; its cost model learns
+        fd0.plan()  # across the runs and cases of this map and preset
         si, ti = base.indices[0], base.indices[-1]
         rng = np.random.default_rng(seed)
         for n in [("anywhere", k) for k in ns] + [("ahead", k) for k in ahead_ns]:
@@ -165,13 +178,16 @@ def run_map(name, m, start, goal, ns, ahead_ns, runs, scipy_runs, d3_dijkstra_ru
             nn = n[1]
             T = {k: [] for k in ("astar", "astar_search", "lpastar_repair", "dstar_lite_repair", "world_update",
                                  "world_update_full", "lpastar_repair_given_world", "dstar_lite_repair_given_world",
-                                 "d3d_astar", "d3d_dijkstra", "d3d_bidirectional", "scipy_dijkstra")}
-            C = {k: [] for k in ("astar_search", "dstar_lite_repair", "dstar_lite_repair_given_world",
-                                 "lpastar_repair_given_world", "world_update", "d3d_astar")}
+                                 "front_door_given_world", "astar_given_world", "d3d_astar", "d3d_dijkstra",
+                                 "d3d_bidirectional", "scipy_dijkstra")}
+            choices = []
+            C = {k: [] for k in ("astar_search", "front_door_given_world", "astar_given_world", "dstar_lite_repair",
+                                 "dstar_lite_repair_given_world", "lpastar_repair_given_world", "world_update",
+                                 "d3d_astar")}
             B = {}  # the planners' own breakdown of a repair (planner.timing)
             d3_runs, sp_runs = (0, 0) if ahead else (d3_dijkstra_runs, scipy_runs)
             diff = {k: [] for k in ("d3d_astar", "d3d_dijkstra", "d3d_bidirectional", "scipy_dijkstra",
-                                    "lpastar", "dstar_lite")}
+                                    "lpastar", "dstar_lite", "front_door")}
             expanded = {k: [] for k in ("astar", "lpastar", "dstar_lite")}
             placed = []
             for r in range(runs):
@@ -209,7 +225,7 @@ def run_map(name, m, start, goal, ns, ahead_ns, runs, scipy_runs, d3_dijkstra_ru
                 wn, t = timed(lambda: jax.block_until_ready(world0.update(occupied_new=O)))  # noqa: B023
                 T["world_update"].append(t)
                 C["world_update"].append(_CPU["last"])
-                if r < 3:  # before: the full transform of the whole map (cap = inf)
+                if r < 2:  # before: the full transform of the whole map (cap = inf)
                     _, t = timed(lambda: jax.block_until_ready(world0.update(occupied_new=O, cap=np.inf)))  # noqa: B023
                     T["world_update_full"].append(t)
                 lc = lpa0.copy()  # the copy is made before the clock starts
@@ -220,6 +236,16 @@ def run_map(name, m, start, goal, ns, ahead_ns, runs, scipy_runs, d3_dijkstra_ru
                 _, t = timed(dc.update, wn)
                 T["dstar_lite_repair_given_world"].append(t)
                 C["dstar_lite_repair_given_world"].append(_CPU["last"])
+                # the front door vs a fresh A* full call, both given the new World
+                _, t = timed(astar, wn, start, goal, p)
+                T["astar_given_world"].append(t)
+                C["astar_given_world"].append(_CPU["last"])
+                fd = fd0.copy()
+                pf, t = timed(fd.update, wn)
+                T["front_door_given_world"].append(t)
+                C["front_door_given_world"].append(_CPU["last"])
+                choices.append(fd.log[-1]["choice"])
+                diff["front_door"].append(abs(pf.cost - pa.cost) / pa.cost)
                 kap = np.where(d2 > clear, kappa(d2, *mus), np.inf)
                 field = kap * vmin
                 s3, t3 = tuple(int(i) for i in pa.indices[0]), tuple(int(i) for i in pa.indices[-1])
@@ -252,6 +278,8 @@ def run_map(name, m, start, goal, ns, ahead_ns, runs, scipy_runs, d3_dijkstra_ru
                                                   else None)
             # acceptance (issue 20): a repair <= 1/3 of a fresh A* search; the planner's own work (given the
             # new World, which every planner needs) and the whole add_obstacles call (World update included)
+            fd_med, a_med = med["front_door_given_world"], med["astar_given_world"]
+            ratio["front_door_over_astar_given_world"] = fd_med / a_med if fd_med and a_med else None
             for rep in ("lpastar_repair_given_world", "dstar_lite_repair_given_world", "lpastar_repair",
                         "dstar_lite_repair"):
                 ratio[f"{rep}_over_astar_search"] = (med[rep] / med["astar_search"]
@@ -265,7 +293,9 @@ def run_map(name, m, start, goal, ns, ahead_ns, runs, scipy_runs, d3_dijkstra_ru
                 "ours_ms": ours,
                 "ours": {k: S[k] for k in ("astar", "astar_search", "lpastar_repair", "dstar_lite_repair",
                                            "world_update", "world_update_full", "lpastar_repair_given_world",
-                                           "dstar_lite_repair_given_world")},
+                                           "dstar_lite_repair_given_world", "front_door_given_world",
+                                           "astar_given_world")},
+                "front_door_choices": {c: choices.count(c) for c in ("repair", "fresh")},
                 "cpu_ms_median": {k: stats(v)["median"] for k, v in C.items()},
                 "repair_breakdown_median": {k: float(np.median(v)) for k, v in sorted(B.items())},
                 "loadavg": list(os.getloadavg()),
@@ -282,11 +312,10 @@ def run_map(name, m, start, goal, ns, ahead_ns, runs, scipy_runs, d3_dijkstra_ru
             if sink is not None:
                 sink.write(json.dumps(line) + "\n")
                 sink.flush()
-            if not ahead:
-                times_by[(name, pname, nn)] = {k: T[k] for k in ("astar", "lpastar_repair", "dstar_lite_repair")}
+            times_by[(name, pname, nn, ahead)] = {k: T[k] for k in ("astar", "lpastar_repair", "dstar_lite_repair")}
 
 
-def plot(times_by, name, pname, ns, path):
+def plot(times_by, name, pname, ns, path, ahead=False):
     import matplotlib
 
     matplotlib.use("Agg")
@@ -295,11 +324,11 @@ def plot(times_by, name, pname, ns, path):
     fig, axes = plt.subplots(1, 3, figsize=(15, 4), sharey=False)
     for ax, key, title in zip(axes, ("astar", "lpastar_repair", "dstar_lite_repair"),
                               ("A* from scratch", "LPA* repair", "D* Lite repair"), strict=True):
-        data = [times_by[(name, pname, n)][key] for n in ns]
+        data = [times_by[(name, pname, n, ahead)][key] for n in ns]
         ax.boxplot(data, positions=list(ns), widths=0.6, medianprops=dict(color="tab:blue"),
                    flierprops=dict(marker=".", markerfacecolor="red", markeredgecolor="red"))
         ax.plot(list(ns), [np.mean(d) if len(d) else np.nan for d in data], "r-", label="mean")
-        ax.set_xlabel("obstacles introduced along the path")
+        ax.set_xlabel("obstacles introduced 1.2-3 m ahead" if ahead else "obstacles introduced along the path")
         ax.set_ylabel("time (ms)")
         ax.set_title(f"{title} ({name}, {pname})")
         ax.legend()
@@ -312,6 +341,8 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="small maps, few runs (< 60 s, no files)")
     ap.add_argument("--runs", type=int, default=50)
+    ap.add_argument("--anywhere", type=str, default="0-12",
+                    help="obstacle counts of the anywhere rows: a range a-b or a comma list (default 0-12)")
     args = ap.parse_args(argv)
     t_compile = warmup()
     print(json.dumps({"bench": "planners", "case": {"what": "numba kernel load/compile (cache=True)"},
@@ -321,7 +352,13 @@ def main(argv=None):
         ns, ahead_ns, runs, scipy_runs, d3r = (0, 1, 4), (1, 4), 3, 1, 2
     else:
         maps = [("office", scenarios.office()), ("random300k", scenarios.random_cubes(0))]
-        ns, ahead_ns, runs, scipy_runs, d3r = tuple(range(13)), tuple(range(1, 13)), args.runs, 3, 10
+        if "-" in args.anywhere:
+            a, b = (int(x) for x in args.anywhere.split("-"))
+            any_ns = tuple(range(a, b + 1))
+        else:
+            any_ns = tuple(int(x) for x in args.anywhere.split(","))
+        ns, ahead_ns, runs = any_ns, tuple(range(1, 13)), args.runs
+        scipy_runs, d3r = min(3, runs), min(10, runs)
     lines, times_by = [], {}
     sink = None
     if not args.quick:  # written line by line, so a partial run keeps its cases
@@ -335,6 +372,7 @@ def main(argv=None):
         for name, _ in maps:
             for pname in PRESETS:
                 plot(times_by, name, pname, ns, RESULTS / f"planners_{name}_{pname}.png")
+                plot(times_by, name, pname, ahead_ns, RESULTS / f"planners_{name}_{pname}_ahead.png", ahead=True)
     return 0
 
 

@@ -26,9 +26,11 @@ from jaxguide.planning.astar import astar, astar_grid
 from jaxguide.planning.dstar_lite import DStarLite
 from jaxguide.planning.kappa import biased_length, edge_lengths, heuristic, kappa, kappa_jax, kappa_of
 from jaxguide.planning.lpastar import LPAStar, lpastar
+from jaxguide.planning.replan import CostModel, Replanner
 from jaxguide.planning.safety import SafetyBias, SafetyMonitor, assess, plan_safe, theta_blind
 
 __all__ = [
+    "CostModel",
     "DStarLite",
     "GoalInObstacleError",
     "GoalOffGraphError",
@@ -38,6 +40,7 @@ __all__ = [
     "Path",
     "PathExtractionError",
     "PlanningError",
+    "Replanner",
     "SafetyBias",
     "SafetyMonitor",
     "StartInObstacleError",

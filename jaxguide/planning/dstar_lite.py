@@ -185,16 +185,20 @@ class DStarLite(_IncrementalBase):
                   self.km, *self._geo)
 
     def _repair(self, changed, member) -> int:
+        self._queue_changes(changed, member)
+        return self._finish()
+
+    def _queue_changes(self, changed, member):
+        """The re-keying half of a repair: re-examine the tails of the changed edges (queue them).
+
+        The state stays valid with the queue pending; :meth:`_finish` (any later repair) completes it.
+        """
         t0 = time.perf_counter()
         if changed.size and not self.incremental:
             # zero-cost edges (mu8 = 0): a repair is not exact, restart (before the start check, which
             # may raise: the fresh search is valid for any start and the next call completes it)
             self._restart()
-            s_eff = self._effective_start()
-            if s_eff != self.start:
-                self._move_to(s_eff)
-            return self._compute()
-        if changed.size:
+        elif changed.size:
             gr = self.grid
             # a weight change at v alters the edges into v: re-examine v's predecessors; a
             # membership change alters v's out-edges too: re-examine v itself
@@ -204,6 +208,9 @@ class DStarLite(_IncrementalBase):
                              self.heap, self.pos, self.hn, nodes, self.start, self.goal, self.km, *self._geo)
             self._note(rekeyed=int(nodes.size))
         self._note(rekey_ms=(time.perf_counter() - t0) * 1e3)
+
+    def _finish(self) -> int:
+        """The search half of a repair: move to the effective start and run ComputeShortestPath."""
         s_eff = self._effective_start()  # re-snap from the UAV's voxel, not the previous snap
         if s_eff != self.start:
             self._move_to(s_eff)

@@ -714,3 +714,71 @@ def test_repair_after_start_in_obstacle_keeps_the_change(cls):
     want, _, _ = _aisle_fresh(O, vox, s, t, p)
     assert rep.cost == pytest.approx(want, rel=COST_RTOL) and rep.cost > first.cost
     _check_path(rep, maps.edt(O, vox), vox, p, s, t, 26)
+
+
+# ----------------------------------------------------------------------------------------------
+# the replanning front door (issue 20): repair or fresh A*, the optimal cost either way
+
+
+@pytest.mark.parametrize("preset", ["tactical", "reckless"])
+@pytest.mark.parametrize("force", [None, "repair", "fresh", "alternate"])
+def test_replanner_costs_equal_fresh_astar(preset, force):
+    """Aisle maps (keys tie at the kappa minimum) and changes on / beside the path or across the aisle;
+    the front door's choice forced each way, alternating (a pending D* Lite queue completed by a later
+    repair) or left to the cost model; moves of the start in between."""
+    from jaxguide.planning import CostModel, Replanner
+
+    rng = np.random.default_rng(11 if preset == "tactical" else 12)
+    p = maps.PRESETS[preset]
+    for _ in range(3):
+        amap = maps.random_aisle_map(rng, preset)
+        O = amap.O.copy()
+        world = jaxguide.World.from_map(jaxguide.make_map(O, True, voxel=amap.voxel), p)
+        s, t = amap.world(amap.start), amap.world(amap.goal)
+        model = CostModel()
+        rp = Replanner(world, s, t, p, model=model, throw=False)
+        first = rp.plan()
+        want = astar(world, s, t, p, throw=False)
+        assert first.cost == pytest.approx(want.cost, rel=1e-12) or (np.isinf(first.cost) and np.isinf(want.cost))
+        path_idx = first.indices if len(first) else np.array([amap.start])
+        start_idx = np.asarray(amap.start)
+        for step in range(5):
+            if force is not None:
+                way = force if force != "alternate" else ("fresh", "repair")[step % 2]
+                # a model that predicts the forced way cheaper
+                model.repair_expanded, model.fresh_expanded = (1.0, 1e9) if way == "repair" else (1e9, 1.0)
+                model.repair_ms_per_node = model.fresh_ms_per_node = 1.0
+            if step == 2 and len(path_idx) > 2:  # the UAV moves along its path
+                start_idx = np.asarray(path_idx[1])
+                got = rp.move_start(amap.world(start_idx))
+            else:
+                add = maps.change_near_path(rng, amap, O, path_idx, start_idx, amap.goal, p)
+                O[tuple(add.T)] = True
+                got = rp.add_obstacles(add)
+            wnow = rp.world
+            want = astar(wnow, amap.world(start_idx), t, p, throw=False)
+            assert ok(got.status) == ok(want.status)
+            if ok(want.status):
+                assert got.cost == pytest.approx(want.cost, rel=1e-12)
+                path_idx = got.indices
+            entry = rp.log[-1]
+            if force is not None and force != "alternate":
+                assert entry["choice"] == force
+            assert entry["choice"] in ("repair", "fresh") and entry["ms"] >= 0.0
+    assert rp.log[0]["choice"] == "initial"
+
+
+def test_replanner_chooses_by_predicted_work():
+    from jaxguide.planning import CostModel
+
+    m = CostModel()
+    assert m.predict() == (None, None)
+    m.observe("repair", 100, 10.0)  # 0.1 ms per expansion
+    m.fresh_expanded = 50.0
+    rep, fre = m.predict()
+    assert rep == pytest.approx(10.0) and fre == pytest.approx(5.0)  # fresh: D* Lite's per-node time until timed
+    m.observe("fresh", 50, 2.0)
+    rep, fre = m.predict()
+    assert fre == pytest.approx(2.0)  # 50 expansions at A*'s measured 0.04 ms
+    m.observe("repair", 10, 1.0)
+    assert m.repair_expanded == pytest.approx(55.0)

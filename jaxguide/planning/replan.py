@@ -1,0 +1,192 @@
+"""The replanning front door (issue 20): repair the D* Lite search or run a fresh A*, by predicted work.
+
+A :class:`Replanner` holds a :class:`~jaxguide.planning.DStarLite` and the current World.  On every
+map change (:meth:`Replanner.update`, :meth:`Replanner.add_obstacles`) or move
+(:meth:`Replanner.move_start`) the D* Lite state always absorbs the change (new weights of the
+changed voxels, the tails of the changed edges re-keyed: cheap and proportional to the change),
+then the front door predicts the work of the two ways to the new optimal path and takes the cheaper:
+
+* repair: finish D* Lite's ComputeShortestPath (predicted expansions: a running mean of the
+  repairs' own, times D* Lite's measured time per expansion);
+* fresh: :func:`~jaxguide.planning.astar` on the new World (predicted expansions: a running mean of
+  the fresh searches', first the initial search's, times A*'s measured time per expansion).
+
+A fresh A* leaves the D* Lite queue pending; it stays exact (every state between expansions is
+valid) and the next repair completes it.  Both ways return the optimal cost (the repair equals a
+fresh search to 1e-12 relative), so the choice changes only the time.  :meth:`Replanner.plan` times
+one A* beside the initial search; the first change is repaired (a probe: nothing is known yet about
+repairs on this map), and so is the change after ``probe_every`` fresh searches in a row; the
+other choices follow the measurements.
+Each choice is appended to :attr:`Replanner.log` (``choice``, the two predictions, the measured ms,
+expanded nodes, changed nodes).  The running means live in a :class:`CostModel`, which copies of
+the Replanner share.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from jaxguide.params import Params
+from jaxguide.planning._core import Path, StartInObstacleError, guarded
+from jaxguide.planning.astar import astar
+from jaxguide.planning.dstar_lite import DStarLite
+
+__all__ = ["Replanner", "CostModel"]
+
+
+@dataclass
+class CostModel:
+    """Running means (exponential, weight ``alpha`` on the newest) the front door predicts from.
+
+    Attributes:
+        repair_expanded, fresh_expanded: expansions of a repair / a fresh A* (None until measured).
+        repair_ms_per_node, fresh_ms_per_node: ms per expansion of each (None until measured).
+        probe_every, fresh_streak: the probe period and the current run of fresh searches.
+    """
+
+    alpha: float = 0.5
+    #: after this many fresh searches in a row the next change is repaired anyway (a probe: repairs may
+    #: have become cheap, e.g. once the D* Lite search has spread over the map)
+    probe_every: int = 16
+    fresh_streak: int = 0
+    repair_expanded: float | None = None
+    fresh_expanded: float | None = None
+    repair_ms_per_node: float | None = None
+    fresh_ms_per_node: float | None = None
+    history: list = field(default_factory=list)
+
+    def _mix(self, old, new):
+        return new if old is None else (1.0 - self.alpha) * old + self.alpha * new
+
+    def observe(self, choice: str, expanded: int, ms: float):
+        per = ms / max(expanded, 1)
+        if choice == "repair":
+            self.repair_expanded = self._mix(self.repair_expanded, expanded)
+            self.repair_ms_per_node = self._mix(self.repair_ms_per_node, per)
+        else:
+            self.fresh_expanded = self._mix(self.fresh_expanded, expanded)
+            self.fresh_ms_per_node = self._mix(self.fresh_ms_per_node, per)
+
+    def predict(self):
+        """(predicted repair ms, predicted fresh ms); None where nothing is known yet."""
+        rep = fre = None
+        if self.repair_expanded is not None:
+            rep = self.repair_expanded * self.repair_ms_per_node
+        if self.fresh_expanded is not None:
+            # before any fresh A* was timed, its time per expansion is taken as D* Lite's (A* is cheaper)
+            per = self.fresh_ms_per_node if self.fresh_ms_per_node is not None else self.repair_ms_per_node
+            fre = None if per is None else self.fresh_expanded * per
+        return rep, fre
+
+
+class Replanner:
+    """Front door of replanning: D* Lite repair or fresh A*, whichever is predicted cheaper.
+
+    Args:
+        world: a :class:`jaxguide.World` (or what :class:`~jaxguide.planning.DStarLite` accepts).
+        start, goal: float[3] world positions (m).
+        params: jaxguide.Params.
+        model: a :class:`CostModel` to share (default: a new one).
+        **kw: ``connectivity``, ``danger``, ``bias_mode``, ``throw`` as in :func:`~jaxguide.planning.astar`.
+
+    :meth:`plan` runs the initial search (D* Lite's: the state later repairs start from);
+    :meth:`update` (a new World or O mask), :meth:`add_obstacles` and :meth:`move_start` return the
+    optimal :class:`Path` by the predicted cheaper way and log the choice.
+    """
+
+    def __init__(self, world, start, goal, params: Params, *, model: CostModel | None = None, **kw):
+        self.ds = DStarLite(world, start, goal, params, **kw)
+        self.params = params
+        self.kw = {k: v for k, v in kw.items() if k in ("connectivity", "danger", "bias_mode")}
+        self.throw = self.ds.throw
+        self.goal_pos = np.asarray(goal, float)
+        self.model = model if model is not None else CostModel()
+        self.log: list[dict] = []
+
+    def copy(self) -> Replanner:
+        """An independent copy (its own D* Lite state and log) sharing the cost model and the World."""
+        import copy
+
+        memo = {id(self.model): self.model}
+        if self.ds.world is not None:
+            memo[id(self.ds.world)] = self.ds.world
+        return copy.deepcopy(self, memo)
+
+    @property
+    def world(self):
+        return self.ds.world
+
+    def _start_pos(self) -> np.ndarray:
+        gr = self.ds.grid
+        return gr.to_world(gr.unlin(self.ds.anchor))
+
+    def plan(self) -> Path:
+        """The initial search (D* Lite's, the state later repairs start from) and, to seed the
+        prediction of a fresh search, one timed A* on the same map (when the model has none yet)."""
+        t0 = time.perf_counter()
+        p = self.ds.plan()
+        ms = (time.perf_counter() - t0) * 1e3
+        if np.isfinite(p.cost):
+            if self.model.fresh_expanded is None:
+                t0 = time.perf_counter()
+                a = self._fresh()
+                if np.isfinite(a.cost):
+                    self.model.observe("fresh", int(a.expanded), (time.perf_counter() - t0) * 1e3)
+        self.log.append({"choice": "initial", "ms": ms, "expanded": int(p.expanded)})
+        return p
+
+    def _fresh(self) -> Path:
+        ds = self.ds
+        src, extra = (ds.world, {}) if ds.world is not None else (ds._d2, {"voxel": ds.grid.voxel,
+                                                                            "origin": ds.grid.origin})
+        return astar(src, self._start_pos(), self.goal_pos, self.params, throw=self.throw, **self.kw, **extra)
+
+    def update(self, world) -> Path:
+        """Install a new map (a World, e.g. ``world.update(...)``, or an O mask) and replan."""
+        ds = self.ds
+        new = ds._world_of(world)
+        ds.timing = {}
+        changed, member = ds._install(new)
+        ds._queue_changes(changed, member)
+        return self._replan(int(changed.size))
+
+    def add_obstacles(self, idx) -> Path:
+        """Add O voxels int[K, 3] (occupied and explored) and replan."""
+        idx = self.ds._as_idx(idx)
+        O_new = self.ds.O.copy()
+        O_new[tuple(idx.T)] = True
+        return self.update(O_new)
+
+    def move_start(self, new_start) -> Path:
+        """Move the UAV to new_start float[3] (m) and replan (a start in O raises / fails as in D* Lite)."""
+        ds = self.ds
+        gr = ds.grid
+
+        def move():
+            si = gr.to_index(new_start, "new_start")
+            s = gr.lin(si)
+            if not gr.free[s]:
+                raise StartInObstacleError(f"new_start {np.asarray(new_start).tolist()} m (voxel {si}) lies in O")
+            ds.anchor = int(s)
+            return None
+
+        failed = guarded(self.throw, move)
+        return failed if failed is not None else self._replan(0)
+
+    def _replan(self, n_changed: int) -> Path:
+        m = self.model
+        rep, fre = m.predict()
+        probe = rep is None or (m.fresh_streak >= m.probe_every)
+        choice = "repair" if (probe or fre is None or rep <= fre) else "fresh"
+        t0 = time.perf_counter()
+        p = guarded(self.throw, lambda: self.ds.path(self.ds._finish())) if choice == "repair" else self._fresh()
+        ms = (time.perf_counter() - t0) * 1e3
+        if np.isfinite(p.cost):
+            m.observe(choice, int(p.expanded), ms)
+        m.fresh_streak = m.fresh_streak + 1 if choice == "fresh" else 0
+        self.log.append({"choice": choice, "probe": bool(probe), "predicted_repair_ms": rep, "predicted_fresh_ms": fre,
+                         "ms": ms, "expanded": int(p.expanded), "changed": n_changed})
+        return p
