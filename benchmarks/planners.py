@@ -11,7 +11,7 @@ from the start and the goal), and time
   the original map (built on its ``jaxguide.World``): the World update (the local update of the
   field within its cap, issue 20), the weights of the changed voxels, the repair and the path
   extraction; and, split, ``World.update`` alone (``world_update``; ``world_update_full``: the full
-  JAX transform it replaced, 2 runs) and ``planner.update(world_new)`` on a prepared World
+  JAX transform it replaced, 1 run) and ``planner.update(world_new)`` on a prepared World
   (``*_repair_given_world``); the planners' own breakdown (``repair_breakdown_median``: World
   update, re-weighting, re-keying, search, extraction ms, changed / re-keyed / expanded nodes) and
   process CPU ms beside wall ms (``cpu_ms_median``); rows for 0-12 obstacles anywhere on the path
@@ -225,7 +225,7 @@ def run_map(name, m, start, goal, ns, ahead_ns, runs, scipy_runs, d3_dijkstra_ru
                 wn, t = timed(lambda: jax.block_until_ready(world0.update(occupied_new=O)))  # noqa: B023
                 T["world_update"].append(t)
                 C["world_update"].append(_CPU["last"])
-                if r < 2:  # before: the full transform of the whole map (cap = inf)
+                if r < 1:  # before: the full transform of the whole map (cap = inf)
                     _, t = timed(lambda: jax.block_until_ready(world0.update(occupied_new=O, cap=np.inf)))  # noqa: B023
                     T["world_update_full"].append(t)
                 lc = lpa0.copy()  # the copy is made before the clock starts

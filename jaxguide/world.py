@@ -10,7 +10,9 @@ static gather window (:class:`~jaxguide.corridors.PaddedObstacles`).  The planne
 
 A World is a frozen pytree: its arrays are leaves, the grid shape and the gather window are static
 (they live in the padded obstacles' meta fields), so ``jax.jit`` / ``vmap`` take it as an argument
-and :meth:`World.update` (a new map of the same shape) never recompiles a consumer.
+and :meth:`World.update` (a new map of the same shape) never recompiles a consumer.  When O only
+grows, :meth:`World.update` updates the field locally within a cap (:func:`local_cap`: the largest
+distance any consumer reads) instead of transforming the whole map again (issue 20).
 
 Host-side views for the numba planners and the flight metrics are computed once per World object
 and cached (:meth:`World.host_field`, :meth:`World.box_distance`).  The host d2 is evaluated in
@@ -199,9 +201,11 @@ class World:
         Local update.  When O only grows and everything is concrete, the field is updated locally
         (numba) instead of transformed again: the nearest index changes only at voxels within
         ``cap`` of an added O voxel that is strictly nearer than the current nearest (exact ties
-        keep it), so min(d2, cap) equals a full recompute's exactly (host d2 bit for bit, nearest
-        indices up to ties; beyond the cap d2 may stay above the true distance) and every reader
-        of the field reads it below the cap (:func:`local_cap`).  The padded obstacles and the
+        keep it), so min(d2, cap) equals a full recompute's (the host d2, scipy's expression of
+        the nearest index, to rounding: bit for bit where the nearest index is the same; nearest
+        indices up to ties; the JAX d2 leaf to its dtype's rounding; beyond the cap d2 may stay
+        above the true distance) and every reader of the field reads it below the cap
+        (:func:`local_cap`).  The padded obstacles and the
         cached host field are updated at the changed voxels only.  :meth:`exact_cap` tells how far
         a World's field is exact.  A removal, an empty old O, traced masks, no recorded cap, or
         more site distances than ``LOCAL_BUDGET_PER_VOXEL`` per map voxel (at least
