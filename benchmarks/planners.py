@@ -315,6 +315,67 @@ def run_map(name, m, start, goal, ns, ahead_ns, runs, scipy_runs, d3_dijkstra_ru
             times_by[(name, pname, nn, ahead)] = {k: T[k] for k in ("astar", "lpastar_repair", "dstar_lite_repair")}
 
 
+def run_front_door(name, m, start, goal, ns, ahead_ns, runs, seed, sink=None):
+    """The front door (``Replanner.update``) against a fresh ``astar`` call, both given the new World.
+
+    One cost model per map and preset learns across its runs and cases (as in a mission).  One JSON
+    line per case, with the choices and the ratio of medians (acceptance: <= 1.05).
+    """
+    vox = np.asarray(m.voxel, float)
+    for pname, p in PRESETS.items():
+        uav_len = 2.0 * float(p.vehicle.radius)
+        world0 = jaxguide.World.from_map(m, p)
+        world0.host_field()
+        fd0 = Replanner(world0, start, goal, p, model=CostModel())
+        base = fd0.plan()
+        si, ti = base.indices[0], base.indices[-1]
+        rng = np.random.default_rng(seed)
+        for n in [("anywhere", k) for k in ns] + [("ahead", k) for k in ahead_ns]:
+            ahead = n[0] == "ahead"
+            T = {"astar_given_world": [], "front_door_given_world": []}
+            C = {"astar_given_world": [], "front_door_given_world": []}
+            choices, diff = [], []
+            for _ in range(runs):
+                cubes, _k = obstacle_cubes(rng, base.indices, n[1], vox, m.shape, si, ti, uav_len, ahead)
+                O = np.asarray(world0.O).copy()
+                if len(cubes):
+                    O[tuple(cubes.T)] = True
+                wn = world0.update(occupied_new=O)
+                wn.host_field()
+                try:
+                    pa, t = timed(astar, wn, start, goal, p)
+                except PlanningError:
+                    continue
+                T["astar_given_world"].append(t)
+                C["astar_given_world"].append(_CPU["last"])
+                fd = fd0.copy()
+                pf, t = timed(fd.update, wn)
+                T["front_door_given_world"].append(t)
+                C["front_door_given_world"].append(_CPU["last"])
+                choices.append(fd.log[-1]["choice"])
+                diff.append(abs(pf.cost - pa.cost) / pa.cost)
+            med = {k: stats(v)["median"] for k, v in T.items()}
+            cpu = {k: stats(v)["median"] for k, v in C.items()}
+            line = {
+                "bench": "planners_front_door",
+                "case": {"map": name, "shape": list(m.shape), "preset": pname, "n_obstacles": n[1],
+                         "placement": "1.2-3 m ahead of the start" if ahead else "anywhere on the path",
+                         "runs": len(T["astar_given_world"])},
+                "ms_median": med, "cpu_ms_median": cpu,
+                "ratio_front_door_over_astar": (med["front_door_given_world"] / med["astar_given_world"]
+                                                if med["astar_given_world"] else None),
+                "ratio_cpu": (cpu["front_door_given_world"] / cpu["astar_given_world"]
+                              if cpu["astar_given_world"] else None),
+                "choices": {c: choices.count(c) for c in ("repair", "fresh")},
+                "cost_rel_diff_max": float(max(diff)) if diff else None,
+                "loadavg": list(os.getloadavg()), "machine": machine(),
+            }
+            print(json.dumps(line), flush=True)
+            if sink is not None:
+                sink.write(json.dumps(line) + "\n")
+                sink.flush()
+
+
 def plot(times_by, name, pname, ns, path, ahead=False):
     import matplotlib
 
@@ -343,6 +404,8 @@ def main(argv=None):
     ap.add_argument("--runs", type=int, default=50)
     ap.add_argument("--anywhere", type=str, default="0-12",
                     help="obstacle counts of the anywhere rows: a range a-b or a comma list (default 0-12)")
+    ap.add_argument("--front-door-only", action="store_true",
+                    help="only the front door vs a fresh A* (writes results/planners_front_door.jsonl)")
     args = ap.parse_args(argv)
     t_compile = warmup()
     print(json.dumps({"bench": "planners", "case": {"what": "numba kernel load/compile (cache=True)"},
@@ -359,6 +422,14 @@ def main(argv=None):
             any_ns = tuple(int(x) for x in args.anywhere.split(","))
         ns, ahead_ns, runs = any_ns, tuple(range(1, 13)), args.runs
         scipy_runs, d3r = min(3, runs), min(10, runs)
+    if args.front_door_only:
+        sink = None if args.quick else open(RESULTS / "planners_front_door.jsonl", "w")
+        for name, sc in maps:
+            m = sc.map.replace(explored=np.ones(sc.map.shape, bool))
+            run_front_door(name, m, sc.start, sc.goal, ns, ahead_ns, runs, 0, sink)
+        if sink is not None:
+            sink.close()
+        return 0
     lines, times_by = [], {}
     sink = None
     if not args.quick:  # written line by line, so a partial run keeps its cases

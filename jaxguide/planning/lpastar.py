@@ -142,9 +142,11 @@ class _IncrementalBase:
             raise ValueError(f"obstacle voxel indices idx must lie in [0, {self.grid.shape}) per axis")
         return idx
 
-    def _world_of(self, new) -> World:
-        """The World to install: ``new`` itself (checked against the grid) or one for an O mask."""
+    def _world_of(self, new, base: World | None = None) -> World:
+        """The World to install: ``new`` itself (checked against the grid) or one for an O mask
+        (an update of ``base``, default the planner's World)."""
         gr = self.grid
+        base = self.world if base is None else base
         if isinstance(new, World):
             if new.shape != gr.shape:
                 raise ValueError(f"the new World must have the planner's shape {gr.shape}, got {new.shape}")
@@ -157,13 +159,13 @@ class _IncrementalBase:
             raise ValueError(f"O_new must be a World or a bool mask of the map's shape {gr.shape}, "
                              f"got {type(new).__name__} of shape {np.shape(new)}")
         O_new = _as_mask(new, "O_new")
-        if self.world is None:  # built from a raw d2: a map with everything explored
+        if base is None:  # built from a raw d2: a map with everything explored
             m = make_map(O_new, True, gr.origin, gr.voxel)
             return World.from_map(m, self.params, window=(1, 1, 1))
-        occ = np.asarray(self.world.map.occupied, bool)
-        exp = np.asarray(self.world.map.explored, bool)
+        occ = np.asarray(base.map.occupied, bool)
+        exp = np.asarray(base.map.explored, bool)
         # O becomes exactly O_new; occupied-but-unexplored voxels stay as they were
-        return self.world.update(occupied_new=(occ & ~exp) | O_new, explored_new=exp | O_new)
+        return base.update(occupied_new=(occ & ~exp) | O_new, explored_new=exp | O_new)
 
     def _install(self, world: World):
         """Replace the distance field by the World's (host copy); returns (changed nodes, membership changed).

@@ -2,24 +2,25 @@
 
 A :class:`Replanner` holds a :class:`~jaxguide.planning.DStarLite` and the current World.  On every
 map change (:meth:`Replanner.update`, :meth:`Replanner.add_obstacles`) or move
-(:meth:`Replanner.move_start`) the D* Lite state always absorbs the change (new weights of the
-changed voxels, the tails of the changed edges re-keyed: cheap and proportional to the change),
-then the front door predicts the work of the two ways to the new optimal path and takes the cheaper:
+(:meth:`Replanner.move_start`) the front door predicts the work of the two ways to the new optimal
+path and takes the cheaper:
 
 * repair: finish D* Lite's ComputeShortestPath (predicted expansions: a running mean of the
   repairs' own, times D* Lite's measured time per expansion);
 * fresh: :func:`~jaxguide.planning.astar` on the new World (predicted expansions: a running mean of
-  the fresh searches', first the initial search's, times A*'s measured time per expansion).
+  the fresh searches', times A*'s measured time per expansion).
 
-A fresh A* leaves the D* Lite queue pending; it stays exact (every state between expansions is
-valid) and the next repair completes it.  Both ways return the optimal cost (the repair equals a
-fresh search to 1e-12 relative), so the choice changes only the time.  :meth:`Replanner.plan` times
-one A* beside the initial search; the first change is repaired (a probe: nothing is known yet about
-repairs on this map), and so is the change after ``probe_every`` fresh searches in a row; the
-other choices follow the measurements.
-Each choice is appended to :attr:`Replanner.log` (``choice``, the two predictions, the measured ms,
-expanded nodes, changed nodes).  The running means live in a :class:`CostModel`, which copies of
-the Replanner share.
+A fresh A* costs a fresh A* and nothing else: the D* Lite state absorbs the new World (new weights
+of the changed voxels, the tails of the changed edges re-keyed, the whole grid compared when
+several Worlds went by) only at the next repair, which then completes it exactly.  Both ways
+return the optimal cost (the repair equals a fresh search to 1e-12 relative), so the choice
+changes only the time.  :meth:`Replanner.plan` times one A* beside the initial search (the fresh
+searches' first measurement, from the initial search's expansions); the first change is repaired
+(a probe: nothing is known yet about repairs on this map), and so is the change after
+``probe_every`` fresh searches in a row; the other choices follow the measurements.  Each choice
+is appended to :attr:`Replanner.log` (``choice``, ``probe``, the two predictions, the measured
+ms, expanded nodes).  The running means live in a :class:`CostModel`, which copies of the
+Replanner share.
 """
 
 from __future__ import annotations
@@ -105,19 +106,22 @@ class Replanner:
         self.goal_pos = np.asarray(goal, float)
         self.model = model if model is not None else CostModel()
         self.log: list[dict] = []
+        self._pending = None  # a World the D* Lite state has not absorbed yet (after fresh searches)
 
     def copy(self) -> Replanner:
         """An independent copy (its own D* Lite state and log) sharing the cost model and the World."""
         import copy
 
         memo = {id(self.model): self.model}
-        if self.ds.world is not None:
-            memo[id(self.ds.world)] = self.ds.world
+        for w in (self.ds.world, self._pending):
+            if w is not None:
+                memo[id(w)] = w
         return copy.deepcopy(self, memo)
 
     @property
     def world(self):
-        return self.ds.world
+        """The current World (the latest installed or waiting to be installed in the D* Lite state)."""
+        return self._pending if self._pending is not None else self.ds.world
 
     def _start_pos(self) -> np.ndarray:
         gr = self.ds.grid
@@ -140,25 +144,37 @@ class Replanner:
 
     def _fresh(self) -> Path:
         ds = self.ds
-        src, extra = (ds.world, {}) if ds.world is not None else (ds._d2, {"voxel": ds.grid.voxel,
-                                                                            "origin": ds.grid.origin})
+        w = self.world
+        src, extra = (w, {}) if w is not None else (ds._d2, {"voxel": ds.grid.voxel, "origin": ds.grid.origin})
         return astar(src, self._start_pos(), self.goal_pos, self.params, throw=self.throw, **self.kw, **extra)
 
     def update(self, world) -> Path:
         """Install a new map (a World, e.g. ``world.update(...)``, or an O mask) and replan."""
-        ds = self.ds
-        new = ds._world_of(world)
-        ds.timing = {}
-        changed, member = ds._install(new)
-        ds._queue_changes(changed, member)
-        return self._replan(int(changed.size))
+        self._pending = self.ds._world_of(world, self.world)
+        return self._replan()
 
     def add_obstacles(self, idx) -> Path:
         """Add O voxels int[K, 3] (occupied and explored) and replan."""
         idx = self.ds._as_idx(idx)
-        O_new = self.ds.O.copy()
+        w = self.world
+        O_new = (np.asarray(w.host_field().O) if w is not None else self.ds.O).copy()
         O_new[tuple(idx.T)] = True
         return self.update(O_new)
+
+    def _absorb(self) -> int:
+        """Install the pending World in the D* Lite state and re-key the changed edges' tails."""
+        ds = self.ds
+        if self._pending is None:
+            return 0
+        ds.timing = {}
+        changed, member = ds._install(self._pending)
+        self._pending = None
+        ds._queue_changes(changed, member)
+        return int(changed.size)
+
+    def _repair(self) -> Path:
+        self._absorb()
+        return self.ds.path(self.ds._finish())
 
     def move_start(self, new_start) -> Path:
         """Move the UAV to new_start float[3] (m) and replan (a start in O raises / fails as in D* Lite)."""
@@ -174,19 +190,19 @@ class Replanner:
             return None
 
         failed = guarded(self.throw, move)
-        return failed if failed is not None else self._replan(0)
+        return failed if failed is not None else self._replan()
 
-    def _replan(self, n_changed: int) -> Path:
+    def _replan(self) -> Path:
         m = self.model
         rep, fre = m.predict()
         probe = rep is None or (m.fresh_streak >= m.probe_every)
         choice = "repair" if (probe or fre is None or rep <= fre) else "fresh"
         t0 = time.perf_counter()
-        p = guarded(self.throw, lambda: self.ds.path(self.ds._finish())) if choice == "repair" else self._fresh()
+        p = guarded(self.throw, self._repair) if choice == "repair" else self._fresh()
         ms = (time.perf_counter() - t0) * 1e3
         if np.isfinite(p.cost):
             m.observe(choice, int(p.expanded), ms)
         m.fresh_streak = m.fresh_streak + 1 if choice == "fresh" else 0
         self.log.append({"choice": choice, "probe": bool(probe), "predicted_repair_ms": rep, "predicted_fresh_ms": fre,
-                         "ms": ms, "expanded": int(p.expanded), "changed": n_changed})
+                         "ms": ms, "expanded": int(p.expanded)})
         return p
