@@ -16,6 +16,10 @@ from the start and the goal), and time
   update, re-weighting, re-keying, search, extraction ms, changed / re-keyed / expanded nodes) and
   process CPU ms beside wall ms (``cpu_ms_median``); rows for 0-12 obstacles anywhere on the path
   and 1-12 obstacles 1.2-3 m ahead of the start (no Dijkstra / scipy peers there);
+* the front door (``Replanner.update`` given the new World, its cost model learning across the
+  runs of a map and preset) against a fresh ``astar`` call on the same World
+  (``front_door_given_world``, ``astar_given_world``, the choices); ``--front-door-only`` runs
+  just that comparison into ``results/planners_front_door.jsonl``;
 * peers on the same graph: dijkstra3d with field = kappa * v_min (inf off the graph), anisotropy =
   voxel / v_min (its edge weight is field[destination] * the neighbour distance in anisotropy
   units, so this is exactly (3.3)), in A* (``compass=True``) and plain Dijkstra mode, its
