@@ -6,7 +6,9 @@ map change (:meth:`Replanner.update`, :meth:`Replanner.add_obstacles`) or move
 path and takes the cheaper:
 
 * repair: finish D* Lite's ComputeShortestPath (predicted expansions: a running mean of the
-  repairs' own, times D* Lite's measured time per expansion);
+  repairs' own for changes that met the current path at the same place (:func:`bucket_of`: off
+  the path, or in which quarter of it from the start; D* Lite's work depends on it), times D*
+  Lite's measured time per expansion);
 * fresh: :func:`~jaxguide.planning.astar` on the new World (predicted expansions: a running mean of
   the fresh searches', times A*'s measured time per expansion).
 
@@ -15,8 +17,8 @@ of the changed voxels, the tails of the changed edges re-keyed, the whole grid c
 several Worlds went by) only at the next repair, which then completes it exactly.  Both ways
 return the optimal cost (the repair equals a fresh search to 1e-12 relative), so the choice
 changes only the time.  :meth:`Replanner.plan` times one A* beside the initial search (the fresh
-searches' first measurement, from the initial search's expansions); the first change is repaired
-(a probe: nothing is known yet about repairs on this map), and so is the change after
+searches' first measurement, from the initial search's expansions); the first change of each bucket is
+repaired (a probe: nothing is known yet about such repairs on this map), and so is the change after
 ``probe_every`` fresh searches in a row; the other choices follow the measurements.  Each choice
 is appended to :attr:`Replanner.log` (``choice``, ``probe``, the two predictions, the measured
 ms, expanded nodes).  The running means live in a :class:`CostModel`, which copies of the
@@ -35,7 +37,23 @@ from jaxguide.planning._core import Path, StartInObstacleError, guarded
 from jaxguide.planning.astar import astar
 from jaxguide.planning.dstar_lite import DStarLite
 
-__all__ = ["Replanner", "CostModel"]
+__all__ = ["Replanner", "CostModel", "BUCKETS", "bucket_of"]
+
+
+#: where a change meets the current path, as the fraction of the path (from the start) before the
+#: first changed node on it: the repair's work depends on it (D* Lite searches from the goal)
+BUCKETS = ("off_path", "0-25%", "25-50%", "50-75%", "75-100%", "unknown")
+
+
+def bucket_of(path_flat: np.ndarray | None, changed_flat: np.ndarray | None) -> str:
+    """The :data:`BUCKETS` entry of a change (flat voxel indices) against the path (flat indices, start first)."""
+    if path_flat is None or changed_flat is None or len(path_flat) == 0:
+        return "unknown"
+    hit = np.flatnonzero(np.isin(path_flat, changed_flat))
+    if hit.size == 0:
+        return "off_path"
+    f = hit[0] / max(len(path_flat) - 1, 1)
+    return BUCKETS[1 + min(int(f * 4), 3)]
 
 
 @dataclass
@@ -43,9 +61,11 @@ class CostModel:
     """Running means (exponential, weight ``alpha`` on the newest) the front door predicts from.
 
     Attributes:
-        repair_expanded, fresh_expanded: expansions of a repair / a fresh A* (None until measured).
+        repair_expanded: {bucket: expansions of a repair} per :data:`BUCKETS` entry of the change.
+        fresh_expanded: expansions of a fresh A* (None until measured).
         repair_ms_per_node, fresh_ms_per_node: ms per expansion of each (None until measured).
         probe_every, fresh_streak: the probe period and the current run of fresh searches.
+        force: "repair" or "fresh" to override the prediction (tests), None to predict.
     """
 
     alpha: float = 0.5
@@ -53,29 +73,32 @@ class CostModel:
     #: have become cheap, e.g. once the D* Lite search has spread over the map)
     probe_every: int = 16
     fresh_streak: int = 0
-    repair_expanded: float | None = None
+    repair_expanded: dict = field(default_factory=dict)
     fresh_expanded: float | None = None
     repair_ms_per_node: float | None = None
     fresh_ms_per_node: float | None = None
-    history: list = field(default_factory=list)
+    force: str | None = None
 
     def _mix(self, old, new):
         return new if old is None else (1.0 - self.alpha) * old + self.alpha * new
 
-    def observe(self, choice: str, expanded: int, ms: float):
+    def observe(self, choice: str, expanded: int, ms: float, bucket: str = "unknown"):
         per = ms / max(expanded, 1)
         if choice == "repair":
-            self.repair_expanded = self._mix(self.repair_expanded, expanded)
+            self.repair_expanded[bucket] = self._mix(self.repair_expanded.get(bucket), expanded)
             self.repair_ms_per_node = self._mix(self.repair_ms_per_node, per)
         else:
             self.fresh_expanded = self._mix(self.fresh_expanded, expanded)
             self.fresh_ms_per_node = self._mix(self.fresh_ms_per_node, per)
 
-    def predict(self):
-        """(predicted repair ms, predicted fresh ms); None where nothing is known yet."""
+    def predict(self, bucket: str = "unknown"):
+        """(predicted repair ms, predicted fresh ms) for a change in ``bucket``; None where nothing is known."""
+        if self.force is not None:
+            return (0.0, 1.0) if self.force == "repair" else (1.0, 0.0)
         rep = fre = None
-        if self.repair_expanded is not None:
-            rep = self.repair_expanded * self.repair_ms_per_node
+        e = self.repair_expanded.get(bucket)
+        if e is not None and self.repair_ms_per_node is not None:
+            rep = e * self.repair_ms_per_node
         if self.fresh_expanded is not None:
             # before any fresh A* was timed, its time per expansion is taken as D* Lite's (A* is cheaper)
             per = self.fresh_ms_per_node if self.fresh_ms_per_node is not None else self.repair_ms_per_node
@@ -107,6 +130,8 @@ class Replanner:
         self.model = model if model is not None else CostModel()
         self.log: list[dict] = []
         self._pending = None  # a World the D* Lite state has not absorbed yet (after fresh searches)
+        self._path_flat = None  # the last path's voxels (flat C-order indices, start first)
+        self._bucket = "unknown"  # where the latest change meets that path
 
     def copy(self) -> Replanner:
         """An independent copy (its own D* Lite state and log) sharing the cost model and the World."""
@@ -134,6 +159,7 @@ class Replanner:
         p = self.ds.plan()
         ms = (time.perf_counter() - t0) * 1e3
         if np.isfinite(p.cost):
+            self._path_flat = np.ravel_multi_index(tuple(np.asarray(p.indices).T), self.ds.grid.shape)
             if self.model.fresh_expanded is None:
                 t0 = time.perf_counter()
                 a = self._fresh()
@@ -150,7 +176,17 @@ class Replanner:
 
     def update(self, world) -> Path:
         """Install a new map (a World, e.g. ``world.update(...)``, or an O mask) and replan."""
-        self._pending = self.ds._world_of(world, self.world)
+        from jaxguide.world import _DELTA
+
+        prev = self.world
+        new = self.ds._world_of(world, prev)
+        delta = _DELTA.get(new)
+        changed = None
+        if delta is not None and delta[0]() is prev:
+            # the voxels whose nearest obstacle changed, where it can change a weight (d2 within the planner's cap)
+            changed = delta[1][new.host_field().d2.reshape(-1)[delta[1]] <= self.ds.cap]
+        self._bucket = bucket_of(self._path_flat, changed)
+        self._pending = new
         return self._replan()
 
     def add_obstacles(self, idx) -> Path:
@@ -190,19 +226,22 @@ class Replanner:
             return None
 
         failed = guarded(self.throw, move)
+        self._bucket = "off_path" if self._pending is None else self._bucket
         return failed if failed is not None else self._replan()
 
     def _replan(self) -> Path:
         m = self.model
-        rep, fre = m.predict()
-        probe = rep is None or (m.fresh_streak >= m.probe_every)
+        b = self._bucket
+        rep, fre = m.predict(b)
+        probe = m.force is None and (rep is None or m.fresh_streak >= m.probe_every)
         choice = "repair" if (probe or fre is None or rep <= fre) else "fresh"
         t0 = time.perf_counter()
         p = guarded(self.throw, self._repair) if choice == "repair" else self._fresh()
         ms = (time.perf_counter() - t0) * 1e3
         if np.isfinite(p.cost):
-            m.observe(choice, int(p.expanded), ms)
+            m.observe(choice, int(p.expanded), ms, b)
+            self._path_flat = np.ravel_multi_index(tuple(np.asarray(p.indices).T), self.ds.grid.shape)
         m.fresh_streak = m.fresh_streak + 1 if choice == "fresh" else 0
-        self.log.append({"choice": choice, "probe": bool(probe), "predicted_repair_ms": rep, "predicted_fresh_ms": fre,
-                         "ms": ms, "expanded": int(p.expanded)})
+        self.log.append({"choice": choice, "probe": bool(probe), "bucket": b, "predicted_repair_ms": rep,
+                         "predicted_fresh_ms": fre, "ms": ms, "expanded": int(p.expanded)})
         return p

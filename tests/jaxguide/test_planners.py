@@ -744,10 +744,7 @@ def test_replanner_costs_equal_fresh_astar(preset, force):
         start_idx = np.asarray(amap.start)
         for step in range(5):
             if force is not None:
-                way = force if force != "alternate" else ("fresh", "repair")[step % 2]
-                # a model that predicts the forced way cheaper
-                model.repair_expanded, model.fresh_expanded = (1.0, 1e9) if way == "repair" else (1e9, 1.0)
-                model.repair_ms_per_node = model.fresh_ms_per_node = 1.0
+                model.force = force if force != "alternate" else ("fresh", "repair")[step % 2]
             if step == 2 and len(path_idx) > 2:  # the UAV moves along its path
                 start_idx = np.asarray(path_idx[1])
                 got = rp.move_start(amap.world(start_idx))
@@ -769,16 +766,21 @@ def test_replanner_costs_equal_fresh_astar(preset, force):
 
 
 def test_replanner_chooses_by_predicted_work():
-    from jaxguide.planning import CostModel
+    from jaxguide.planning.replan import CostModel, bucket_of
 
     m = CostModel()
-    assert m.predict() == (None, None)
-    m.observe("repair", 100, 10.0)  # 0.1 ms per expansion
+    assert m.predict("0-25%") == (None, None)
+    m.observe("repair", 100, 10.0, "0-25%")  # 0.1 ms per expansion
     m.fresh_expanded = 50.0
-    rep, fre = m.predict()
+    rep, fre = m.predict("0-25%")
     assert rep == pytest.approx(10.0) and fre == pytest.approx(5.0)  # fresh: D* Lite's per-node time until timed
+    assert m.predict("50-75%")[0] is None  # another bucket: nothing known (the next such change is a probe)
     m.observe("fresh", 50, 2.0)
-    rep, fre = m.predict()
+    rep, fre = m.predict("0-25%")
     assert fre == pytest.approx(2.0)  # 50 expansions at A*'s measured 0.04 ms
-    m.observe("repair", 10, 1.0)
-    assert m.repair_expanded == pytest.approx(55.0)
+    m.observe("repair", 10, 1.0, "0-25%")
+    assert m.repair_expanded["0-25%"] == pytest.approx(55.0)
+    path = np.arange(10, 20)
+    assert bucket_of(path, np.array([3, 4])) == "off_path"
+    assert bucket_of(path, np.array([10])) == "0-25%" and bucket_of(path, np.array([19, 15])) == "50-75%"
+    assert bucket_of(path, np.array([19])) == "75-100%" and bucket_of(None, np.array([1])) == "unknown"
