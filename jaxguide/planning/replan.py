@@ -7,7 +7,8 @@ path and takes the cheaper:
 
 * repair: finish D* Lite's ComputeShortestPath (predicted expansions: a running mean of the
   repairs' own for changes that met the current path at the same place (:func:`bucket_of`: off
-  the path, or in which quarter of it from the start; D* Lite's work depends on it), times D*
+  the path, or the quarter of it, from the start, of its changed node nearest the goal; D* Lite's
+  work depends on it), times D*
   Lite's measured time per expansion);
 * fresh: :func:`~jaxguide.planning.astar` on the new World (predicted expansions: a running mean of
   the fresh searches', times A*'s measured time per expansion).
@@ -41,7 +42,8 @@ __all__ = ["Replanner", "CostModel", "BUCKETS", "bucket_of"]
 
 
 #: where a change meets the current path, as the fraction of the path (from the start) before the
-#: first changed node on it: the repair's work depends on it (D* Lite searches from the goal)
+#: changed node on it nearest the goal: the repair's work depends on it (D* Lite's search is rooted at
+#: the goal, so a change there invalidates the tree behind it, all the way to the start)
 BUCKETS = ("off_path", "0-25%", "25-50%", "50-75%", "75-100%", "unknown")
 
 
@@ -52,7 +54,7 @@ def bucket_of(path_flat: np.ndarray | None, changed_flat: np.ndarray | None) -> 
     hit = np.flatnonzero(np.isin(path_flat, changed_flat))
     if hit.size == 0:
         return "off_path"
-    f = hit[0] / max(len(path_flat) - 1, 1)
+    f = hit[-1] / max(len(path_flat) - 1, 1)  # the change nearest the goal: D* Lite's tree is rooted there
     return BUCKETS[1 + min(int(f * 4), 3)]
 
 

@@ -782,5 +782,5 @@ def test_replanner_chooses_by_predicted_work():
     assert m.repair_expanded["0-25%"] == pytest.approx(55.0)
     path = np.arange(10, 20)
     assert bucket_of(path, np.array([3, 4])) == "off_path"
-    assert bucket_of(path, np.array([10])) == "0-25%" and bucket_of(path, np.array([19, 15])) == "50-75%"
+    assert bucket_of(path, np.array([10])) == "0-25%" and bucket_of(path, np.array([11, 15])) == "50-75%"
     assert bucket_of(path, np.array([19])) == "75-100%" and bucket_of(None, np.array([1])) == "unknown"
