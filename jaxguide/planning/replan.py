@@ -5,20 +5,19 @@ map change (:meth:`Replanner.update`, :meth:`Replanner.add_obstacles`) or move
 (:meth:`Replanner.move_start`) the front door predicts the work of the two ways to the new optimal
 path and takes the cheaper:
 
-* repair: finish D* Lite's ComputeShortestPath (predicted expansions: a running mean of the
-  repairs' own for changes that met the current path at the same place (:func:`bucket_of`: off
-  the path, or the quarter of it, from the start, of its changed node nearest the goal; D* Lite's
-  work depends on it), times D*
-  Lite's measured time per expansion);
-* fresh: :func:`~jaxguide.planning.astar` on the new World (predicted expansions: a running mean of
-  the fresh searches', times A*'s measured time per expansion).
+* repair: absorb the change into the D* Lite state and finish its ComputeShortestPath (predicted
+  time: a running mean of the measured repairs for changes that met the current path at the same
+  place, :func:`bucket_of`: off the path, or the quarter of it, from the start, of its changed node
+  nearest the goal; D* Lite's work depends on it);
+* fresh: :func:`~jaxguide.planning.astar` on the new World (predicted time: a running mean of the
+  measured fresh searches).
 
 A fresh A* costs a fresh A* and nothing else: the D* Lite state absorbs the new World (new weights
 of the changed voxels, the tails of the changed edges re-keyed, the whole grid compared when
 several Worlds went by) only at the next repair, which then completes it exactly.  Both ways
 return the optimal cost (the repair equals a fresh search to 1e-12 relative), so the choice
 changes only the time.  :meth:`Replanner.plan` times one A* beside the initial search (the fresh
-searches' first measurement, from the initial search's expansions); the first change of each bucket is
+searches' first measurement); the first change of each bucket is
 repaired (a probe: nothing is known yet about such repairs on this map), and so is the change after
 ``probe_every`` fresh searches in a row; the other choices follow the measurements.  Each choice
 is appended to :attr:`Replanner.log` (``choice``, ``probe``, the two predictions, the measured
@@ -63,9 +62,10 @@ class CostModel:
     """Running means (exponential, weight ``alpha`` on the newest) the front door predicts from.
 
     Attributes:
-        repair_expanded: {bucket: expansions of a repair} per :data:`BUCKETS` entry of the change.
-        fresh_expanded: expansions of a fresh A* (None until measured).
-        repair_ms_per_node, fresh_ms_per_node: ms per expansion of each (None until measured).
+        repair_ms: {bucket: measured ms of a repair} per :data:`BUCKETS` entry of the change (the
+            whole repair: installing the World, re-keying, the search, the path extraction).
+        fresh_ms: measured ms of a fresh A* call (None until measured).
+        repair_expanded, fresh_expanded: the same for the expansions (the log; not used to choose).
         probe_every, fresh_streak: the probe period and the current run of fresh searches.
         force: "repair" or "fresh" to override the prediction (tests), None to predict.
     """
@@ -75,37 +75,28 @@ class CostModel:
     #: have become cheap, e.g. once the D* Lite search has spread over the map)
     probe_every: int = 16
     fresh_streak: int = 0
+    repair_ms: dict = field(default_factory=dict)
+    fresh_ms: float | None = None
     repair_expanded: dict = field(default_factory=dict)
     fresh_expanded: float | None = None
-    repair_ms_per_node: float | None = None
-    fresh_ms_per_node: float | None = None
     force: str | None = None
 
     def _mix(self, old, new):
         return new if old is None else (1.0 - self.alpha) * old + self.alpha * new
 
     def observe(self, choice: str, expanded: int, ms: float, bucket: str = "unknown"):
-        per = ms / max(expanded, 1)
         if choice == "repair":
+            self.repair_ms[bucket] = self._mix(self.repair_ms.get(bucket), ms)
             self.repair_expanded[bucket] = self._mix(self.repair_expanded.get(bucket), expanded)
-            self.repair_ms_per_node = self._mix(self.repair_ms_per_node, per)
         else:
+            self.fresh_ms = self._mix(self.fresh_ms, ms)
             self.fresh_expanded = self._mix(self.fresh_expanded, expanded)
-            self.fresh_ms_per_node = self._mix(self.fresh_ms_per_node, per)
 
     def predict(self, bucket: str = "unknown"):
         """(predicted repair ms, predicted fresh ms) for a change in ``bucket``; None where nothing is known."""
         if self.force is not None:
             return (0.0, 1.0) if self.force == "repair" else (1.0, 0.0)
-        rep = fre = None
-        e = self.repair_expanded.get(bucket)
-        if e is not None and self.repair_ms_per_node is not None:
-            rep = e * self.repair_ms_per_node
-        if self.fresh_expanded is not None:
-            # before any fresh A* was timed, its time per expansion is taken as D* Lite's (A* is cheaper)
-            per = self.fresh_ms_per_node if self.fresh_ms_per_node is not None else self.repair_ms_per_node
-            fre = None if per is None else self.fresh_expanded * per
-        return rep, fre
+        return self.repair_ms.get(bucket), self.fresh_ms
 
 
 class Replanner:
@@ -162,7 +153,7 @@ class Replanner:
         ms = (time.perf_counter() - t0) * 1e3
         if np.isfinite(p.cost):
             self._path_flat = np.ravel_multi_index(tuple(np.asarray(p.indices).T), self.ds.grid.shape)
-            if self.model.fresh_expanded is None:
+            if self.model.fresh_ms is None:
                 t0 = time.perf_counter()
                 a = self._fresh()
                 if np.isfinite(a.cost):

@@ -770,16 +770,14 @@ def test_replanner_chooses_by_predicted_work():
 
     m = CostModel()
     assert m.predict("0-25%") == (None, None)
-    m.observe("repair", 100, 10.0, "0-25%")  # 0.1 ms per expansion
-    m.fresh_expanded = 50.0
-    rep, fre = m.predict("0-25%")
-    assert rep == pytest.approx(10.0) and fre == pytest.approx(5.0)  # fresh: D* Lite's per-node time until timed
-    assert m.predict("50-75%")[0] is None  # another bucket: nothing known (the next such change is a probe)
+    m.observe("repair", 100, 10.0, "0-25%")
     m.observe("fresh", 50, 2.0)
-    rep, fre = m.predict("0-25%")
-    assert fre == pytest.approx(2.0)  # 50 expansions at A*'s measured 0.04 ms
-    m.observe("repair", 10, 1.0, "0-25%")
-    assert m.repair_expanded["0-25%"] == pytest.approx(55.0)
+    assert m.predict("0-25%") == (10.0, 2.0)
+    assert m.predict("50-75%")[0] is None  # another bucket: nothing known (the next such change is a probe)
+    m.observe("repair", 10, 4.0, "0-25%")
+    assert m.predict("0-25%")[0] == pytest.approx(7.0) and m.repair_expanded["0-25%"] == pytest.approx(55.0)
+    m.force = "fresh"
+    assert m.predict("0-25%") == (1.0, 0.0)
     path = np.arange(10, 20)
     assert bucket_of(path, np.array([3, 4])) == "off_path"
     assert bucket_of(path, np.array([10])) == "0-25%" and bucket_of(path, np.array([11, 15])) == "50-75%"
