@@ -21,7 +21,7 @@ searches' first measurement); the first change of each bucket is
 repaired (a probe: nothing is known yet about such repairs on this map), and so is the change after
 ``probe_every`` fresh searches in a row; the other choices follow the measurements.  Each choice
 is appended to :attr:`Replanner.log` (``choice``, ``probe``, the two predictions, the measured
-ms, expanded nodes).  The running means live in a :class:`CostModel`, which copies of the
+CPU ms, expanded nodes).  The running means live in a :class:`CostModel`, which copies of the
 Replanner share.
 """
 
@@ -38,6 +38,10 @@ from jaxguide.planning.astar import astar
 from jaxguide.planning.dstar_lite import DStarLite
 
 __all__ = ["Replanner", "CostModel", "BUCKETS", "bucket_of"]
+
+#: the front door's clock: the process's CPU time (the work itself; on a shared machine wall time
+#: also counts the time other processes held the cores, which makes a poor predictor)
+_clock = time.process_time
 
 
 #: where a change meets the current path, as the fraction of the path (from the start) before the
@@ -148,16 +152,16 @@ class Replanner:
     def plan(self) -> Path:
         """The initial search (D* Lite's, the state later repairs start from) and, to seed the
         prediction of a fresh search, one timed A* on the same map (when the model has none yet)."""
-        t0 = time.perf_counter()
+        t0 = _clock()
         p = self.ds.plan()
-        ms = (time.perf_counter() - t0) * 1e3
+        ms = (_clock() - t0) * 1e3
         if np.isfinite(p.cost):
             self._path_flat = np.ravel_multi_index(tuple(np.asarray(p.indices).T), self.ds.grid.shape)
             if self.model.fresh_ms is None:
-                t0 = time.perf_counter()
+                t0 = _clock()
                 a = self._fresh()
                 if np.isfinite(a.cost):
-                    self.model.observe("fresh", int(a.expanded), (time.perf_counter() - t0) * 1e3)
+                    self.model.observe("fresh", int(a.expanded), (_clock() - t0) * 1e3)
         self.log.append({"choice": "initial", "ms": ms, "expanded": int(p.expanded)})
         return p
 
@@ -228,9 +232,9 @@ class Replanner:
         rep, fre = m.predict(b)
         probe = m.force is None and (rep is None or m.fresh_streak >= m.probe_every)
         choice = "repair" if (probe or fre is None or rep <= fre) else "fresh"
-        t0 = time.perf_counter()
+        t0 = _clock()
         p = guarded(self.throw, self._repair) if choice == "repair" else self._fresh()
-        ms = (time.perf_counter() - t0) * 1e3
+        ms = (_clock() - t0) * 1e3
         if np.isfinite(p.cost):
             m.observe(choice, int(p.expanded), ms, b)
             self._path_flat = np.ravel_multi_index(tuple(np.asarray(p.indices).T), self.ds.grid.shape)
