@@ -50,14 +50,15 @@ _clock = time.process_time
 BUCKETS = ("off_path", "0-25%", "25-50%", "50-75%", "75-100%", "unknown")
 
 
-def bucket_of(path_flat: np.ndarray | None, changed_flat: np.ndarray | None) -> str:
-    """The :data:`BUCKETS` entry of a change (flat voxel indices) against the path (flat indices, start first)."""
-    if path_flat is None or changed_flat is None or len(path_flat) == 0:
+def bucket_of(hit) -> str:
+    """The :data:`BUCKETS` entry of a change: ``hit`` bool[L] marks the current path's voxels (start
+    first) whose weight may have changed (None: unknown)."""
+    if hit is None or len(hit) == 0:
         return "unknown"
-    hit = np.flatnonzero(np.isin(path_flat, changed_flat))
-    if hit.size == 0:
+    idx = np.flatnonzero(hit)
+    if idx.size == 0:
         return "off_path"
-    f = hit[-1] / max(len(path_flat) - 1, 1)  # the change nearest the goal: D* Lite's tree is rooted there
+    f = idx[-1] / max(len(hit) - 1, 1)  # the change nearest the goal: D* Lite's tree is rooted there
     return BUCKETS[1 + min(int(f * 4), 3)]
 
 
@@ -173,16 +174,16 @@ class Replanner:
 
     def update(self, world) -> Path:
         """Install a new map (a World, e.g. ``world.update(...)``, or an O mask) and replan."""
-        from jaxguide.world import _DELTA
-
         prev = self.world
         new = self.ds._world_of(world, prev)
-        delta = _DELTA.get(new)
-        changed = None
-        if delta is not None and delta[0]() is prev:
-            # the voxels whose nearest obstacle changed, where it can change a weight (d2 within the planner's cap)
-            changed = delta[1][new.host_field().d2.reshape(-1)[delta[1]] <= self.ds.cap]
-        self._bucket = bucket_of(self._path_flat, changed)
+        hit = None
+        if self._path_flat is not None and prev is not None:
+            # the path's voxels whose distance changed below the planner's cap (where a weight can change):
+            # O(path length), both host fields are at hand (the local update hands the new one on)
+            d_old = prev.host_field().d2.reshape(-1)[self._path_flat]
+            d_new = new.host_field().d2.reshape(-1)[self._path_flat]
+            hit = (d_new != d_old) & (np.minimum(d_new, d_old) <= self.ds.cap)
+        self._bucket = bucket_of(hit)
         self._pending = new
         return self._replan()
 

@@ -778,7 +778,11 @@ def test_replanner_chooses_by_predicted_work():
     assert m.predict("0-25%")[0] == pytest.approx(7.0) and m.repair_expanded["0-25%"] == pytest.approx(55.0)
     m.force = "fresh"
     assert m.predict("0-25%") == (1.0, 0.0)
-    path = np.arange(10, 20)
-    assert bucket_of(path, np.array([3, 4])) == "off_path"
-    assert bucket_of(path, np.array([10])) == "0-25%" and bucket_of(path, np.array([11, 15])) == "50-75%"
-    assert bucket_of(path, np.array([19])) == "75-100%" and bucket_of(None, np.array([1])) == "unknown"
+    hit = np.zeros(10, bool)
+    assert bucket_of(hit) == "off_path" and bucket_of(None) == "unknown"
+    hit[0] = True
+    assert bucket_of(hit) == "0-25%"
+    hit[[1, 5]] = True
+    assert bucket_of(hit) == "50-75%"  # the hit nearest the goal decides
+    hit[9] = True
+    assert bucket_of(hit) == "75-100%"
