@@ -8,11 +8,18 @@ from the start and the goal), and time
 * ours: ``astar`` from scratch on the new distance field (full call: weights + search), and the
   search alone on prepared weights (``astar_search``, what the peers are given);
 * ``LPAStar.add_obstacles`` / ``DStarLite.add_obstacles`` on a copy of the planner that solved
-  the original map (built on its ``jaxguide.World``): the World update (one JAX distance
-  transform of the whole map), its host copy, the weights of the whole grid, the repair and the
-  path extraction; and, split, ``World.update`` alone (``world_update``) and
-  ``planner.update(world_new)`` on a prepared World (``*_repair_given_world``: host copy,
-  weights, repair, extraction);
+  the original map (built on its ``jaxguide.World``): the World update (the local update of the
+  field within its cap, issue 20), the weights of the changed voxels, the repair and the path
+  extraction; and, split, ``World.update`` alone (``world_update``; ``world_update_full``: the full
+  JAX transform it replaced, 1 run) and ``planner.update(world_new)`` on a prepared World
+  (``*_repair_given_world``); the planners' own breakdown (``repair_breakdown_median``: World
+  update, re-weighting, re-keying, search, extraction ms, changed / re-keyed / expanded nodes) and
+  process CPU ms beside wall ms (``cpu_ms_median``); rows for 0-12 obstacles anywhere on the path
+  and 1-12 obstacles 1.2-3 m ahead of the start (no Dijkstra / scipy peers there);
+* the front door (``Replanner.update`` given the new World, its cost model learning across the
+  runs of a map and preset) against a fresh ``astar`` call on the same World
+  (``front_door_given_world``, ``astar_given_world``, the choices); ``--front-door-only`` runs
+  just that comparison into ``results/planners_front_door.jsonl``;
 * peers on the same graph: dijkstra3d with field = kappa * v_min (inf off the graph), anisotropy =
   voxel / v_min (its edge weight is field[destination] * the neighbour distance in anisotropy
   units, so this is exactly (3.3)), in A* (``compass=True``) and plain Dijkstra mode, its
@@ -42,7 +49,18 @@ from scipy import ndimage
 from scipy.sparse.csgraph import dijkstra as cs_dijkstra
 
 import jaxguide
-from jaxguide.planning import DStarLite, LPAStar, PlanningError, astar, astar_grid, build_grid, kappa, resolve_endpoints
+from jaxguide.planning import (
+    CostModel,
+    DStarLite,
+    LPAStar,
+    PlanningError,
+    Replanner,
+    astar,
+    astar_grid,
+    build_grid,
+    kappa,
+    resolve_endpoints,
+)
 from jaxguide.reference import planning_numpy as ref
 from sims import scenarios
 
@@ -61,10 +79,17 @@ def machine() -> str:
             f"numba {numba.__version__}, dijkstra3d {d3}, cpu")
 
 
+_CPU: dict = {}
+
+
 def timed(f, *a, **k):
+    """(f(*a, **k), wall ms); the process CPU ms of the same call is left in ``_CPU["last"]``."""
+    c0 = time.process_time()
     t0 = time.perf_counter()
     out = f(*a, **k)
-    return out, (time.perf_counter() - t0) * 1e3
+    t = (time.perf_counter() - t0) * 1e3
+    _CPU["last"] = (time.process_time() - c0) * 1e3
+    return out, t
 
 
 def edt(O, vox):
@@ -132,7 +157,8 @@ def warmup():
     return time.perf_counter() - t0
 
 
-def run_map(name, m, start, goal, ns, runs, scipy_runs, d3_dijkstra_runs, seed, out_lines, times_by, sink=None):
+def run_map(name, m, start, goal, ns, ahead_ns, runs, scipy_runs, d3_dijkstra_runs, seed, out_lines, times_by,
+            sink=None):
     vox = np.asarray(m.voxel, float)
     O0 = np.asarray(m.occupied, bool) & np.asarray(m.explored, bool)
     vmin = float(vox.min())
@@ -147,16 +173,25 @@ def run_map(name, m, start, goal, ns, runs, scipy_runs, d3_dijkstra_runs, seed, 
         base, t_lpa_plan = timed(lpa0.plan)
         ds0 = DStarLite(world0, start, goal, p)
         _, t_ds_plan = timed(ds0.plan)
+        fd0 = Replanner(world0, start, goal, p, model=CostModel())  # the front door; its cost model learns
+        fd0.plan()  # across the runs and cases of this map and preset
         si, ti = base.indices[0], base.indices[-1]
         rng = np.random.default_rng(seed)
-        for n in list(ns) + ["ahead1"]:
-            ahead = n == "ahead1"
-            nn = 1 if ahead else n
+        for n in [("anywhere", k) for k in ns] + [("ahead", k) for k in ahead_ns]:
+            ahead = n[0] == "ahead"
+            nn = n[1]
             T = {k: [] for k in ("astar", "astar_search", "lpastar_repair", "dstar_lite_repair", "world_update",
-                                 "lpastar_repair_given_world", "dstar_lite_repair_given_world", "d3d_astar",
-                                 "d3d_dijkstra", "d3d_bidirectional", "scipy_dijkstra")}
+                                 "world_update_full", "lpastar_repair_given_world", "dstar_lite_repair_given_world",
+                                 "front_door_given_world", "astar_given_world", "d3d_astar", "d3d_dijkstra",
+                                 "d3d_bidirectional", "scipy_dijkstra")}
+            choices = []
+            C = {k: [] for k in ("astar_search", "front_door_given_world", "astar_given_world", "dstar_lite_repair",
+                                 "dstar_lite_repair_given_world", "lpastar_repair_given_world", "world_update",
+                                 "d3d_astar")}
+            B = {}  # the planners' own breakdown of a repair (planner.timing)
+            d3_runs, sp_runs = (0, 0) if ahead else (d3_dijkstra_runs, scipy_runs)
             diff = {k: [] for k in ("d3d_astar", "d3d_dijkstra", "d3d_bidirectional", "scipy_dijkstra",
-                                    "lpastar", "dstar_lite")}
+                                    "lpastar", "dstar_lite", "front_door")}
             expanded = {k: [] for k in ("astar", "lpastar", "dstar_lite")}
             placed = []
             for r in range(runs):
@@ -176,35 +211,60 @@ def run_map(name, m, start, goal, ns, runs, scipy_runs, d3_dijkstra_runs, seed, 
                 s, tt, st = resolve_endpoints(grid, start, goal)
                 _, t = timed(astar_grid, grid, s, tt, st)
                 T["astar_search"].append(t)
+                C["astar_search"].append(_CPU["last"])
                 lpa, ds = lpa0.copy(), ds0.copy()
                 pl, t = timed(lpa.add_obstacles, cubes)
                 T["lpastar_repair"].append(t)
+                for key, v in lpa.timing.items():
+                    B.setdefault(f"lpastar.{key}", []).append(v)
                 expanded["lpastar"].append(pl.expanded)
                 diff["lpastar"].append(abs(pl.cost - pa.cost) / pa.cost)
                 pd, t = timed(ds.add_obstacles, cubes)
                 T["dstar_lite_repair"].append(t)
+                C["dstar_lite_repair"].append(_CPU["last"])
+                for key, v in ds.timing.items():
+                    B.setdefault(f"dstar_lite.{key}", []).append(v)
                 expanded["dstar_lite"].append(pd.expanded)
                 diff["dstar_lite"].append(abs(pd.cost - pa.cost) / pa.cost)
                 wn, t = timed(lambda: jax.block_until_ready(world0.update(occupied_new=O)))  # noqa: B023
                 T["world_update"].append(t)
-                _, t = timed(lpa0.copy().update, wn)  # the copy is made before the clock starts
+                C["world_update"].append(_CPU["last"])
+                if r < 1:  # before: the full transform of the whole map (cap = inf)
+                    _, t = timed(lambda: jax.block_until_ready(world0.update(occupied_new=O, cap=np.inf)))  # noqa: B023
+                    T["world_update_full"].append(t)
+                lc = lpa0.copy()  # the copy is made before the clock starts
+                _, t = timed(lc.update, wn)
                 T["lpastar_repair_given_world"].append(t)
-                _, t = timed(ds0.copy().update, wn)
+                C["lpastar_repair_given_world"].append(_CPU["last"])
+                dc = ds0.copy()
+                _, t = timed(dc.update, wn)
                 T["dstar_lite_repair_given_world"].append(t)
+                C["dstar_lite_repair_given_world"].append(_CPU["last"])
+                # the front door vs a fresh A* full call, both given the new World
+                _, t = timed(astar, wn, start, goal, p)
+                T["astar_given_world"].append(t)
+                C["astar_given_world"].append(_CPU["last"])
+                fd = fd0.copy()
+                pf, t = timed(fd.update, wn)
+                T["front_door_given_world"].append(t)
+                C["front_door_given_world"].append(_CPU["last"])
+                choices.append(fd.log[-1]["choice"])
+                diff["front_door"].append(abs(pf.cost - pa.cost) / pa.cost)
                 kap = np.where(d2 > clear, kappa(d2, *mus), np.inf)
                 field = kap * vmin
                 s3, t3 = tuple(int(i) for i in pa.indices[0]), tuple(int(i) for i in pa.indices[-1])
                 path3, t = timed(dijkstra3d.dijkstra, field, s3, t3, connectivity=26, compass=True, anisotropy=aniso)
                 T["d3d_astar"].append(t)
+                C["d3d_astar"].append(_CPU["last"])
                 diff["d3d_astar"].append((d3d_cost(path3, d2, vox, p, clear) - pa.cost) / pa.cost)
-                if r < d3_dijkstra_runs:
+                if r < d3_runs:
                     path3, t = timed(dijkstra3d.dijkstra, field, s3, t3, connectivity=26, anisotropy=aniso)
                     T["d3d_dijkstra"].append(t)
                     diff["d3d_dijkstra"].append((d3d_cost(path3, d2, vox, p, clear) - pa.cost) / pa.cost)
                     path3, t = timed(dijkstra3d.dijkstra, field, s3, t3, connectivity=26, bidirectional=True)
                     T["d3d_bidirectional"].append(t)
                     diff["d3d_bidirectional"].append((d3d_cost(path3, d2, vox, p, clear) - pa.cost) / pa.cost)
-                if r < scipy_runs:
+                if r < sp_runs:
                     A = ref.csgraph_matrix(d2, vox, clear, *mus)
                     src = int(np.ravel_multi_index(s3, m.shape))
                     D, t = timed(cs_dijkstra, A, indices=src)
@@ -220,6 +280,14 @@ def run_map(name, m, start, goal, ns, runs, scipy_runs, d3_dijkstra_runs, seed, 
             for rep in ("lpastar_repair", "dstar_lite_repair"):
                 ratio[f"{rep}_over_d3d_astar"] = (med[rep] / med["d3d_astar"] if med[rep] and med["d3d_astar"]
                                                   else None)
+            # acceptance (issue 20): a repair <= 1/3 of a fresh A* search; the planner's own work (given the
+            # new World, which every planner needs) and the whole add_obstacles call (World update included)
+            fd_med, a_med = med["front_door_given_world"], med["astar_given_world"]
+            ratio["front_door_over_astar_given_world"] = fd_med / a_med if fd_med and a_med else None
+            for rep in ("lpastar_repair_given_world", "dstar_lite_repair_given_world", "lpastar_repair",
+                        "dstar_lite_repair"):
+                ratio[f"{rep}_over_astar_search"] = (med[rep] / med["astar_search"]
+                                                     if med[rep] and med["astar_search"] else None)
             line = {
                 "bench": "planners",
                 "case": {"map": name, "shape": list(m.shape), "preset": pname, "n_obstacles": nn,
@@ -228,8 +296,13 @@ def run_map(name, m, start, goal, ns, runs, scipy_runs, d3_dijkstra_runs, seed, 
                          "placed_mean": float(np.mean(placed)) if placed else 0.0},
                 "ours_ms": ours,
                 "ours": {k: S[k] for k in ("astar", "astar_search", "lpastar_repair", "dstar_lite_repair",
-                                           "world_update", "lpastar_repair_given_world",
-                                           "dstar_lite_repair_given_world")},
+                                           "world_update", "world_update_full", "lpastar_repair_given_world",
+                                           "dstar_lite_repair_given_world", "front_door_given_world",
+                                           "astar_given_world")},
+                "front_door_choices": {c: choices.count(c) for c in ("repair", "fresh")},
+                "cpu_ms_median": {k: stats(v)["median"] for k, v in C.items()},
+                "repair_breakdown_median": {k: float(np.median(v)) for k, v in sorted(B.items())},
+                "loadavg": list(os.getloadavg()),
                 "peers_ms": peers,
                 "peers": {k: S[k] for k in peers},
                 "ratio": ratio,
@@ -243,10 +316,71 @@ def run_map(name, m, start, goal, ns, runs, scipy_runs, d3_dijkstra_runs, seed, 
             if sink is not None:
                 sink.write(json.dumps(line) + "\n")
                 sink.flush()
-            times_by[(name, pname, n)] = {k: T[k] for k in ("astar", "lpastar_repair", "dstar_lite_repair")}
+            times_by[(name, pname, nn, ahead)] = {k: T[k] for k in ("astar", "lpastar_repair", "dstar_lite_repair")}
 
 
-def plot(times_by, name, pname, ns, path):
+def run_front_door(name, m, start, goal, ns, ahead_ns, runs, seed, sink=None):
+    """The front door (``Replanner.update``) against a fresh ``astar`` call, both given the new World.
+
+    One cost model per map and preset learns across its runs and cases (as in a mission).  One JSON
+    line per case, with the choices and the ratio of medians (acceptance: <= 1.05).
+    """
+    vox = np.asarray(m.voxel, float)
+    for pname, p in PRESETS.items():
+        uav_len = 2.0 * float(p.vehicle.radius)
+        world0 = jaxguide.World.from_map(m, p)
+        world0.host_field()
+        fd0 = Replanner(world0, start, goal, p, model=CostModel())
+        base = fd0.plan()
+        si, ti = base.indices[0], base.indices[-1]
+        rng = np.random.default_rng(seed)
+        for n in [("anywhere", k) for k in ns] + [("ahead", k) for k in ahead_ns]:
+            ahead = n[0] == "ahead"
+            T = {"astar_given_world": [], "front_door_given_world": []}
+            C = {"astar_given_world": [], "front_door_given_world": []}
+            choices, diff = [], []
+            for _ in range(runs):
+                cubes, _k = obstacle_cubes(rng, base.indices, n[1], vox, m.shape, si, ti, uav_len, ahead)
+                O = np.asarray(world0.O).copy()
+                if len(cubes):
+                    O[tuple(cubes.T)] = True
+                wn = world0.update(occupied_new=O)
+                wn.host_field()
+                try:
+                    pa, t = timed(astar, wn, start, goal, p)
+                except PlanningError:
+                    continue
+                T["astar_given_world"].append(t)
+                C["astar_given_world"].append(_CPU["last"])
+                fd = fd0.copy()
+                pf, t = timed(fd.update, wn)
+                T["front_door_given_world"].append(t)
+                C["front_door_given_world"].append(_CPU["last"])
+                choices.append(fd.log[-1]["choice"])
+                diff.append(abs(pf.cost - pa.cost) / pa.cost)
+            med = {k: stats(v)["median"] for k, v in T.items()}
+            cpu = {k: stats(v)["median"] for k, v in C.items()}
+            line = {
+                "bench": "planners_front_door",
+                "case": {"map": name, "shape": list(m.shape), "preset": pname, "n_obstacles": n[1],
+                         "placement": "1.2-3 m ahead of the start" if ahead else "anywhere on the path",
+                         "runs": len(T["astar_given_world"])},
+                "ms_median": med, "cpu_ms_median": cpu,
+                "ratio_front_door_over_astar": (med["front_door_given_world"] / med["astar_given_world"]
+                                                if med["astar_given_world"] else None),
+                "ratio_cpu": (cpu["front_door_given_world"] / cpu["astar_given_world"]
+                              if cpu["astar_given_world"] else None),
+                "choices": {c: choices.count(c) for c in ("repair", "fresh")},
+                "cost_rel_diff_max": float(max(diff)) if diff else None,
+                "loadavg": list(os.getloadavg()), "machine": machine(),
+            }
+            print(json.dumps(line), flush=True)
+            if sink is not None:
+                sink.write(json.dumps(line) + "\n")
+                sink.flush()
+
+
+def plot(times_by, name, pname, ns, path, ahead=False):
     import matplotlib
 
     matplotlib.use("Agg")
@@ -255,11 +389,11 @@ def plot(times_by, name, pname, ns, path):
     fig, axes = plt.subplots(1, 3, figsize=(15, 4), sharey=False)
     for ax, key, title in zip(axes, ("astar", "lpastar_repair", "dstar_lite_repair"),
                               ("A* from scratch", "LPA* repair", "D* Lite repair"), strict=True):
-        data = [times_by[(name, pname, n)][key] for n in ns]
+        data = [times_by[(name, pname, n, ahead)][key] for n in ns]
         ax.boxplot(data, positions=list(ns), widths=0.6, medianprops=dict(color="tab:blue"),
                    flierprops=dict(marker=".", markerfacecolor="red", markeredgecolor="red"))
         ax.plot(list(ns), [np.mean(d) if len(d) else np.nan for d in data], "r-", label="mean")
-        ax.set_xlabel("obstacles introduced along the path")
+        ax.set_xlabel("obstacles introduced 1.2-3 m ahead" if ahead else "obstacles introduced along the path")
         ax.set_ylabel("time (ms)")
         ax.set_title(f"{title} ({name}, {pname})")
         ax.legend()
@@ -272,16 +406,34 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="small maps, few runs (< 60 s, no files)")
     ap.add_argument("--runs", type=int, default=50)
+    ap.add_argument("--anywhere", type=str, default="0-12",
+                    help="obstacle counts of the anywhere rows: a range a-b or a comma list (default 0-12)")
+    ap.add_argument("--front-door-only", action="store_true",
+                    help="only the front door vs a fresh A* (writes results/planners_front_door.jsonl)")
     args = ap.parse_args(argv)
     t_compile = warmup()
     print(json.dumps({"bench": "planners", "case": {"what": "numba kernel load/compile (cache=True)"},
                       "compile_s": t_compile, "machine": machine()}), flush=True)
     if args.quick:
         maps = [("office_small", scenarios.office(small=True)), ("random_small", scenarios.random_cubes(0, small=True))]
-        ns, runs, scipy_runs, d3r = (0, 1, 4), 3, 1, 2
+        ns, ahead_ns, runs, scipy_runs, d3r = (0, 1, 4), (1, 4), 3, 1, 2
     else:
         maps = [("office", scenarios.office()), ("random300k", scenarios.random_cubes(0))]
-        ns, runs, scipy_runs, d3r = tuple(range(13)), args.runs, 3, 10
+        if "-" in args.anywhere:
+            a, b = (int(x) for x in args.anywhere.split("-"))
+            any_ns = tuple(range(a, b + 1))
+        else:
+            any_ns = tuple(int(x) for x in args.anywhere.split(","))
+        ns, ahead_ns, runs = any_ns, tuple(range(1, 13)), args.runs
+        scipy_runs, d3r = min(3, runs), min(10, runs)
+    if args.front_door_only:
+        sink = None if args.quick else open(RESULTS / "planners_front_door.jsonl", "w")
+        for name, sc in maps:
+            m = sc.map.replace(explored=np.ones(sc.map.shape, bool))
+            run_front_door(name, m, sc.start, sc.goal, ns, ahead_ns, runs, 0, sink)
+        if sink is not None:
+            sink.close()
+        return 0
     lines, times_by = [], {}
     sink = None
     if not args.quick:  # written line by line, so a partial run keeps its cases
@@ -289,12 +441,13 @@ def main(argv=None):
         sink = open(RESULTS / "planners.jsonl", "w")
     for name, sc in maps:
         m = sc.map.replace(explored=np.ones(sc.map.shape, bool))  # the fully mapped world
-        run_map(name, m, sc.start, sc.goal, ns, runs, scipy_runs, d3r, 0, lines, times_by, sink)
+        run_map(name, m, sc.start, sc.goal, ns, ahead_ns, runs, scipy_runs, d3r, 0, lines, times_by, sink)
     if not args.quick:
         sink.close()
         for name, _ in maps:
             for pname in PRESETS:
                 plot(times_by, name, pname, ns, RESULTS / f"planners_{name}_{pname}.png")
+                plot(times_by, name, pname, ahead_ns, RESULTS / f"planners_{name}_{pname}_ahead.png", ahead=True)
     return 0
 
 

@@ -1,0 +1,245 @@
+"""The replanning front door (issue 20): repair the D* Lite search or run a fresh A*, by predicted work.
+
+A :class:`Replanner` holds a :class:`~jaxguide.planning.DStarLite` and the current World.  On every
+map change (:meth:`Replanner.update`, :meth:`Replanner.add_obstacles`) or move
+(:meth:`Replanner.move_start`) the front door predicts the work of the two ways to the new optimal
+path and takes the cheaper:
+
+* repair: absorb the change into the D* Lite state and finish its ComputeShortestPath (predicted
+  time: a running mean of the measured repairs for changes that met the current path at the same
+  place, :func:`bucket_of`: off the path, or the quarter of it, from the start, of its changed node
+  nearest the goal; D* Lite's work depends on it);
+* fresh: :func:`~jaxguide.planning.astar` on the new World (predicted time: a running mean of the
+  measured fresh searches).
+
+A fresh A* costs a fresh A* and nothing else: the D* Lite state absorbs the new World (new weights
+of the changed voxels, the tails of the changed edges re-keyed, the whole grid compared when
+several Worlds went by) only at the next repair, which then completes it exactly.  Both ways
+return the optimal cost (the repair equals a fresh search to 1e-12 relative), so the choice
+changes only the time.  :meth:`Replanner.plan` times one A* beside the initial search (the fresh
+searches' first measurement); the first change of each bucket is
+repaired (a probe: nothing is known yet about such repairs on this map), and so is the change after
+``probe_every`` fresh searches in a row; the other choices follow the measurements.  Each choice
+is appended to :attr:`Replanner.log` (``choice``, ``probe``, the two predictions, the measured
+CPU ms, expanded nodes).  The running means live in a :class:`CostModel`, which copies of the
+Replanner share.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from jaxguide.params import Params
+from jaxguide.planning._core import Path, StartInObstacleError, guarded
+from jaxguide.planning.astar import astar
+from jaxguide.planning.dstar_lite import DStarLite
+
+__all__ = ["Replanner", "CostModel", "BUCKETS", "bucket_of"]
+
+#: the front door's clock: the process's CPU time (the work itself; on a shared machine wall time
+#: also counts the time other processes held the cores, which makes a poor predictor)
+_clock = time.process_time
+
+
+#: where a change meets the current path, as the fraction of the path (from the start) before the
+#: changed node on it nearest the goal: the repair's work depends on it (D* Lite's search is rooted at
+#: the goal, so a change there invalidates the tree behind it, all the way to the start)
+BUCKETS = ("off_path", "0-25%", "25-50%", "50-75%", "75-100%", "unknown")
+
+
+def bucket_of(hit) -> str:
+    """The :data:`BUCKETS` entry of a change: ``hit`` bool[L] marks the current path's voxels (start
+    first) whose weight may have changed (None: unknown)."""
+    if hit is None or len(hit) == 0:
+        return "unknown"
+    idx = np.flatnonzero(hit)
+    if idx.size == 0:
+        return "off_path"
+    f = idx[-1] / max(len(hit) - 1, 1)  # the change nearest the goal: D* Lite's tree is rooted there
+    return BUCKETS[1 + min(int(f * 4), 3)]
+
+
+@dataclass
+class CostModel:
+    """Running means (exponential, weight ``alpha`` on the newest) the front door predicts from.
+
+    Attributes:
+        repair_ms: {bucket: measured ms of a repair} per :data:`BUCKETS` entry of the change (the
+            whole repair: installing the World, re-keying, the search, the path extraction).
+        fresh_ms: measured ms of a fresh A* call (None until measured).
+        repair_expanded, fresh_expanded: the same for the expansions (the log; not used to choose).
+        probe_every, fresh_streak: the probe period and the current run of fresh searches.
+        force: "repair" or "fresh" to override the prediction (tests), None to predict.
+    """
+
+    alpha: float = 0.5
+    #: after this many fresh searches in a row the next change is repaired anyway (a probe: repairs may
+    #: have become cheap, e.g. once the D* Lite search has spread over the map)
+    probe_every: int = 16
+    fresh_streak: int = 0
+    repair_ms: dict = field(default_factory=dict)
+    fresh_ms: float | None = None
+    repair_expanded: dict = field(default_factory=dict)
+    fresh_expanded: float | None = None
+    force: str | None = None
+
+    def _mix(self, old, new):
+        return new if old is None else (1.0 - self.alpha) * old + self.alpha * new
+
+    def observe(self, choice: str, expanded: int, ms: float, bucket: str = "unknown"):
+        if choice == "repair":
+            self.repair_ms[bucket] = self._mix(self.repair_ms.get(bucket), ms)
+            self.repair_expanded[bucket] = self._mix(self.repair_expanded.get(bucket), expanded)
+        else:
+            self.fresh_ms = self._mix(self.fresh_ms, ms)
+            self.fresh_expanded = self._mix(self.fresh_expanded, expanded)
+
+    def predict(self, bucket: str = "unknown"):
+        """(predicted repair ms, predicted fresh ms) for a change in ``bucket``; None where nothing is known."""
+        if self.force is not None:
+            return (0.0, 1.0) if self.force == "repair" else (1.0, 0.0)
+        return self.repair_ms.get(bucket), self.fresh_ms
+
+
+class Replanner:
+    """Front door of replanning: D* Lite repair or fresh A*, whichever is predicted cheaper.
+
+    Args:
+        world: a :class:`jaxguide.World` (or what :class:`~jaxguide.planning.DStarLite` accepts).
+        start, goal: float[3] world positions (m).
+        params: jaxguide.Params.
+        model: a :class:`CostModel` to share (default: a new one).
+        **kw: ``connectivity``, ``danger``, ``bias_mode``, ``throw`` as in :func:`~jaxguide.planning.astar`.
+
+    :meth:`plan` runs the initial search (D* Lite's: the state later repairs start from);
+    :meth:`update` (a new World or O mask), :meth:`add_obstacles` and :meth:`move_start` return the
+    optimal :class:`Path` by the predicted cheaper way and log the choice.
+    """
+
+    def __init__(self, world, start, goal, params: Params, *, model: CostModel | None = None, **kw):
+        self.ds = DStarLite(world, start, goal, params, **kw)
+        self.params = params
+        self.kw = {k: v for k, v in kw.items() if k in ("connectivity", "danger", "bias_mode")}
+        self.throw = self.ds.throw
+        self.goal_pos = np.asarray(goal, float)
+        self.model = model if model is not None else CostModel()
+        self.log: list[dict] = []
+        self._pending = None  # a World the D* Lite state has not absorbed yet (after fresh searches)
+        self._path_flat = None  # the last path's voxels (flat C-order indices, start first)
+        self._bucket = "unknown"  # where the latest change meets that path
+
+    def copy(self) -> Replanner:
+        """An independent copy (its own D* Lite state and log) sharing the cost model and the World."""
+        import copy
+
+        memo = {id(self.model): self.model}
+        for w in (self.ds.world, self._pending):
+            if w is not None:
+                memo[id(w)] = w
+        return copy.deepcopy(self, memo)
+
+    @property
+    def world(self):
+        """The current World (the latest installed or waiting to be installed in the D* Lite state)."""
+        return self._pending if self._pending is not None else self.ds.world
+
+    def _start_pos(self) -> np.ndarray:
+        gr = self.ds.grid
+        return gr.to_world(gr.unlin(self.ds.anchor))
+
+    def plan(self) -> Path:
+        """The initial search (D* Lite's, the state later repairs start from) and, to seed the
+        prediction of a fresh search, one timed A* on the same map (when the model has none yet)."""
+        t0 = _clock()
+        p = self.ds.plan()
+        ms = (_clock() - t0) * 1e3
+        if np.isfinite(p.cost):
+            self._path_flat = np.ravel_multi_index(tuple(np.asarray(p.indices).T), self.ds.grid.shape)
+            if self.model.fresh_ms is None:
+                t0 = _clock()
+                a = self._fresh()
+                if np.isfinite(a.cost):
+                    self.model.observe("fresh", int(a.expanded), (_clock() - t0) * 1e3)
+        self.log.append({"choice": "initial", "ms": ms, "expanded": int(p.expanded)})
+        return p
+
+    def _fresh(self) -> Path:
+        ds = self.ds
+        w = self.world
+        src, extra = (w, {}) if w is not None else (ds._d2, {"voxel": ds.grid.voxel, "origin": ds.grid.origin})
+        return astar(src, self._start_pos(), self.goal_pos, self.params, throw=self.throw, **self.kw, **extra)
+
+    def update(self, world) -> Path:
+        """Install a new map (a World, e.g. ``world.update(...)``, or an O mask) and replan."""
+        prev = self.world
+        new = self.ds._world_of(world, prev)
+        hit = None
+        if self._path_flat is not None and prev is not None:
+            # the path's voxels whose distance changed below the planner's cap (where a weight can change):
+            # O(path length), both host fields are at hand (the local update hands the new one on)
+            d_old = prev.host_field().d2.reshape(-1)[self._path_flat]
+            d_new = new.host_field().d2.reshape(-1)[self._path_flat]
+            hit = (d_new != d_old) & (np.minimum(d_new, d_old) <= self.ds.cap)
+        self._bucket = bucket_of(hit)
+        self._pending = new
+        return self._replan()
+
+    def add_obstacles(self, idx) -> Path:
+        """Add O voxels int[K, 3] (occupied and explored) and replan."""
+        idx = self.ds._as_idx(idx)
+        w = self.world
+        O_new = (np.asarray(w.host_field().O) if w is not None else self.ds.O).copy()
+        O_new[tuple(idx.T)] = True
+        return self.update(O_new)
+
+    def _absorb(self) -> int:
+        """Install the pending World in the D* Lite state and re-key the changed edges' tails."""
+        ds = self.ds
+        if self._pending is None:
+            return 0
+        ds.timing = {}
+        changed, member = ds._install(self._pending)
+        self._pending = None
+        ds._queue_changes(changed, member)
+        return int(changed.size)
+
+    def _repair(self) -> Path:
+        self._absorb()
+        return self.ds.path(self.ds._finish())
+
+    def move_start(self, new_start) -> Path:
+        """Move the UAV to new_start float[3] (m) and replan (a start in O raises / fails as in D* Lite)."""
+        ds = self.ds
+        gr = ds.grid
+
+        def move():
+            si = gr.to_index(new_start, "new_start")
+            s = gr.lin(si)
+            if not gr.free[s]:
+                raise StartInObstacleError(f"new_start {np.asarray(new_start).tolist()} m (voxel {si}) lies in O")
+            ds.anchor = int(s)
+            return None
+
+        failed = guarded(self.throw, move)
+        self._bucket = "off_path" if self._pending is None else self._bucket
+        return failed if failed is not None else self._replan()
+
+    def _replan(self) -> Path:
+        m = self.model
+        b = self._bucket
+        rep, fre = m.predict(b)
+        probe = m.force is None and (rep is None or m.fresh_streak >= m.probe_every)
+        choice = "repair" if (probe or fre is None or rep <= fre) else "fresh"
+        t0 = _clock()
+        p = guarded(self.throw, self._repair) if choice == "repair" else self._fresh()
+        ms = (_clock() - t0) * 1e3
+        if np.isfinite(p.cost):
+            m.observe(choice, int(p.expanded), ms, b)
+            self._path_flat = np.ravel_multi_index(tuple(np.asarray(p.indices).T), self.ds.grid.shape)
+        m.fresh_streak = m.fresh_streak + 1 if choice == "fresh" else 0
+        self.log.append({"choice": choice, "probe": bool(probe), "bucket": b, "predicted_repair_ms": rep,
+                         "predicted_fresh_ms": fre, "ms": ms, "expanded": int(p.expanded)})
+        return p
