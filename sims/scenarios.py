@@ -24,6 +24,8 @@ and an occupied one-voxel shell (outer walls, floor, ceiling).
 - :func:`building` (Fig. 3.12): footprint [10, 24]^2 m, floor slab z in [2.8, 3.2] m, one 2 m door per
   floor in the west wall, start (17, 17, 1.4), goal (17, 17, 4.6); explored sets ``all`` and
   ``all_but_disc`` (all but the slab voxels within R of (17, 17)).
+- :func:`two_story` (Sect. 3.5): the coverage mission's two-story building rebuilt from the text
+  constraints (start (1, 1, 1) m, the reported goal points, corners, slab and stair, ~3.0e5 voxels).
 - :func:`high_bay`: a small empty 8 x 4.6 x 4.4 m hall for the reckless-vs-tactical test (issue 8),
   not one of the four ``get`` names; :data:`OFFICE_BAY_ROUTE` is ``jaxguide fly``'s default office route.
 
@@ -59,6 +61,9 @@ __all__ = [
     "plan_path_csgraph",
     "OFFICE_BAY_ROUTE",
     "high_bay",
+    "two_story",
+    "TWO_STORY_GOALS",
+    "TWO_STORY_START",
 ]
 
 
@@ -476,13 +481,98 @@ def building(small: bool = False, R: float = 1.0) -> Scenario:
 
 
 # ----------------------------------------------------------------------------------------------
+# (e) the two-story building of the coverage mission (Sect. 3.5, Figs. 3.18-3.19)
+
+#: the goal points Sect. 3.5 reports (m): reckless first / last, tactical first / second / last
+TWO_STORY_GOALS = ((4.6, 1.6, 1.8), (13.8, 3.8, 1.0), (15.0, 5.0, 4.6), (8.6, 5.4, 0.6), (14.6, 16.0, 5.0))
+TWO_STORY_START = (1.0, 1.0, 1.0)
+
+
+def two_story(small: bool = False) -> Scenario:
+    """The two-story building of the coverage mission (Sect. 3.5), rebuilt from the text.
+
+    The chapter gives no drawing to scale, only constraints; every one of them holds here, and
+    everything else is an assumption (stated below):
+
+    - start r0 = (1, 1, 1) m (:data:`TWO_STORY_START`); the five goal points the text reports
+      (:data:`TWO_STORY_GOALS`) lie in free space with the planner clearance (0.554 m, both presets)
+      and in the start's free component;
+    - "the corner near (7, 5, 1)" and "the corner of the obstacle near (10, 5, 1)": an interior wall on
+      the first floor, x in [7, 10] m, y in [4.4, 4.6] m (its two ends are those corners);
+    - "the ceiling of the first floor" and "the staircase ... used to reach the second floor": a slab
+      z in [3.0, 3.4] m with an opening above a straight stair;
+    - about 3.0e5 voxels (538.30 voxels/s = 0.18 % of the total per second and 1028 voxels/s = 0.34 %
+      both give ~3.0e5): 17.6 x 17.6 x 7.6 m at 0.2 m = 88 x 88 x 38 = 294,272 voxels.
+
+    Assumptions: the outer shell is the one-voxel shell of every scenario (x, y in [0, 17.4] m, floor
+    z = 0, roof z = 7.4 m); first floor z in (0, 3.0) m (2.8 m clear), second floor z in (3.4, 7.4) m;
+    the stair runs along +y at x in [14.6, 17.2] m (2.6 m wide), y in [7.0, 14.0] m, solid under a ramp
+    rising from the floor to the slab top (3.4 m over 7 m, 26 deg), with the slab open above it; first
+    floor: a wall x in [3.0, 3.2] m, y in [0, 3.4] m beside the start (so the first goal (4.6, 1.6) is
+    out of its sight) and a wall y in [9.0, 9.2] m, x in [0, 12] m with a 2.4 m door (x in [4.0, 6.4] m);
+    second floor: a wall x in [9.0, 9.2] m with two 2.4 m doors (y in [6.0, 8.4] and [12.0, 14.4] m).
+    Doors are full height of their floor.  Small (tests): 8 x 7 x 5.6 m (40 x 35 x 28 = 39,200 voxels),
+    slab z in [2.4, 2.6] m, stair x in [5.6, 7.6] m, y in [1.6, 5.4] m, one first-floor wall x in
+    [3.0, 3.2] m, y in [0, 3.6] m; the same start.
+
+    Returns:
+        :class:`Scenario` ``two_story`` with nothing explored (``map.explored`` all False; explored
+        sets ``none`` and ``all``), ``start`` = r0, ``goal`` = the chapter's last tactical goal
+        (full) or the free voxel nearest the second floor's far corner (small); ``info["goals"]`` the
+        chapter's goal points (full only).
+    """
+    v = VOXEL
+    if small:
+        W, D, H, slab, stair = 8.0, 7.0, 5.6, (2.4, 2.6), (5.6, 7.6, 1.6, 5.4)
+        walls1 = [((3.0, 0.0), (3.2, 3.6))]
+        walls2, doors1, doors2 = [], [], []
+    else:
+        W, D, H, slab, stair = 17.6, 17.6, 7.6, (3.0, 3.4), (14.6, 17.2, 7.0, 14.0)
+        walls1 = [((3.0, 0.0), (3.2, 3.4)), ((7.0, 4.4), (10.0, 4.6)), ((0.0, 9.0), (12.0, 9.2))]
+        doors1 = [((4.0, 9.0), (6.4, 9.2))]
+        walls2 = [((9.0, 0.0), (9.2, D))]
+        doors2 = [((9.0, 6.0), (9.2, 8.4)), ((9.0, 12.0), (9.2, 14.4))]
+    g = _Grid((W, D, H))
+    g.shell()
+    top = H - 2 * v  # the roof is the shell's top layer
+    g.box((0, 0, slab[0]), (W, D, slab[1]))
+    for (x0, y0), (x1, y1) in walls1:
+        g.box((x0, y0, 0), (x1, y1, slab[0]))
+    for (x0, y0), (x1, y1) in doors1:
+        g.box((x0, y0, v), (x1, y1, slab[0] - v), False)
+    for (x0, y0), (x1, y1) in walls2:
+        g.box((x0, y0, slab[1]), (x1, y1, top + v))
+    for (x0, y0), (x1, y1) in doors2:
+        g.box((x0, y0, slab[1] + v), (x1, y1, top), False)
+    x0, x1, y0, y1 = stair
+    g.box((x0, y0, slab[0]), (x1, y1, slab[1]), False)  # the opening
+    n = int(round((y1 - y0) / v))
+    for i in range(n + 1):
+        g.box((x0, y0 + i * v, 0), (x1, y0 + i * v, slab[1] * i / n))  # solid under the ramp
+    occ = g.occ
+    m = make_map(occ, None, origin=g.origin, voxel=VOXEL)
+    start = np.array(TWO_STORY_START, float)
+    if small:
+        goal = _snap_free(m, (1.0, D - 1.0, slab[1] + 1.2), clearance(TACTICAL))
+        goals = []
+    else:
+        goal = np.array(TWO_STORY_GOALS[-1], float)
+        goals = [list(p) for p in TWO_STORY_GOALS]
+    explored = {"none": np.zeros(occ.shape, bool), "all": np.ones(occ.shape, bool)}
+    info = dict(small=small, size=[W, D, H], slab=list(slab), stair=list(stair), walls1=walls1, doors1=doors1,
+                walls2=walls2, doors2=doors2, goals=goals, start=list(TWO_STORY_START))
+    info = json.loads(json.dumps(info))  # tuples -> lists (the saved meta round-trips equal)
+    return Scenario("two_story", m, start, goal, explored, [], info)
+
+
+# ----------------------------------------------------------------------------------------------
 # registry, persistence, plotting
 
-_GENERATORS = {"random": random_cubes, "office": office, "house": house, "building": building}
+_GENERATORS = {"random": random_cubes, "office": office, "house": house, "building": building, "two_story": two_story}
 
 
 def get(name: str, **kw) -> Scenario:
-    """Generate a scenario by name ("random", "office", "house", "building")."""
+    """Generate a scenario by name ("random", "office", "house", "building", "two_story")."""
     if name not in _GENERATORS:
         raise ValueError(f"scenario name must be one of {sorted(_GENERATORS)}, got {name!r}")
     return _GENERATORS[name](**kw)

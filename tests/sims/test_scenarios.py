@@ -185,3 +185,52 @@ def test_plot_slices_and_errors(small):
         S.get("castle")
     with pytest.raises(ValueError, match="explored set"):
         s.with_explored("nope")
+
+
+@pytest.mark.parametrize("small", [True, False])
+def test_two_story_follows_the_text(small):
+    s = S.two_story(small=small)
+    m = s.map
+    occ = np.asarray(m.occupied)
+    np.testing.assert_allclose(s.start, [1.0, 1.0, 1.0])
+    assert not np.asarray(m.explored).any()  # the mission starts with nothing explored
+    for face in (occ[0], occ[-1], occ[:, 0], occ[:, -1], occ[:, :, 0], occ[:, :, -1]):
+        assert face.all()
+    n = int(np.prod(m.shape))
+    if small:
+        assert n <= 50_000
+    else:
+        assert 2.8e5 <= n <= 3.2e5  # 538.30 / 0.0018 and 1028 / 0.0034 both ~3.0e5
+        assert len(s.info["goals"]) == 5
+    pts = [s.start, s.goal] + [np.asarray(p) for p in s.info["goals"]]
+    free = _free(m)
+    lab, _ = ndimage.label(free, structure=np.ones((3, 3, 3)))
+    ids = {int(lab[tuple(np.asarray(world_to_index(m, p)))]) for p in pts}
+    assert len(ids) == 1 and 0 not in ids  # all free with clearance, all in the start's component
+    # a first-floor ceiling: the slab is solid except above the stair
+    slab = s.info["slab"]
+    k = int(round(0.5 * (slab[0] + slab[1]) / 0.2))
+    x0, x1, y0, y1 = s.info["stair"]
+    layer = occ[1:-1, 1:-1, k]
+    assert 0.8 < layer.mean() < 1.0
+    i = np.asarray(world_to_index(m, np.array([0.5 * (x0 + x1), 0.5 * (y0 + y1), 0.0])))
+    assert not occ[i[0], i[1], k]  # the opening
+    # the stair is the only way up: filling its opening disconnects the first floor from the second
+    occ2 = occ.copy()
+    ia = np.asarray(world_to_index(m, np.array([x0, y0, slab[0]])))
+    ib = np.asarray(world_to_index(m, np.array([x1, y1, slab[1]])))
+    occ2[ia[0]:ib[0] + 1, ia[1]:ib[1] + 1, ia[2]:ib[2] + 1] = True
+    assert _connected(m, s.start, s.goal) and not _connected(m.replace(occupied=occ2), s.start, s.goal)
+    assert s.start[2] < slab[0] < slab[1] < s.goal[2]
+    if not small:  # the corners near (7, 5, 1) and (10, 5, 1): a wall ends there
+        for x, dx in ((7.0, -0.4), (10.0, 0.4)):
+            j_in = np.asarray(world_to_index(m, np.array([x - np.sign(dx) * 0.1, 4.6, 1.0])))
+            j_out = np.asarray(world_to_index(m, np.array([x + dx, 4.6, 1.0])))
+            assert occ[tuple(j_in)] and not occ[tuple(j_out)]
+
+
+def test_two_story_registered_and_saved(tmp_path):
+    s = S.get("two_story", small=True)
+    r = S.load(S.save(s, tmp_path / "t.npz"))
+    assert r.name == "two_story" and r.info == s.info
+    np.testing.assert_array_equal(r.map.occupied, s.map.occupied)
