@@ -118,6 +118,9 @@ class Guidance:
     fov_h: Any = math.radians(90.0)
     fov_v: Any = math.radians(70.0)
     cam_range: Any = 5.0
+    cam_n_h: int = _static(24)  # rays across fov_h per frame (sims/camera.py)
+    cam_n_v: int = _static(18)  # rays across fov_v per frame
+    cam_rate: Any = 4.0  # camera frames per second (Hz)
     sensing_radius: Any = 5.0
     voxel: Any = 0.2
     extra_clearance: Any = 0.0
