@@ -6,6 +6,10 @@ Subcommands:
                [--start X Y Z] [--goal X Y Z] [--out DIR] [--small] [--max-steps N] ...
                plan (LPA*) and fly (MPC + Bubble Bath + MJX) a tactical path; write trajectory.npz,
                metrics.json and plots into DIR
+  jaxguide mission [--scenario two_story|office|house|random] [--preset tactical|reckless] [--seed S]
+               [--map FILE [--prior-explored]] [--params FILE] [--out DIR] [--time-limit T] [--small] ...
+               the coverage mission (camera, growing map, Algorithm 3.1, D* Lite, MPC on MJX) until
+               MAPPED, no reachable goal or the time limit; write metrics.json, mission.npz and plots
 
 A bad argument (or a library error: ParameterError, PlanningError, MPCInputError, FlightError, an
 unwritable --out) exits with code 2 and one line on stderr naming it; ``fly`` checks its arguments
@@ -56,6 +60,76 @@ def _check_fly_args(args) -> None:
             pass
     except OSError as e:
         raise UsageError(f"argument --out: {args.out!r} is not a writable folder ({e.strerror or e})") from e
+
+
+MISSION_SCENARIOS = ("two_story", "office", "house", "random")
+
+
+def _check_mission_args(args) -> None:
+    """Every argument of ``mission`` that can be checked before JAX is imported."""
+    if args.map is None and args.scenario not in MISSION_SCENARIOS:
+        raise UsageError(f"argument --scenario: {args.scenario!r} is not one of {', '.join(MISSION_SCENARIOS)}")
+    if not (math.isfinite(args.time_limit) and args.time_limit > 0):
+        raise UsageError(f"argument --time-limit: must be a number of seconds > 0, got {args.time_limit}")
+    if args.seed < 0:
+        raise UsageError(f"argument --seed: must be an integer >= 0, got {args.seed}")
+    if args.start is not None and not all(math.isfinite(x) for x in args.start):
+        raise UsageError(f"argument --start: must be 3 finite coordinates X Y Z (m), got {args.start}")
+    for name in ("map", "params"):
+        f = getattr(args, name)
+        if f is not None and not os.path.isfile(f):
+            raise UsageError(f"argument --{name}: {f!r} is not a file")
+    if args.prior_explored and args.map is None:
+        raise UsageError("argument --prior-explored: needs --map FILE (the explored set stored in it)")
+    try:
+        os.makedirs(args.out, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=args.out, prefix=".jaxguide_probe_"):
+            pass
+    except OSError as e:
+        raise UsageError(f"argument --out: {args.out!r} is not a writable folder ({e.strerror or e})") from e
+
+
+def _cmd_mission(args) -> int:
+    _check_mission_args(args)
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    _compile_cache(args)
+    from sims import scenarios
+    from sims.mission import run_mission
+
+    params = None
+    if args.params is not None:
+        from jaxguide.params import Params
+
+        if not hasattr(Params, "from_json"):
+            raise UsageError("argument --params: this build has no Params.from_json (the parameter-file issue)")
+        with open(args.params) as fh:
+            params = Params.from_json(fh.read())
+    if args.map is not None:
+        sc = scenarios.load_map(args.map, prior_explored=args.prior_explored, start=args.start)
+        prior = sc.map.explored if args.prior_explored else None
+    else:
+        sc = scenarios.get(args.scenario, small=args.small)
+        if args.start is not None:
+            sc.start = __import__("numpy").asarray(args.start, float)
+        prior = None
+    print(f"jaxguide mission: scenario {sc.name!r}{' (small)' if args.small else ''}, preset {args.preset!r}, "
+          f"seed {args.seed}, time limit {args.time_limit:g} s simulated")
+    ms = run_mission(sc, args.preset, seed=args.seed, time_limit=args.time_limit, params=params,
+                     progress=not args.no_progress, out_dir=args.out, prior_explored=prior, animate=args.animate)
+    m = ms.metrics
+    print(f"end: {m.status} at {m.mission_time_s:.2f} s; explored {100 * m.explored_of_observable:.2f}% of the "
+          f"observable voxels ({100 * m.explored_of_all:.2f}% of all; unobservable {100 * m.unobservable_share:.2f}%)"
+          f", {m.voxels_per_s:.1f} voxels/s; goal points {m.goal_points}, replans {m.replans}")
+    print(f"flown {m.distance_flown_m:.2f} m; distance to O mean {m.mean_distance_to_O_m:.2f} "
+          f"(std {m.std_distance_to_O_m:.2f}) m; speed {m.mean_speed_mps:.2f} ({m.std_speed_mps:.2f}) m/s; max pitch / "
+          f"roll {m.max_pitch_deg:.2f} / {m.max_roll_deg:.2f} deg; min clearance {m.min_clearance_m:.3f} m"
+          f"{' COLLISION' if m.collision else ''}")
+    print(f"wall {m.wall_time_s:.1f} s (compile ~{m.compile_time_s:.1f} s), cpu {m.cpu_time_s:.1f} s, real-time "
+          f"factor {m.real_time_factor:.2f} (load {m.load_average})")
+    print(f"wrote {args.out}/metrics.json, mission.npz, mission_top.png, mission_time.png")
+    return 0 if not m.collision and m.status != "DIVERGED" else 1
 
 
 def _cmd_params(args) -> int:
@@ -144,6 +218,21 @@ def build_parser() -> argparse.ArgumentParser:
     fp.add_argument("--no-progress", action="store_true")
     _add_compile_cache_flag(fp)
     fp.set_defaults(func=_cmd_fly)
+    mp = sub.add_parser("mission", help="the coverage mission on a built-in scenario or a map file")
+    mp.add_argument("--scenario", default="two_story", help="two_story (default), office, house or random")
+    mp.add_argument("--preset", choices=["tactical", "reckless"], default="tactical")
+    mp.add_argument("--seed", type=int, default=0, help="start pose: 0 the scenario's r0, else a random one")
+    mp.add_argument("--map", default=None, help="a map .npz (what sims.scenarios.save writes, or less)")
+    mp.add_argument("--prior-explored", action="store_true", help="start from the explored set stored in --map")
+    mp.add_argument("--start", type=float, nargs=3, metavar=("X", "Y", "Z"), default=None, help="start (m)")
+    mp.add_argument("--params", default=None, help="a parameter file (Params.to_json)")
+    mp.add_argument("--out", default="jaxguide_mission", help="output folder (default ./jaxguide_mission)")
+    mp.add_argument("--time-limit", type=float, default=300.0, help="simulated seconds (default 300)")
+    mp.add_argument("--small", action="store_true", help="the scenario's small variant")
+    mp.add_argument("--animate", action="store_true", help="also write mission_top.gif")
+    mp.add_argument("--no-progress", action="store_true")
+    _add_compile_cache_flag(mp)
+    mp.set_defaults(func=_cmd_mission)
     return ap
 
 
@@ -157,7 +246,7 @@ def main(argv=None) -> int:
     try:
         args = ap.parse_args(argv)
     except UsageError as e:
-        cmd = next((a for a in (sys.argv[1:] if argv is None else argv) if a in ("params", "fly")), None)
+        cmd = next((a for a in (sys.argv[1:] if argv is None else argv) if a in ("params", "fly", "mission")), None)
         print(f"jaxguide{' ' + cmd if cmd else ''}: error: {_one_line(e)}", file=sys.stderr)
         return 2
     try:

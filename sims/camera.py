@@ -37,7 +37,8 @@ from jaxguide import dynamics
 from jaxguide.params import ParameterError, Params, check
 from jaxguide.voxels import VoxelMap, ray_cast, scatter_mask, world_to_index
 
-__all__ = ["CAMERA_FIELDS", "Camera", "body_directions", "frame_rays", "observe", "detected", "max_steps_for"]
+__all__ = ["CAMERA_FIELDS", "Camera", "body_directions", "frame_rays", "observe", "detected", "max_steps_for",
+           "observable", "reachable_free"]
 
 #: the parameters the camera reads
 CAMERA_FIELDS = ("fov_h", "fov_v", "cam_range", "cam_n_h", "cam_n_v", "cam_rate")
@@ -150,3 +151,120 @@ class Camera:
         if len(idx) < F:
             out[len(idx):] = xs[-1]
         return out, valid
+
+
+# ----------------------------------------------------------------------------------------------
+# observable voxels: the denominator of coverage (issue 16, item 3)
+
+
+def reachable_free(m: VoxelMap, start, params: Params):
+    """bool[nx, ny, nz]: the planner's free voxels (d2 > clearance on the true map, every voxel explored)
+    in the 26-connected component of the start's voxel (empty if the start has no clearance)."""
+    from scipy import ndimage
+
+    from jaxguide.params import clearance
+
+    occ = np.asarray(m.occupied, bool)
+    free = ndimage.distance_transform_edt(~occ, sampling=np.asarray(m.voxel, float)) > clearance(params)
+    lab, _ = ndimage.label(free, structure=np.ones((3, 3, 3)))
+    i = np.asarray(world_to_index(m, np.asarray(start, float)))
+    if np.any(i < 0) or np.any(i >= np.array(occ.shape)) or lab[tuple(i)] == 0:
+        return np.zeros(occ.shape, bool)
+    return lab == lab[tuple(i)]
+
+
+def _cache_dir():
+    import os
+    import pathlib
+
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return pathlib.Path(base) / "jaxguide" / "observable"
+
+
+_OBS_MEMO: dict = {}
+
+
+def observable(m: VoxelMap, start, params: Params, *, lattice: float = 1.0, batch: int = 32,
+               cache: bool = True) -> np.ndarray:
+    """bool[nx, ny, nz]: the voxels a camera ray can hit from the free space reachable from ``start``.
+
+    Rays of length cam_range are cast (through the true occupied set, as the camera's) from a
+    ``lattice`` (m) grid of voxel centres over :func:`reachable_free` (aligned with the start's voxel),
+    at every heading (azimuth step fov_h / (cam_n_h - 1) over 360 deg) and every elevation within the
+    camera's reach, |e| <= min(fov_v / 2 + theta_max, pi / 2) (step fov_v / (cam_n_v - 1)): a voxel is
+    observable when at least one ray traverses it.  Computed once per (map, start, camera parameters,
+    lattice) and cached in memory and under ``$XDG_CACHE_HOME/jaxguide/observable`` (``cache=False``: not
+    on disk).  Coverage is explored / observable; 1 - observable / all is the unobservable share (the
+    chapter: about 3.30 %).
+    """
+    import hashlib
+
+    check(params, CAMERA_FIELDS, "observable")
+    if not (isinstance(lattice, (int, float)) and lattice > 0):
+        raise ParameterError(f"observable: lattice must be a spacing > 0 (m), got {lattice!r}")
+    g, veh = params.guidance, params.vehicle
+    occ = np.asarray(m.occupied, bool)
+    vox = np.asarray(m.voxel, float)
+    key_src = [occ.tobytes(), str(occ.shape).encode(), vox.tobytes(), np.asarray(m.origin, float).tobytes(),
+               np.round(np.asarray(start, float), 9).tobytes(),
+               repr([float(g.fov_h), float(g.fov_v), float(g.cam_range), int(g.cam_n_h), int(g.cam_n_v),
+                     float(veh.theta_max), float(lattice)]).encode()]
+    key = hashlib.sha256(b"|".join(key_src)).hexdigest()[:24]
+    if key in _OBS_MEMO:
+        return _OBS_MEMO[key]
+    f = _cache_dir() / f"{key}.npy"
+    if cache and f.exists():
+        try:
+            out = np.load(f)
+            if out.shape == occ.shape:
+                _OBS_MEMO[key] = out
+                return out
+        except (OSError, ValueError):
+            pass
+    reach = reachable_free(m, start, params)
+    s = np.asarray(world_to_index(m, np.asarray(start, float)))
+    k = np.maximum(np.round(lattice / vox).astype(int), 1)
+    idx = np.argwhere(reach)
+    idx = idx[np.all((idx - s) % k == 0, axis=1)]
+    pts = np.asarray(m.origin, float) + idx * vox
+    d_az = float(g.fov_h) / (int(g.cam_n_h) - 1)
+    n_az = int(math.ceil(2 * math.pi / d_az))
+    e_max = min(0.5 * float(g.fov_v) + float(veh.theta_max), 0.5 * math.pi)
+    n_el = int(math.ceil(2 * e_max / (float(g.fov_v) / (int(g.cam_n_v) - 1)))) + 1
+    a = np.arange(n_az) * (2 * math.pi / n_az)
+    e = np.linspace(-e_max, e_max, n_el)
+    A, E = np.meshgrid(a, e, indexing="ij")
+    dirs = np.stack([np.cos(E) * np.cos(A), np.cos(E) * np.sin(A), np.sin(E)], -1).reshape(-1, 3)
+    ms = max_steps_for(g.cam_range, vox)
+    seen = jnp.zeros(occ.shape, bool)
+    mj = VoxelMap(jnp.asarray(occ), jnp.zeros(occ.shape, bool), jnp.asarray(m.origin, float), jnp.asarray(vox))
+    fn = _observable_batch(ms)
+    for b0 in range(0, len(pts), batch):
+        p = pts[b0:b0 + batch]
+        valid = np.ones(batch, bool)
+        valid[len(p):] = False
+        p = np.concatenate([p, np.repeat(p[-1:], batch - len(p), 0)])
+        seen = fn(mj, seen, jnp.asarray(p), jnp.asarray(dirs), jnp.asarray(valid), float(g.cam_range))
+    out = np.asarray(seen)
+    _OBS_MEMO[key] = out
+    if cache:
+        try:
+            f.parent.mkdir(parents=True, exist_ok=True)
+            np.save(f, out)
+        except OSError:
+            pass
+    return out
+
+
+@functools.lru_cache(maxsize=8)
+def _observable_batch(max_steps: int):
+    @jax.jit
+    def fn(m, seen, pts, dirs, valid, cam_range):
+        B, R = pts.shape[0], dirs.shape[0]
+        o = jnp.repeat(pts, R, axis=0)
+        d = jnp.tile(dirs, (B, 1))
+        rc = ray_cast(m, o, d, jnp.full(B * R, cam_range), m.occupied, max_steps)
+        ok = rc.valid & jnp.repeat(valid, R)[:, None]
+        return seen | scatter_mask(m.shape, rc.voxels, ok)
+
+    return fn

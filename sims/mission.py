@@ -1,0 +1,539 @@
+"""The coverage mission: Algorithm 3.1 with replanning, the camera and a growing map (Sect. 3.5; issue 16).
+
+::
+
+    m = run_mission("two_story", "tactical", time_limit=300.0)     # -> Mission (metrics, arrays, events)
+
+The loop (host Python: it is sequential; every numeric stage is its own jitted call):
+
+1. **see** from r0: one camera frame (:mod:`sims.camera`) at the start pose; ``World.update``.
+2. **goal** (Algorithm 3.1, :func:`jaxguide.select_goal`) on the current World from the measured r, v.
+   MAPPED ends the mission (``MAPPED``); NO_REACHABLE_GOAL ends it (``NO_REACHABLE_GOAL``).  A goal
+   whose voxel is already explored is skipped and its partition excluded (below).
+3. **plan**: Algorithm 3.3 (:class:`jaxguide.planning.safety.SafetyMonitor`: the danger cylinder while
+   the goal is in the blind cone and rays toward it meet unexplored voxels), then D* Lite
+   (:class:`jaxguide.planning.DStarLite`, ``throw=False``) from the UAV's voxel; a failed Path (status
+   not ok: unreachable, goal in O ...) excludes the partition and goes back to 2.
+4. **schedule** (:func:`jaxguide.schedule`) into a trajectory of fixed ``L_max`` rows (a longer path is
+   cut to its first ``(L_max - 4)`` rows' arclength and replanned when that end is reached).
+5. **fly** the closed loop (:class:`sims.closed_loop.ClosedLoop`, MPC + Bubble Bath + MJX) in chunks of
+   ``chunk`` MPC steps; the trajectory and World of a running flight are swapped with
+   :func:`retarget` (no reset of the plant, no recompile).
+6. **camera** frames at ``cam_rate`` from the chunk's recorded MPC-step states, then one
+   ``World.update`` per chunk (the map lags the camera by at most one chunk).
+7. **replan** when (a) the goal is detected (its voxel explored) or reached: back to 2; (b) the
+   remaining trajectory comes within the planner clearance of the new O ("blocked"): D* Lite
+   ``update(world)`` + ``move_start(r)`` (a repair, not a new search) and back to 4; (c) the closed loop
+   ended the flight because n_infeas consecutive MPC steps were not ok: **hover fallback**, a
+   one-waypoint trajectory at the current position for one chunk, then (b)'s repair; (d) the cut
+   trajectory's end is reached.
+
+Stop rules (``Mission.status``, a name, never an exception): ``MAPPED``; ``NO_REACHABLE_GOAL`` (no
+reachable qualifying partition remains, exclusions included); ``TIME_LIMIT`` (simulated time >=
+``time_limit``, default :data:`TIME_LIMIT` = 300 s); ``COLLISION`` (the UAV sphere touches a true
+occupied voxel box, checked at physics rate after every chunk: the mission stops, flagged);
+``DIVERGED`` (the closed loop's DIVERGED bit).  Exclusion: a partition is excluded (its box counts as
+explored for goal selection only: ``select_goal`` sees explored | excluded boxes, with O unchanged) when
+its goal voxel was explored before the flight to it started, when the planner fails, or when its goal
+was detected while the explored count grew by fewer than :data:`MIN_GAIN` voxels since the goal was
+chosen (``min_gain``).
+
+Seeds: ``seed=0`` starts at the scenario's r0 with yaw 0; another seed draws the start voxel from the
+free space reachable from r0 (with the planner clearance) and a yaw in [-pi, pi) from
+``numpy.random.default_rng(seed)``.  Everything else is deterministic, so the same seed gives the same
+metrics (the timings apart).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import os
+import pathlib
+import time
+from dataclasses import dataclass, field
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxguide.goals import node_boxes, select_goal
+from jaxguide.params import ParameterError, Params, clearance, preset, validate
+from jaxguide.status import Status, ok
+from jaxguide.voxels import VoxelMap, make_map, world_to_index
+from jaxguide.world import World
+from sims import camera, scenarios
+
+__all__ = ["TIME_LIMIT", "MIN_GAIN", "END_STATUSES", "MissionError", "MissionMetrics", "Mission", "retarget",
+           "run_mission", "start_pose", "params_hash"]
+
+TIME_LIMIT = 300.0  #: default simulated time limit (s)
+TURN_TOL = 0.5  #: rad: a new trajectory whose first psi_f is farther from the yaw starts with a turn in place
+TURN_STEP = 1.0  #: rad of yaw per turn-in-place chunk (below psi_max = pi/2)
+MAX_REPLANS = 30  #: repairs toward one goal before its partition is excluded
+MIN_GAIN = 50  #: explored voxels a goal must add between its choice and its detection (else excluded)
+END_STATUSES = ("MAPPED", "NO_REACHABLE_GOAL", "TIME_LIMIT", "COLLISION", "DIVERGED")
+
+
+class MissionError(ValueError):
+    """A mission cannot be set up (unknown scenario, a start without clearance, a bad argument)."""
+
+
+def retarget(state, traj, world, psi_f=None):
+    """The running flight's :class:`sims.closed_loop.LoopState` with a new trajectory and World.
+
+    The plant, thrust state, held input, yaw and the MPC's warm start are kept (the flight goes on);
+    the segment clock restarts (s = 0), the goal bookkeeping (GOAL_REACHED, DONE, goal_time) and the
+    not-ok streak are cleared; counters (n_phys, n_not_ok, n_infeas, n_clamped) run on.  ``traj`` must
+    have the state's L_max rows (then nothing recompiles).  The fixed ``box`` is kept (unused with
+    Bubble Bath corridors).
+
+    Args:
+        state: a single-member LoopState (from ``ClosedLoop.reset`` / ``run``).
+        traj: a :class:`jaxguide.Trajectory` with ``waypoints`` f[L_max, 3] and ``length``.
+        world: the new :class:`jaxguide.World` (same shape).
+        psi_f: optional carried final yaw (rad) to install: the yaw a one-waypoint (hold) trajectory
+            keeps, which is how :func:`run_mission` turns in place.
+    """
+    wp = jnp.asarray(traj.waypoints, state.waypoints.dtype)
+    if wp.shape != state.waypoints.shape:
+        raise ParameterError(f"retarget: trajectory waypoints must have the state's shape {state.waypoints.shape}, "
+                             f"got {wp.shape}")
+    clear = ~jnp.int32(int(Status.DONE | Status.GOAL_REACHED))
+    dtype = state.waypoints.dtype
+    return dataclasses.replace(
+        state, waypoints=wp, length=jnp.asarray(traj.length, jnp.int32), world=world, s=jnp.int32(0),
+        status=state.status & clear, done=jnp.asarray(False), not_ok_run=jnp.int32(0),
+        goal_time=jnp.asarray(jnp.inf, dtype),
+        psi_f=state.psi_f if psi_f is None else jnp.asarray(psi_f, dtype),
+    )  # fmt: skip
+
+
+def _wrap(a):
+    return float(a - 2 * math.pi * math.floor((a + math.pi) / (2 * math.pi)))
+
+
+def params_hash(params: Params) -> str:
+    """sha256 (16 hex) of the parameters' values (the leaves and the static fields)."""
+    leaves, tree = jax.tree_util.tree_flatten(params)
+    h = hashlib.sha256(str(tree).encode())
+    for x in leaves:
+        h.update(np.asarray(x, float).tobytes())
+    return h.hexdigest()[:16]
+
+
+def start_pose(sc: scenarios.Scenario, params: Params, seed: int = 0):
+    """(r0 f[3] m, yaw rad) of a seed (see the module docstring); MissionError if r0 lacks clearance."""
+    reach = camera.reachable_free(sc.map, sc.start, params)
+    i = np.asarray(world_to_index(sc.map, np.asarray(sc.start, float)))
+    if not reach.any() or not reach[tuple(i)]:
+        raise MissionError(f"start {np.asarray(sc.start).tolist()} m has no clearance ({clearance(params):.3f} m "
+                           "from the occupied voxels) or lies outside the map")
+    if seed == 0:
+        return np.asarray(sc.start, float), 0.0
+    rng = np.random.default_rng(seed)
+    idx = np.argwhere(reach)
+    j = idx[rng.integers(len(idx))]
+    return np.asarray(sc.map.origin, float) + j * np.asarray(sc.map.voxel, float), float(rng.uniform(-np.pi, np.pi))
+
+
+@dataclass(frozen=True)
+class MissionMetrics:
+    """What a mission did (SI units, angles in degrees).  ``to_json`` writes NaN / inf as null."""
+
+    status: str
+    scenario: str
+    preset: str
+    seed: int
+    params_hash: str
+    version: str
+    explored_of_observable: float  #: |explored & observable| / |observable|
+    explored_of_all: float  #: |explored| / all voxels
+    unobservable_share: float  #: 1 - |observable| / all voxels
+    observable_voxels: int
+    total_voxels: int
+    explored_voxels: int
+    mission_time_s: float
+    time_limit_s: float
+    distance_flown_m: float
+    mean_distance_to_O_m: float  #: to the true map's occupied voxel centres, physics rate
+    std_distance_to_O_m: float
+    mean_speed_mps: float
+    std_speed_mps: float
+    max_roll_deg: float
+    max_pitch_deg: float
+    roll_limit_deg: float
+    pitch_limit_deg: float
+    voxels_per_s: float
+    goal_points: int
+    goals_detected: int
+    goals_reached: int
+    excluded_partitions: int
+    replans: int
+    hover_fallbacks: int
+    not_ok_mpc_steps: int
+    mpc_steps: int
+    min_clearance_m: float  #: to the true occupied voxel boxes, physics rate
+    uav_radius_m: float
+    collision: bool
+    compile_time_s: float  #: first chunk's wall time minus a later chunk's (compile, approximately)
+    wall_time_s: float
+    cpu_time_s: float
+    real_time_factor: float  #: simulated time / (wall time - compile time)
+    load_average: list
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    def to_json(self, **kw) -> str:
+        clean = {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in self.to_dict().items()}
+        return json.dumps(clean, **kw)
+
+
+@dataclass
+class Mission:
+    """What :func:`run_mission` returns.
+
+    Attributes:
+        metrics: :class:`MissionMetrics`.
+        arrays: ``t`` f[T] (s), ``x`` f[T, 12] physics-rate states, ``explored`` bool[nx, ny, nz] (final),
+            ``observable`` bool[...], ``occupied`` bool[...], ``origin``, ``voxel``, ``goals`` f[G, 3],
+            ``goal_t`` f[G] (s, when chosen), ``explored_t`` f[C] and ``explored_n`` int[C] (per chunk),
+            ``d_O`` f[T] (m, distance to the true occupied centres).
+        events: list of dicts (time, kind, detail) in order.
+    """
+
+    metrics: MissionMetrics
+    arrays: dict
+    events: list = field(default_factory=list)
+
+    def deterministic(self) -> dict:
+        """The metrics without the timings (equal for equal seeds)."""
+        d = self.metrics.to_dict()
+        for k in ("compile_time_s", "wall_time_s", "cpu_time_s", "real_time_factor", "load_average"):
+            d.pop(k)
+        return d
+
+
+# ----------------------------------------------------------------------------------------------
+# the loop
+
+
+def _goal_map(world: World, excluded) -> tuple[VoxelMap, np.ndarray]:
+    """The map goal selection sees: O unchanged, excluded boxes counted as explored (and d2)."""
+    hf = world.host_field()
+    m = world.map
+    exp = np.array(np.asarray(m.explored), bool)
+    for lo, hi in excluded:
+        exp[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]] = True
+    return make_map(np.asarray(hf.O), exp, origin=hf.origin, voxel=hf.voxel), hf.d2
+
+
+def _cut(path_w: np.ndarray, max_len_m: float) -> tuple[np.ndarray, bool]:
+    """The path's prefix of arclength <= max_len_m (and whether it was cut)."""
+    seg = np.linalg.norm(np.diff(path_w, axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    if s[-1] <= max_len_m:
+        return path_w, False
+    n = int(np.searchsorted(s, max_len_m, side="right"))
+    return path_w[:max(n, 2)], True
+
+
+def _blocked(d2: np.ndarray, m: VoxelMap, waypoints: np.ndarray, clear: float) -> bool:
+    i = np.asarray(world_to_index(m, waypoints))
+    i = np.clip(i, 0, np.array(d2.shape) - 1)
+    return bool((d2[tuple(i.T)] <= clear).any())
+
+
+def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: bool = False, seed: int = 0,
+                time_limit: float = TIME_LIMIT, params: Params | None = None, chunk: int = 20, L_max: int = 256,
+                min_gain: int = MIN_GAIN, max_goals: int = 200, progress: bool = True, out_dir=None,
+                plots: bool = True, observable_cache: bool = True, prior_explored=None,
+                animate: bool = False) -> Mission:
+    """Fly the coverage mission (see the module docstring).
+
+    Args:
+        scenario: a name of :func:`sims.scenarios.get` ("two_story", "office", "house", "random",
+            "building") or a :class:`sims.scenarios.Scenario` (e.g. from :func:`sims.scenarios.load`).
+        preset_name: "tactical" or "reckless" (the parameters unless ``params`` is given).
+        small: the scenario's small variant.
+        seed: the start pose (0: the scenario's r0, yaw 0; see :func:`start_pose`).
+        time_limit: simulated seconds, > 0.
+        params: parameters (default the preset's).
+        chunk: MPC steps per jitted closed-loop chunk (>= the camera period).
+        L_max: trajectory rows (static; 256 rows = 51 m at 0.2 m per row).
+        min_gain: see :data:`MIN_GAIN`.
+        max_goals: stop choosing goals after this many (a guard; ends as ``NO_REACHABLE_GOAL``).
+        progress: show a tqdm bar (simulated time, explored %, goals).
+        out_dir: write ``metrics.json``, ``mission.npz`` and plots there (None: nothing).
+        prior_explored: bool[nx, ny, nz] explored before the mission (default nothing).
+        animate: keep the explored set of every 5th chunk and write ``mission_top.gif`` (with out_dir).
+
+    Returns:
+        :class:`Mission`.
+
+    Raises:
+        MissionError: unknown scenario, bad arguments, a start without clearance.
+    """
+    from tqdm.auto import tqdm
+
+    from jaxguide import __version__
+    from jaxguide.mpc import MPC
+    from jaxguide.planning import DStarLite
+    from jaxguide.planning.safety import SafetyMonitor
+    from jaxguide.trajectory import schedule
+    from sims import quadcopter as quad
+    from sims.closed_loop import ClosedLoop, initial_state
+
+    t_call, cpu0 = time.perf_counter(), time.process_time()
+    if isinstance(scenario, scenarios.Scenario):
+        sc = scenario
+    else:
+        try:
+            sc = scenarios.get(scenario, small=small)
+        except (ValueError, TypeError) as e:
+            raise MissionError(str(e)) from e
+    if not (isinstance(time_limit, (int, float)) and math.isfinite(time_limit) and time_limit > 0):
+        raise MissionError(f"time_limit must be a finite number of seconds > 0, got {time_limit!r}")
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise MissionError(f"seed must be an integer >= 0, got {seed!r}")
+    custom = params is not None
+    try:
+        params = validate(params if params is not None else preset(preset_name))
+    except ParameterError as e:
+        raise MissionError(str(e)) from e
+    cam = camera.Camera.of(params)
+    if not (isinstance(chunk, int) and chunk >= cam.period):
+        raise MissionError(f"chunk must be an integer >= the camera period {cam.period} MPC steps, got {chunk!r}")
+    occ = np.asarray(sc.map.occupied, bool)
+    shape = occ.shape
+    r0, yaw0 = start_pose(sc, params, seed)
+    truth = World.from_map(sc.map.replace(explored=np.ones(shape, bool)), params)
+    obs = camera.observable(sc.map, sc.start, params, cache=observable_cache)
+    exp0 = np.zeros(shape, bool) if prior_explored is None else np.asarray(prior_explored, bool)
+    vm = make_map(occ, exp0, origin=sc.map.origin, voxel=sc.map.voxel)
+    x0 = np.zeros(12)
+    x0[0:3], x0[5] = r0, yaw0
+    explored, _ = camera.observe(vm, x0[None], params)
+    world = World.from_map(vm.replace(explored=np.asarray(explored)), params)
+    explored = np.asarray(explored)
+    plant = quad.mjx_plant(params.vehicle)
+    loop = ClosedLoop(plant, MPC(), corridors="bubble_bath", record_physics=True)
+    h = float(np.asarray(plant.h))
+    dT = float(params.guidance.dT)
+    clear = clearance(params)
+    radius = float(params.vehicle.radius)
+    rows_m = (L_max - 4) * float(params.guidance.n_t) * dT * float(params.guidance.nominal_speed)
+    monitor = SafetyMonitor(params)
+
+    def traj_of(points):
+        return schedule(np.asarray(points, float), params, max_len=L_max)
+
+    hover = lambda r: traj_of(np.asarray(r, float)[None])  # noqa: E731
+    state = loop.reset(params, jnp.asarray(initial_state(params, np.asarray(r0)[None], r0=r0, psi0=yaw0)),
+                       hover(r0), world, goal_hold=math.inf)
+    events: list = []
+    xs_all, t_all, exp_t, exp_n = [], [], [0.0], [int(explored.sum())]
+    goals, goal_t = [], []
+    hist: list = []
+    excluded: list = []
+    n_det = n_reach = n_replan = n_hover = 0
+    status = None
+    chunk_wall: list = []
+    t_sim = 0.0
+    r, v = np.asarray(r0, float), np.zeros(3)
+
+    def log(kind, **kw):
+        events.append(dict(t=round(t_sim, 4), kind=kind, **kw))
+
+    def fly_chunk(st):
+        nonlocal t_sim, explored, world, status
+        t0 = time.perf_counter()
+        g0 = int(round(float(np.asarray(st.n_phys)) * h / dT))  # global MPC step: the camera's clock
+        st, rec = loop.run(st, chunk)
+        rec = jax.tree_util.tree_map(np.asarray, rec)
+        chunk_wall.append(time.perf_counter() - t0)
+        act = rec.active.astype(bool)
+        px = rec.phys_x[act].reshape(-1, 12)
+        n_phys = int(np.asarray(st.n_phys))
+        ts = h * np.arange(n_phys - len(px) + 1, n_phys + 1)
+        xs_all.append(px)
+        t_all.append(ts)
+        t_sim = n_phys * h
+        # camera frames at cam_rate from the MPC-step states, then one map update
+        fx, fv = cam.frames(rec.x, g0)
+        explored, _ = camera.observe(world.map.replace(occupied=occ, explored=explored), fx, params, valid=fv)
+        explored = np.asarray(explored)
+        world = world.update(explored_new=explored)
+        st = dataclasses.replace(st, world=world)  # Bubble Bath sees the new O from the next chunk on
+        exp_t.append(t_sim)
+        exp_n.append(int(explored.sum()))
+        if animate and len(exp_t) % 5 == 0:
+            hist.append((t_sim, np.packbits(explored)))
+        if len(px):
+            _, d_box = truth.distance_metrics(px[:, 0:3])
+            if d_box.min() <= radius:
+                status = "COLLISION"
+        if int(np.asarray(st.status)) & int(Status.DIVERGED):
+            status = status or "DIVERGED"
+        if t_sim >= time_limit - 1e-9:
+            status = status or "TIME_LIMIT"
+        return st, rec
+
+    def exclude(goal, why):
+        lo, hi, _ = node_boxes(goal.part.counts.shape, goal.part.counts.depth)
+        excluded.append((np.asarray(lo[goal.partition]), np.asarray(hi[goal.partition])))
+        log("exclude", partition=int(goal.partition), why=why)
+
+    bar = tqdm(total=float(time_limit), desc=f"mission {sc.name} ({preset_name})", unit="s sim",
+               disable=not progress, bar_format="{l_bar}{bar}| {n:.1f}/{total:.0f} s sim [{elapsed}] {postfix}")
+    try:
+        while status is None:
+            # -- Algorithm 3.1 ---------------------------------------------------------------------------
+            if len(goals) >= max_goals:
+                status = "NO_REACHABLE_GOAL"
+                log("max_goals")
+                break
+            gm, d2 = _goal_map(world, excluded)
+            goal = select_goal(gm, r, v, params, d2=d2)
+            if goal.status & int(Status.MAPPED):
+                status = "MAPPED"
+                break
+            if not ok(goal.status):
+                status = "NO_REACHABLE_GOAL"
+                break
+            gp = np.asarray(goal.point, float)
+            if camera.detected(explored, world.map, gp):
+                exclude(goal, "goal voxel already explored")
+                continue
+            goals.append(gp)
+            goal_t.append(t_sim)
+            log("goal", point=gp.round(3).tolist(), partition=int(goal.partition))
+            n_e0 = int(explored.sum())
+            bias = monitor(world, r, gp)
+            planner = DStarLite(world, r, gp, params, danger=bias.danger, throw=False)
+            path = planner.plan()
+            n_goal_replans = 0
+            # -- fly toward this goal ----------------------------------------------------------------------
+            while status is None:
+                if not ok(path.status):
+                    exclude(goal, f"planner: {path.message}")
+                    break
+                pw, cut = _cut(np.asarray(path.waypoints, float), rows_m)
+                traj = traj_of(pw)
+                # turn in place first when the trajectory's first final yaw (3.12) is beyond TURN_TOL of
+                # the UAV's yaw: the yaw bound (3.34) |psi - psi_f| <= psi_max would make the MPC infeasible
+                psi0 = float(initial_state(params, traj, r0=r)[5])
+                for _ in range(6):
+                    yaw = float(np.asarray(quad.plant_read(plant, state.plant))[5])
+                    dpsi = _wrap(psi0 - yaw)
+                    if abs(dpsi) <= TURN_TOL or status is not None:
+                        break
+                    log("turn", yaw=round(yaw, 3), target=round(psi0, 3))
+                    state = retarget(state, hover(r), world, psi_f=yaw + float(np.clip(dpsi, -TURN_STEP, TURN_STEP)))
+                    state, rec = fly_chunk(state)
+                    r, v = np.asarray(rec.x[-1])[0:3], np.asarray(rec.x[-1])[6:9]
+                state = retarget(state, traj, world)
+                tw = np.asarray(traj.waypoints)[: int(traj.length)]
+                replan = None
+                while status is None and replan is None:
+                    state, rec = fly_chunk(state)
+                    x = np.asarray(rec.x[-1])
+                    r, v = x[0:3], x[6:9]
+                    bar.n = min(t_sim, float(time_limit))
+                    bar.set_postfix_str(f"explored {100 * (explored & obs).sum() / max(obs.sum(), 1):.1f}%, "
+                                        f"goals {len(goals)}", refresh=True)
+                    if camera.detected(explored, world.map, gp):
+                        reached = bool(np.isfinite(float(np.asarray(state.goal_time))))
+                        n_det += 1
+                        n_reach += int(reached)
+                        log("detected", reached=reached, gain=int(explored.sum()) - n_e0)
+                        if int(explored.sum()) - n_e0 < min_gain:
+                            exclude(goal, f"detected with a gain < {min_gain} voxels")
+                        replan = "goal"
+                    elif bool(np.asarray(state.done)):  # n_infeas not-ok MPC steps: hover, then repair
+                        n_hover += 1
+                        log("hover_fallback")
+                        state = retarget(state, hover(r), world)
+                        state, rec = fly_chunk(state)
+                        r, v = np.asarray(rec.x[-1])[0:3], np.asarray(rec.x[-1])[6:9]
+                        replan = "repair"
+                    elif _blocked(world.host_field().d2, world.map, tw[min(int(np.asarray(state.s)) //
+                                                                         int(params.guidance.n_t), len(tw) - 1):],
+                                  clear):
+                        replan = "repair"
+                    elif cut and np.isfinite(float(np.asarray(state.goal_time))):
+                        replan = "repair"
+                if replan != "repair":
+                    break
+                n_replan += 1
+                n_goal_replans += 1
+                log("replan")
+                if n_goal_replans > MAX_REPLANS:
+                    exclude(goal, f"more than {MAX_REPLANS} replans")
+                    break
+                planner.update(world)
+                bias = monitor(world, r, gp)
+                if bias.active:
+                    planner.set_danger(bias.danger)
+                path = planner.move_start(r)
+    finally:
+        bar.close()
+    status = status or "NO_REACHABLE_GOAL"
+    wall = time.perf_counter() - t_call
+    cpu = time.process_time() - cpu0
+    x = np.concatenate(xs_all) if xs_all else np.zeros((0, 12))
+    t = np.concatenate(t_all) if t_all else np.zeros(0)
+    if len(x):
+        d_c, d_box = truth.distance_metrics(x[:, 0:3])
+    else:
+        d_c = d_box = np.zeros(0)
+    speed = np.linalg.norm(x[:, 6:9], axis=1) if len(x) else np.zeros(0)
+    compile_s = max(chunk_wall[0] - float(np.median(chunk_wall[1:])), 0.0) if len(chunk_wall) > 1 else (
+        chunk_wall[0] if chunk_wall else 0.0)
+    f = lambda a, fn: float(fn(a)) if len(a) else float("nan")  # noqa: E731
+    n_all = int(np.prod(shape))
+    n_obs = int(obs.sum())
+    veh = params.vehicle
+    met = MissionMetrics(
+        status=status, scenario=sc.name, preset="custom" if custom else preset_name, seed=int(seed),
+        params_hash=params_hash(params), version=__version__,
+        explored_of_observable=float((explored & obs).sum() / max(n_obs, 1)),
+        explored_of_all=float(explored.sum() / n_all), unobservable_share=float(1 - n_obs / n_all),
+        observable_voxels=n_obs, total_voxels=n_all, explored_voxels=int(explored.sum()),
+        mission_time_s=float(t_sim), time_limit_s=float(time_limit),
+        distance_flown_m=float(np.linalg.norm(np.diff(x[:, 0:3], axis=0), axis=1).sum()) if len(x) > 1 else 0.0,
+        mean_distance_to_O_m=f(d_c, np.mean), std_distance_to_O_m=f(d_c, np.std),
+        mean_speed_mps=f(speed, np.mean), std_speed_mps=f(speed, np.std),
+        max_roll_deg=f(np.degrees(np.abs(x[:, 3])), np.max), max_pitch_deg=f(np.degrees(np.abs(x[:, 4])), np.max),
+        roll_limit_deg=float(np.degrees(veh.phi_max)), pitch_limit_deg=float(np.degrees(veh.theta_max)),
+        voxels_per_s=float((exp_n[-1] - exp_n[0]) / t_sim) if t_sim > 0 else float("nan"),
+        goal_points=len(goals), goals_detected=n_det, goals_reached=n_reach, excluded_partitions=len(excluded),
+        replans=n_replan, hover_fallbacks=n_hover, not_ok_mpc_steps=int(np.asarray(state.n_not_ok)),
+        mpc_steps=int(round(t_sim / dT)), min_clearance_m=f(d_box, np.min), uav_radius_m=float(veh.radius),
+        collision=status == "COLLISION", compile_time_s=float(compile_s), wall_time_s=float(wall),
+        cpu_time_s=float(cpu), real_time_factor=float(t_sim / max(wall - compile_s, 1e-9)),
+        load_average=[round(a, 2) for a in os.getloadavg()],
+    )  # fmt: skip
+    arrays = dict(t=t, x=x, explored=explored, observable=obs, occupied=occ, origin=np.asarray(sc.map.origin, float),
+                  voxel=np.asarray(sc.map.voxel, float), goals=np.asarray(goals).reshape(-1, 3),
+                  goal_t=np.asarray(goal_t), explored_t=np.asarray(exp_t), explored_n=np.asarray(exp_n), d_O=d_c,
+                  start=np.asarray(r0))
+    mission = Mission(met, arrays, events)
+    if animate and hist:
+        arrays["explored_hist"] = np.stack([np.unpackbits(b, count=n_all).reshape(shape).astype(bool)
+                                            for _, b in hist])
+        arrays["explored_hist_t"] = np.array([t for t, _ in hist])
+    if out_dir is not None:
+        out = pathlib.Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "metrics.json").write_text(json.dumps({**json.loads(met.to_json()), "events": events}, indent=2,
+                                                     sort_keys=True))
+        np.savez_compressed(out / "mission.npz", **{k: v for k, v in arrays.items() if k != "explored_hist"})
+        if plots:
+            from sims import plots as plotmod
+
+            plotmod.mission_plots(arrays, out, animate=animate)
+    return mission
