@@ -72,7 +72,7 @@ __all__ = ["TIME_LIMIT", "MIN_GAIN", "END_STATUSES", "MissionError", "MissionMet
 TIME_LIMIT = 300.0  #: default simulated time limit (s)
 TURN_TOL = 0.5  #: rad: a new trajectory whose first psi_f is farther from the yaw starts with a turn in place
 TURN_STEP = 1.0  #: rad of yaw per turn-in-place chunk (below psi_max = pi/2)
-MAX_REPLANS = 30  #: repairs toward one goal before its partition is excluded
+GOAL_TIMEOUT = 90.0  #: s of flight toward one goal before its partition is excluded
 MIN_GAIN = 50  #: explored voxels a goal must add between its choice and its detection (else excluded)
 END_STATUSES = ("MAPPED", "NO_REACHABLE_GOAL", "TIME_LIMIT", "COLLISION", "DIVERGED")
 
@@ -183,6 +183,7 @@ class MissionMetrics:
     cpu_time_s: float
     real_time_factor: float  #: simulated time / (wall time - compile time)
     load_average: list
+    stage_wall_s: dict  #: wall time (s) per stage: goals, planner, closed_loop (MPC + corridors + physics), ...
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -212,7 +213,7 @@ class Mission:
     def deterministic(self) -> dict:
         """The metrics without the timings (equal for equal seeds)."""
         d = self.metrics.to_dict()
-        for k in ("compile_time_s", "wall_time_s", "cpu_time_s", "real_time_factor", "load_average"):
+        for k in ("compile_time_s", "wall_time_s", "cpu_time_s", "real_time_factor", "load_average", "stage_wall_s"):
             d.pop(k)
         return d
 
@@ -239,6 +240,27 @@ def _cut(path_w: np.ndarray, max_len_m: float) -> tuple[np.ndarray, bool]:
         return path_w, False
     n = int(np.searchsorted(s, max_len_m, side="right"))
     return path_w[:max(n, 2)], True
+
+
+def _frontier(path_w: np.ndarray, safe: np.ndarray, m: VoxelMap) -> tuple[np.ndarray, bool]:
+    """The path's prefix before its first waypoint (after the first) outside ``safe`` (and whether cut)."""
+    i = np.clip(np.asarray(world_to_index(m, path_w)), 0, np.array(safe.shape) - 1)
+    ok_ = safe[tuple(i.T)]
+    ok_[0] = True
+    bad = np.flatnonzero(~ok_)
+    if not len(bad):
+        return path_w, False
+    return path_w[: bad[0]], True
+
+
+def _heading(path_w: np.ndarray, r, ahead: float = 0.6):
+    """Yaw (rad) toward the first path point >= ``ahead`` m from r horizontally (None if none)."""
+    dh = np.linalg.norm(path_w[:, :2] - np.asarray(r)[:2], axis=1)
+    j = np.flatnonzero(dh >= ahead)
+    if not len(j):
+        return None
+    d = path_w[j[0]] - np.asarray(r)
+    return float(math.atan2(d[1], d[0]))
 
 
 def _blocked(d2: np.ndarray, m: VoxelMap, waypoints: np.ndarray, clear: float) -> bool:
@@ -338,6 +360,8 @@ def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: b
     xs_all, t_all, exp_t, exp_n = [], [], [0.0], [int(explored.sum())]
     goals, goal_t = [], []
     hist: list = []
+    prof = dict.fromkeys(("goals", "planner", "schedule_turns", "closed_loop", "camera", "map_update",
+                          "collision_check"), 0.0)
     excluded: list = []
     n_det = n_reach = n_replan = n_hover = 0
     status = None
@@ -355,6 +379,8 @@ def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: b
         st, rec = loop.run(st, chunk)
         rec = jax.tree_util.tree_map(np.asarray, rec)
         chunk_wall.append(time.perf_counter() - t0)
+        prof["closed_loop"] += chunk_wall[-1]
+        t1 = time.perf_counter()
         act = rec.active.astype(bool)
         px = rec.phys_x[act].reshape(-1, 12)
         n_phys = int(np.asarray(st.n_phys))
@@ -366,7 +392,12 @@ def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: b
         fx, fv = cam.frames(rec.x, g0)
         explored, _ = camera.observe(world.map.replace(occupied=occ, explored=explored), fx, params, valid=fv)
         explored = np.asarray(explored)
+        t2 = time.perf_counter()
+        prof["camera"] += t2 - t1
         world = world.update(explored_new=explored)
+        world.host_field()
+        t3 = time.perf_counter()
+        prof["map_update"] += t3 - t2
         st = dataclasses.replace(st, world=world)  # Bubble Bath sees the new O from the next chunk on
         exp_t.append(t_sim)
         exp_n.append(int(explored.sum()))
@@ -376,11 +407,33 @@ def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: b
             _, d_box = truth.distance_metrics(px[:, 0:3])
             if d_box.min() <= radius:
                 status = "COLLISION"
+        prof["collision_check"] += time.perf_counter() - t3
         if int(np.asarray(st.status)) & int(Status.DIVERGED):
             status = status or "DIVERGED"
         if t_sim >= time_limit - 1e-9:
             status = status or "TIME_LIMIT"
         return st, rec
+
+    def seen_free():
+        """Voxels explored or face/edge/corner-adjacent to an explored voxel (the path may enter only these:
+        the one-voxel tolerance bridges the gaps between the camera's rays)."""
+        from scipy import ndimage
+
+        return ndimage.maximum_filter(explored, size=3, mode="nearest")
+
+    def turn_to(st, r, psi_target):
+        """Turn in place (hover at r) toward psi_target, TURN_STEP per chunk, at most 6 chunks."""
+        v = np.zeros(3)
+        for _ in range(6):
+            yaw = float(np.asarray(quad.plant_read(plant, st.plant))[5])
+            dpsi = _wrap(psi_target - yaw)
+            if abs(dpsi) <= TURN_TOL or status is not None:
+                break
+            log("turn", yaw=round(yaw, 3), target=round(psi_target, 3))
+            st = retarget(st, hover(r), world, psi_f=yaw + float(np.clip(dpsi, -TURN_STEP, TURN_STEP)))
+            st, rec = fly_chunk(st)
+            r, v = np.asarray(rec.x[-1])[0:3], np.asarray(rec.x[-1])[6:9]
+        return st, r, v
 
     def exclude(goal, why):
         lo, hi, _ = node_boxes(goal.part.counts.shape, goal.part.counts.depth)
@@ -396,8 +449,10 @@ def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: b
                 status = "NO_REACHABLE_GOAL"
                 log("max_goals")
                 break
+            tg = time.perf_counter()
             gm, d2 = _goal_map(world, excluded)
             goal = select_goal(gm, r, v, params, d2=d2)
+            prof["goals"] += time.perf_counter() - tg
             if goal.status & int(Status.MAPPED):
                 status = "MAPPED"
                 break
@@ -412,32 +467,39 @@ def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: b
             goal_t.append(t_sim)
             log("goal", point=gp.round(3).tolist(), partition=int(goal.partition))
             n_e0 = int(explored.sum())
+            tp = time.perf_counter()
             bias = monitor(world, r, gp)
             planner = DStarLite(world, r, gp, params, danger=bias.danger, throw=False)
             path = planner.plan()
-            n_goal_replans = 0
+            prof["planner"] += time.perf_counter() - tp
+            n_looks = 0
             # -- fly toward this goal ----------------------------------------------------------------------
             while status is None:
                 if not ok(path.status):
                     exclude(goal, f"planner: {path.message}")
                     break
-                pw, cut = _cut(np.asarray(path.waypoints, float), rows_m)
-                traj = traj_of(pw)
-                # turn in place first when the trajectory's first final yaw (3.12) is beyond TURN_TOL of
-                # the UAV's yaw: the yaw bound (3.34) |psi - psi_f| <= psi_max would make the MPC infeasible
-                psi0 = float(initial_state(params, traj, r0=r)[5])
-                for _ in range(6):
+                pfull = np.asarray(path.waypoints, float)
+                pw, cut = _cut(pfull, rows_m)
+                pw, fcut = _frontier(pw, seen_free(), world.map)
+                if len(pw) < 2:  # nothing seen ahead: look along the path once, else give the goal up
+                    head = _heading(pfull, r)
                     yaw = float(np.asarray(quad.plant_read(plant, state.plant))[5])
-                    dpsi = _wrap(psi0 - yaw)
-                    if abs(dpsi) <= TURN_TOL or status is not None:
+                    if head is not None and abs(_wrap(head - yaw)) > TURN_TOL and n_looks < 2:
+                        n_looks += 1
+                        state, r, v = turn_to(state, r, head)
+                        replan = "repair"
+                    else:
+                        exclude(goal, "no seen path ahead (unexplored space the camera cannot see)")
                         break
-                    log("turn", yaw=round(yaw, 3), target=round(psi0, 3))
-                    state = retarget(state, hover(r), world, psi_f=yaw + float(np.clip(dpsi, -TURN_STEP, TURN_STEP)))
-                    state, rec = fly_chunk(state)
-                    r, v = np.asarray(rec.x[-1])[0:3], np.asarray(rec.x[-1])[6:9]
-                state = retarget(state, traj, world)
-                tw = np.asarray(traj.waypoints)[: int(traj.length)]
-                replan = None
+                else:
+                    replan = None
+                if replan is None:
+                    traj = traj_of(pw)
+                    # turn in place first when the trajectory's first final yaw (3.12) is beyond TURN_TOL of
+                    # the UAV's yaw: the yaw bound (3.34) |psi - psi_f| <= psi_max would make the MPC infeasible
+                    state, r, v = turn_to(state, r, float(initial_state(params, traj, r0=r)[5]))
+                    state = retarget(state, traj, world)
+                    tw = np.asarray(traj.waypoints)[: int(traj.length)]
                 while status is None and replan is None:
                     state, rec = fly_chunk(state)
                     x = np.asarray(rec.x[-1])
@@ -460,25 +522,26 @@ def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: b
                         state, rec = fly_chunk(state)
                         r, v = np.asarray(rec.x[-1])[0:3], np.asarray(rec.x[-1])[6:9]
                         replan = "repair"
-                    elif _blocked(world.host_field().d2, world.map, tw[min(int(np.asarray(state.s)) //
-                                                                         int(params.guidance.n_t), len(tw) - 1):],
-                                  clear):
-                        replan = "repair"
+                    elif fcut or _blocked(world.host_field().d2, world.map,
+                                          tw[min(int(np.asarray(state.s)) // int(params.guidance.n_t), len(tw) - 1):],
+                                          clear):
+                        replan = "repair"  # extend a frontier-cut trajectory as the camera sees more, or go round
                     elif cut and np.isfinite(float(np.asarray(state.goal_time))):
                         replan = "repair"
                 if replan != "repair":
                     break
                 n_replan += 1
-                n_goal_replans += 1
                 log("replan")
-                if n_goal_replans > MAX_REPLANS:
-                    exclude(goal, f"more than {MAX_REPLANS} replans")
+                if t_sim - goal_t[-1] > GOAL_TIMEOUT:
+                    exclude(goal, f"not detected within {GOAL_TIMEOUT:g} s")
                     break
+                tp = time.perf_counter()
                 planner.update(world)
                 bias = monitor(world, r, gp)
                 if bias.active:
                     planner.set_danger(bias.danger)
                 path = planner.move_start(r)
+                prof["planner"] += time.perf_counter() - tp
     finally:
         bar.close()
     status = status or "NO_REACHABLE_GOAL"
@@ -516,6 +579,7 @@ def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: b
         collision=status == "COLLISION", compile_time_s=float(compile_s), wall_time_s=float(wall),
         cpu_time_s=float(cpu), real_time_factor=float(t_sim / max(wall - compile_s, 1e-9)),
         load_average=[round(a, 2) for a in os.getloadavg()],
+        stage_wall_s={k: round(v, 3) for k, v in prof.items()},
     )  # fmt: skip
     arrays = dict(t=t, x=x, explored=explored, observable=obs, occupied=occ, origin=np.asarray(sc.map.origin, float),
                   voxel=np.asarray(sc.map.voxel, float), goals=np.asarray(goals).reshape(-1, 3),
