@@ -15,7 +15,17 @@ The loop (host Python: it is sequential; every numeric stage is its own jitted c
    (:class:`jaxguide.planning.DStarLite`, ``throw=False``) from the UAV's voxel; a failed Path (status
    not ok: unreachable, goal in O ...) excludes the partition and goes back to 2.
 4. **schedule** (:func:`jaxguide.schedule`) into a trajectory of fixed ``L_max`` rows (a longer path is
-   cut to its first ``(L_max - 4)`` rows' arclength and replanned when that end is reached).
+   cut to its first ``(L_max - 4)`` rows' arclength and replanned when that end is reached).  Only the
+   path's prefix through *seen* space is flown (**frontier cut**): it stops before the first waypoint
+   whose voxel is neither explored nor next to an explored voxel (the one-voxel tolerance bridges the
+   gaps between rays).  Unexplored voxels count as free for the planner (Remark 3.1), but flying into
+   space the camera has not seen is how a UAV whose camera looks forward meets a ceiling it never saw
+   (a steep climb keeps the ceiling above the camera's +fov_v / 2); a frontier-cut trajectory is
+   replanned every chunk, so it grows as the camera sees more.  When nothing ahead is seen, the UAV turns
+   toward the path (twice at most) and otherwise gives the goal up (its partition is excluded).  A new
+   trajectory whose first final yaw psi_f (3.12) is more than :data:`TURN_TOL` from the UAV's yaw starts
+   with a **turn in place** (hover, psi_f stepped by :data:`TURN_STEP` per chunk): the MPC's yaw bound
+   (3.34) |psi - psi_f| <= psi_max would otherwise make its QP infeasible.
 5. **fly** the closed loop (:class:`sims.closed_loop.ClosedLoop`, MPC + Bubble Bath + MJX) in chunks of
    ``chunk`` MPC steps; the trajectory and World of a running flight are swapped with
    :func:`retarget` (no reset of the plant, no recompile).
