@@ -283,7 +283,7 @@ def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: b
                 time_limit: float = TIME_LIMIT, params: Params | None = None, chunk: int = 20, L_max: int = 256,
                 min_gain: int = MIN_GAIN, max_goals: int = 200, progress: bool = True, out_dir=None,
                 plots: bool = True, observable_cache: bool = True, prior_explored=None,
-                animate: bool = False) -> Mission:
+                animate: bool = False, controller=None, plant=None, corridors: str = "bubble_bath") -> Mission:
     """Fly the coverage mission (see the module docstring).
 
     Args:
@@ -301,6 +301,9 @@ def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: b
         progress: show a tqdm bar (simulated time, explored %, goals).
         out_dir: write ``metrics.json``, ``mission.npz`` and plots there (None: nothing).
         prior_explored: bool[nx, ny, nz] explored before the mission (default nothing).
+        controller, plant, corridors: the closed loop's (default ``jaxguide.MPC()``, the MJX plant
+            :func:`sims.quadcopter.mjx_plant`, Bubble Bath corridors); tests pass
+            ``jaxguide.control.Linear()``, :func:`sims.quadcopter.rigid_plant` and ``"box"`` for a cheap loop.
         animate: keep the explored set of every 5th chunk and write ``mission_top.gif`` (with out_dir).
 
     Returns:
@@ -351,8 +354,8 @@ def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: b
     explored, _ = camera.observe(vm, x0[None], params)
     world = World.from_map(vm.replace(explored=np.asarray(explored)), params)
     explored = np.asarray(explored)
-    plant = quad.mjx_plant(params.vehicle)
-    loop = ClosedLoop(plant, MPC(), corridors="bubble_bath", record_physics=True)
+    plant = quad.mjx_plant(params.vehicle) if plant is None else plant
+    loop = ClosedLoop(plant, MPC() if controller is None else controller, corridors=corridors, record_physics=True)
     h = float(np.asarray(plant.h))
     dT = float(params.guidance.dT)
     clear = clearance(params)

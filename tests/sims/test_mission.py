@@ -178,3 +178,35 @@ def test_small_mission_to_its_end_and_same_seed_same_metrics(tmp_path):
     assert d["seed"] == 0 and d["params_hash"] == mission.params_hash(jg.TACTICAL) and d["version"]
     b = mission.run_mission("two_story", "tactical", **kw)
     assert a.deterministic() == b.deterministic()
+
+
+def _tiny_scenario():
+    """Two rooms (3.2 x 2.4 x 2.0 m inside) joined by a 1.6 m door: a mission that ends in seconds."""
+    occ = np.zeros((34, 14, 11), bool)
+    occ[0], occ[-1], occ[:, 0], occ[:, -1], occ[:, :, 0], occ[:, :, -1] = (True,) * 6
+    occ[17, :, :] = True
+    occ[17, 3:11, 1:10] = False
+    m = make_map(occ, None, voxel=0.2)
+    return scenarios.Scenario("tiny", m, np.array([1.4, 1.4, 1.0]), np.array([5.0, 1.4, 1.0]), {}, [], {})
+
+
+@pytest.mark.slow  # ~2 min on the loaded 2-core machine (select_goal, loop, schedule, camera compiles)
+def test_mission_loop_on_a_tiny_map_cheap_controller(tmp_path):
+    """The whole loop of run_mission (goals, D* Lite, frontier cut, turns, camera, map updates, stop rules)
+    with the pole-placement controller on the rigid-body plant: cheap to compile; same seed, same metrics."""
+    from jaxguide.control import Linear
+    from sims import quadcopter as quad
+
+    kw = dict(params=P, time_limit=25.0, progress=False, chunk=10, L_max=64, controller=Linear(),
+              plant=quad.rigid_plant(P.vehicle), corridors="box", observable_cache=False)
+    a = mission.run_mission(_tiny_scenario(), out_dir=tmp_path, **kw)
+    m = a.metrics
+    assert m.status in mission.END_STATUSES and m.status not in ("COLLISION", "DIVERGED")
+    assert m.goal_points >= 1 and m.explored_voxels > 0
+    assert np.all(np.diff(a.arrays["explored_n"]) >= 0)  # explored only grows
+    assert 0 < m.explored_of_observable <= 1 and m.mission_time_s <= 25.0 + 1e-9
+    kinds = {e["kind"] for e in a.events}
+    assert "goal" in kinds
+    assert (tmp_path / "metrics.json").exists() and (tmp_path / "mission_top.png").exists()
+    b = mission.run_mission(_tiny_scenario(), **kw)
+    assert a.deterministic() == b.deterministic()
