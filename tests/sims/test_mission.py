@@ -108,8 +108,8 @@ def test_params_hash_and_metrics_json():
     assert mission.params_hash(jg.TACTICAL) != mission.params_hash(jg.RECKLESS)
     assert mission.params_hash(jg.TACTICAL) != mission.params_hash(jg.TACTICAL.replace(cam_n_h=25))
     fields = {f: 0.0 for f in mission.MissionMetrics.__dataclass_fields__}
-    fields.update(status="MAPPED", scenario="s", preset="p", params_hash="h", version="v", load_average=[1.0], stage_wall_s={},
-                  mean_distance_to_O_m=float("nan"), voxels_per_s=float("inf"))
+    fields.update(status="MAPPED", scenario="s", preset="p", params_hash="h", version="v", load_average=[1.0],
+                  stage_wall_s={}, mean_distance_to_O_m=float("nan"), voxels_per_s=float("inf"))
     d = json.loads(mission.MissionMetrics(**fields).to_json())
     assert d["mean_distance_to_O_m"] is None and d["voxels_per_s"] is None and d["status"] == "MAPPED"
 
