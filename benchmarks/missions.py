@@ -88,9 +88,6 @@ def main(argv=None) -> int:
     import jax
 
     jax.config.update("jax_enable_x64", True)
-    from jaxguide._cache import enable_compile_cache
-
-    enable_compile_cache()
     if a.quick:
         d = run_one(dict(preset="tactical", scenario="two_story", seed=0), 20.0)
         print(json.dumps(d, indent=1, sort_keys=True))

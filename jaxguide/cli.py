@@ -95,7 +95,7 @@ def _cmd_mission(args) -> int:
 
     jax.config.update("jax_enable_x64", True)
     _compile_cache(args)
-    from sims import scenarios
+    from sims import mapfile, scenarios
     from sims.mission import run_mission
 
     params = None
@@ -107,7 +107,7 @@ def _cmd_mission(args) -> int:
         with open(args.params) as fh:
             params = Params.from_json(fh.read())
     if args.map is not None:
-        sc = scenarios.load_map(args.map, prior_explored=args.prior_explored, start=args.start)
+        sc = mapfile.load_map(args.map, prior_explored=args.prior_explored, start=args.start)
         prior = sc.map.explored if args.prior_explored else None
     else:
         sc = scenarios.get(args.scenario, small=args.small)

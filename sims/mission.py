@@ -125,6 +125,15 @@ def _wrap(a):
     return float(a - 2 * math.pi * math.floor((a + math.pi) / (2 * math.pi)))
 
 
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("jaxguide")
+    except PackageNotFoundError:
+        return "unknown"
+
+
 def params_hash(params: Params) -> str:
     """sha256 (16 hex) of the parameters' values (the leaves and the static fields)."""
     leaves, tree = jax.tree_util.tree_flatten(params)
@@ -314,7 +323,6 @@ def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: b
     """
     from tqdm.auto import tqdm
 
-    from jaxguide import __version__
     from jaxguide.mpc import MPC
     from jaxguide.planning import DStarLite
     from jaxguide.planning.safety import SafetyMonitor
@@ -575,7 +583,7 @@ def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: b
     veh = params.vehicle
     met = MissionMetrics(
         status=status, scenario=sc.name, preset="custom" if custom else preset_name, seed=int(seed),
-        params_hash=params_hash(params), version=__version__,
+        params_hash=params_hash(params), version=_version(),
         explored_of_observable=float((explored & obs).sum() / max(n_obs, 1)),
         explored_of_all=float(explored.sum() / n_all), unobservable_share=float(1 - n_obs / n_all),
         observable_voxels=n_obs, total_voxels=n_all, explored_voxels=int(explored.sum()),

@@ -12,7 +12,7 @@ from jaxguide import cli
 from jaxguide.goals import node_boxes
 from jaxguide.status import Status
 from jaxguide.voxels import make_map
-from sims import camera, mission, scenarios
+from sims import camera, mapfile, mission, scenarios
 
 P = jg.TACTICAL.replace(cam_n_h=9, cam_n_v=7, cam_range=2.0)
 
@@ -119,24 +119,24 @@ def test_load_map_variants_and_errors(tmp_path):
     occ[4, 4, 2] = True
     f = tmp_path / "bare.npz"
     np.savez(f, occupied=occ, voxel=np.float64(0.25), explored=np.ones_like(occ))
-    sc = scenarios.load_map(f, start=(1.0, 1.0, 0.75))
+    sc = mapfile.load_map(f, start=(1.0, 1.0, 0.75))
     assert sc.map.shape == (12, 10, 8)  # outside the grid counts as occupied: an occupied shell
     np.testing.assert_allclose(sc.map.voxel, 0.25)
     np.testing.assert_allclose(sc.map.origin, -0.25)
     assert not np.asarray(sc.map.explored).any()  # the stored explored set is ignored ...
-    assert np.asarray(scenarios.load_map(f, prior_explored=True).map.explored)[1:-1, 1:-1, 1:-1].all()  # ... unless
-    s2 = scenarios.load_map(scenarios.save(scenarios.two_story(small=True), tmp_path / "t.npz"))
+    assert np.asarray(mapfile.load_map(f, prior_explored=True).map.explored)[1:-1, 1:-1, 1:-1].all()  # ... unless
+    s2 = mapfile.load_map(scenarios.save(scenarios.two_story(small=True), tmp_path / "t.npz"))
     assert s2.name == "two_story" and s2.map.shape == (40, 35, 28)  # a saved scenario: shell already there
     bad = tmp_path / "bad.npz"
     np.savez(bad, occ=occ)
-    with pytest.raises(scenarios.MapFileError, match="no 'occupied'"):
-        scenarios.load_map(bad)
+    with pytest.raises(mapfile.MapFileError, match="no 'occupied'"):
+        mapfile.load_map(bad)
     np.savez(bad, occupied=occ[0])
-    with pytest.raises(scenarios.MapFileError, match="3-D"):
-        scenarios.load_map(bad)
+    with pytest.raises(mapfile.MapFileError, match="3-D"):
+        mapfile.load_map(bad)
     (tmp_path / "junk.npz").write_text("junk")
-    with pytest.raises(scenarios.MapFileError, match="not a readable"):
-        scenarios.load_map(tmp_path / "junk.npz")
+    with pytest.raises(mapfile.MapFileError, match="not a readable"):
+        mapfile.load_map(tmp_path / "junk.npz")
 
 
 @pytest.mark.parametrize("argv, msg", [
