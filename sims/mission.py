@@ -17,8 +17,8 @@ The loop (host Python: it is sequential; every numeric stage is its own jitted c
 4. **schedule** (:func:`jaxguide.schedule`) into a trajectory of fixed ``L_max`` rows (a longer path is
    cut to its first ``(L_max - 4)`` rows' arclength and replanned when that end is reached).  Only the
    path's prefix through *seen* space is flown (**frontier cut**): it stops before the first waypoint
-   whose voxel is neither explored nor next to an explored voxel (the one-voxel tolerance bridges the
-   gaps between rays).  Unexplored voxels count as free for the planner (Remark 3.1), but flying into
+   with a voxel within :data:`SEEN_Z` voxels above or below it that is neither explored nor next to an
+   explored voxel (the one-voxel tolerance bridges the gaps between rays).  Unexplored voxels count as free for the planner (Remark 3.1), but flying into
    space the camera has not seen is how a UAV whose camera looks forward meets a ceiling it never saw
    (a steep climb keeps the ceiling above the camera's +fov_v / 2); a frontier-cut trajectory is
    replanned every chunk, so it grows as the camera sees more.  When nothing ahead is seen, the UAV turns
@@ -80,6 +80,7 @@ __all__ = ["TIME_LIMIT", "MIN_GAIN", "END_STATUSES", "MissionError", "MissionMet
            "run_mission", "start_pose", "params_hash"]
 
 TIME_LIMIT = 300.0  #: default simulated time limit (s)
+SEEN_Z = 3  #: voxels above and below a path voxel that must be seen (0.6 m at 0.2 m: radius + margin)
 TURN_TOL = 0.5  #: rad: a new trajectory whose first psi_f is farther from the yaw starts with a turn in place
 TURN_STEP = 1.0  #: rad of yaw per turn-in-place chunk (below psi_max = pi/2)
 GOAL_TIMEOUT = 90.0  #: s of flight toward one goal before its partition is excluded
@@ -436,11 +437,14 @@ def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: b
         return st, rec
 
     def seen_free():
-        """Voxels explored or face/edge/corner-adjacent to an explored voxel (the path may enter only these:
-        the one-voxel tolerance bridges the gaps between the camera's rays)."""
+        """Voxels the path may enter: with every voxel within SEEN_Z voxels above and below it explored or
+        adjacent to an explored voxel (the one-voxel tolerance bridges the gaps between the camera's rays;
+        the vertical window keeps the UAV's sphere out of unseen floors and ceilings, which the forward
+        camera sees only from a distance)."""
         from scipy import ndimage
 
-        return ndimage.maximum_filter(explored, size=3, mode="nearest")
+        near = ndimage.maximum_filter(explored, size=3, mode="nearest")
+        return ndimage.minimum_filter1d(near, size=2 * SEEN_Z + 1, axis=2, mode="nearest")
 
     def turn_to(st, r, psi_target):
         """Turn in place (hover at r) toward psi_target, TURN_STEP per chunk, at most 6 chunks."""
