@@ -18,7 +18,8 @@ The loop (host Python: it is sequential; every numeric stage is its own jitted c
    cut to its first ``(L_max - 4)`` rows' arclength and replanned when that end is reached).  Only the
    path's prefix through *seen* space is flown (**frontier cut**): it stops before the first waypoint
    with a voxel within :data:`SEEN_Z` voxels above or below it that is neither explored nor next to an
-   explored voxel (the one-voxel tolerance bridges the gaps between rays).  Unexplored voxels count as free for the planner (Remark 3.1), but flying into
+   explored voxel (the one-voxel tolerance bridges the gaps between rays).  Unexplored voxels count as
+   free for the planner (Remark 3.1), but flying into
    space the camera has not seen is how a UAV whose camera looks forward meets a ceiling it never saw
    (a steep climb keeps the ceiling above the camera's +fov_v / 2); a frontier-cut trajectory is
    replanned every chunk, so it grows as the camera sees more.  When nothing ahead is seen, the UAV turns
