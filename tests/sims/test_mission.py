@@ -78,6 +78,15 @@ def test_goal_map_exclusion_and_helpers():
     assert mission._blocked(d2, m, np.array([[0.4, 2.0, 2.0]]), 0.55)
     assert not mission._blocked(d2, m, np.array([[2.0, 2.0, 2.0]]), 0.55)
     assert math.isclose(mission._wrap(3 * math.pi / 2), -math.pi / 2)
+    # the frontier cut: the prefix before the first unsafe waypoint (the first one always kept)
+    safe = np.zeros(m.shape, bool)
+    safe[:, :, :] = True
+    safe[12:, :, :] = False  # x >= 2.4 m unseen
+    q, fc = mission._frontier(p[:20], safe, m)  # x = 0 .. 3.8 m
+    assert fc and len(q) == 12 and q[-1, 0] < 2.4
+    assert mission._frontier(p[:5], safe, m)[1] is False
+    assert math.isclose(mission._heading(np.array([[0.0, 0, 1], [0.0, 1.0, 1]]), (0.0, 0.0, 1.0)), math.pi / 2)
+    assert mission._heading(np.array([[0.0, 0, 1], [0.0, 0.0, 2.0]]), (0.0, 0.0, 1.0)) is None
 
 
 def test_start_pose_seed_and_errors():
