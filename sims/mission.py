@@ -204,7 +204,9 @@ class MissionMetrics:
     cpu_time_s: float
     real_time_factor: float  #: simulated time / (wall time - compile time)
     load_average: list
-    stage_wall_s: dict  #: wall time (s) per stage: goals, planner, closed_loop (MPC + corridors + physics), ...
+    stage_wall_s: dict  #: wall time (s) per stage: goals, planner, schedule, closed_loop (MPC + Bubble Bath +
+    #: MJX, compile included), camera, map_update (World.update + host field), collision_check, other_host (the rest:
+    #: set-up, observable voxels, frontier filters, eager JAX glue)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -372,9 +374,14 @@ def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: b
     radius = float(params.vehicle.radius)
     rows_m = (L_max - 4) * float(params.guidance.n_t) * dT * float(params.guidance.nominal_speed)
     monitor = SafetyMonitor(params)
+    prof = dict.fromkeys(("goals", "planner", "schedule", "closed_loop", "camera", "map_update",
+                          "collision_check"), 0.0)
 
     def traj_of(points):
-        return schedule(np.asarray(points, float), params, max_len=L_max)
+        t0 = time.perf_counter()
+        tr = schedule(np.asarray(points, float), params, max_len=L_max)
+        prof["schedule"] += time.perf_counter() - t0
+        return tr
 
     hover = lambda r: traj_of(np.asarray(r, float)[None])  # noqa: E731
     state = loop.reset(params, jnp.asarray(initial_state(params, np.asarray(r0)[None], r0=r0, psi0=yaw0)),
@@ -383,8 +390,6 @@ def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: b
     xs_all, t_all, exp_t, exp_n = [], [], [0.0], [int(explored.sum())]
     goals, goal_t = [], []
     hist: list = []
-    prof = dict.fromkeys(("goals", "planner", "schedule_turns", "closed_loop", "camera", "map_update",
-                          "collision_check"), 0.0)
     excluded: list = []
     n_det = n_reach = n_replan = n_hover = 0
     status = None
@@ -605,7 +610,8 @@ def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: b
         collision=status == "COLLISION", compile_time_s=float(compile_s), wall_time_s=float(wall),
         cpu_time_s=float(cpu), real_time_factor=float(t_sim / max(wall - compile_s, 1e-9)),
         load_average=[round(a, 2) for a in os.getloadavg()],
-        stage_wall_s={k: round(v, 3) for k, v in prof.items()},
+        stage_wall_s={**{k: round(v, 3) for k, v in prof.items()},
+                      "other_host": round(wall - sum(prof.values()), 3)},
     )  # fmt: skip
     arrays = dict(t=t, x=x, explored=explored, observable=obs, occupied=occ, origin=np.asarray(sc.map.origin, float),
                   voxel=np.asarray(sc.map.voxel, float), goals=np.asarray(goals).reshape(-1, 3),
