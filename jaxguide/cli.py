@@ -2,7 +2,7 @@
 
 Subcommands:
   jaxguide params [--preset tactical|reckless]   print the parameter table
-  jaxguide fly [--scenario office|building|house|random] [--preset tactical|reckless]
+  jaxguide fly [--scenario office|building|house|random] [--preset tactical|reckless] [--params FILE]
                [--start X Y Z] [--goal X Y Z] [--out DIR] [--small] [--max-steps N] ...
                plan (LPA*) and fly (MPC + Bubble Bath + MJX) a tactical path; write trajectory.npz,
                metrics.json and plots into DIR
@@ -47,6 +47,8 @@ def _check_fly_args(args) -> None:
         v = getattr(args, name)
         if v is not None and not all(math.isfinite(x) for x in v):
             raise UsageError(f"argument --{name}: must be 3 finite coordinates X Y Z (m), got {v}")
+    if getattr(args, "params", None) is not None and not os.path.isfile(args.params):
+        raise UsageError(f"argument --params: {args.params!r} is not a file (a parameter file from Params.to_json)")
     if args.max_steps is not None and args.max_steps < 1:
         raise UsageError(f"argument --max-steps: must be an integer >= 1 (MPC steps), got {args.max_steps}")
     # --out: create the folder and a probe file now, not after the whole flight
@@ -92,13 +94,16 @@ def _cmd_fly(args) -> int:
     _compile_cache(args)  # before the first compile (JAX reads the setting once)
     # sims is imported lazily: jaxguide itself never imports it (SPEC, Layout)
     from jaxguide.mpc import MPC
+    from jaxguide.params import load, preset
     from sims.fly import fly
+
+    params = None if args.params is None else load(args.params, base=preset(args.preset))  # validated on load
 
     print(f"jaxguide fly: scenario {args.scenario!r}{' (small)' if args.small else ''}, preset {args.preset!r}; "
           "the map is taken as fully explored (camera and online replanning come with the mission)")
     fl = fly(args.scenario, args.preset, start=args.start, goal=args.goal, out_dir=args.out, small=args.small,
              max_steps=args.max_steps, polytopes=args.polytopes, progress=not args.no_progress,
-             mpc=MPC(warm_start=not args.cold_start))
+             mpc=MPC(warm_start=not args.cold_start), params=params)
     m = fl.to_dict()
     ft = f"{m['flight_time_s']:.2f} s" if m["reached_goal"] else "not reached"
     print(f"path: {m['path_waypoints']} waypoints, {m['path_length_m']:.2f} m, flown as {m['trajectory_rows']} "
@@ -131,6 +136,8 @@ def build_parser() -> argparse.ArgumentParser:
     fp = sub.add_parser("fly", help="plan and fly a tactical path on a built-in scenario")
     fp.add_argument("--scenario", default="office", help="office (default), building, house or random")
     fp.add_argument("--preset", choices=["tactical", "reckless"], default="tactical")
+    fp.add_argument("--params", default=None, metavar="FILE",
+                    help="parameter file (JSON, Params.to_json); fields it omits come from --preset")
     fp.add_argument("--start", type=float, nargs=3, metavar=("X", "Y", "Z"), default=None,
                     help="start (m); default the scenario's (full office: the high-bay hop (11, 11, 2.8))")
     fp.add_argument("--goal", type=float, nargs=3, metavar=("X", "Y", "Z"), default=None,

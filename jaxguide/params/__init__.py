@@ -17,6 +17,7 @@ Modules: :mod:`~jaxguide.params.model` (the pytrees, derived quantities, presets
 :mod:`~jaxguide.params.specs` (the table and the checks generated from it).
 """
 
+from jaxguide.params.io import SCHEMA_VERSION, load, save
 from jaxguide.params.model import (
     PRESETS,
     RECKLESS,
@@ -41,6 +42,7 @@ __all__ = [
     "ParameterError",
     "Params",
     "RECKLESS",
+    "SCHEMA_VERSION",
     "SPECS",
     "SPEC_BY_NAME",
     "Spec",
@@ -50,9 +52,11 @@ __all__ = [
     "check_value",
     "clearance",
     "in_tilt_polygon_margin",
+    "load",
     "margin",
     "max_mu17",
     "preset",
+    "save",
     "table",
     "tilt_angle",
     "validate",

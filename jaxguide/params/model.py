@@ -180,6 +180,19 @@ class Params:
             raise ParameterError(f"unknown parameter(s) {sorted(bad)}")
         return Params(replace(self.vehicle, **vkw), replace(self.guidance, **gkw))
 
+    def to_json(self, indent: int | None = 1) -> str:
+        """Every field (static ones too) as JSON with a schema version; see :mod:`jaxguide.params.io`."""
+        from jaxguide.params import io
+
+        return io.to_json(self, indent)
+
+    @staticmethod
+    def from_json(text: str, base: Params | None = None, validate: bool = True) -> Params:
+        """Parameters from :meth:`to_json` text, validated; missing fields from ``base`` (:mod:`jaxguide.params.io`)."""
+        from jaxguide.params import io
+
+        return io.from_json(text, base, validate)
+
 
 _VEHICLE_NAMES = {f.name for f in fields(Vehicle)}
 _GUIDANCE_NAMES = {f.name for f in fields(Guidance)}

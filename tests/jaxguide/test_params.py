@@ -1,5 +1,6 @@
 """Parameters: presets, the table, validation errors, pytree structure."""
 
+import json
 import math
 import subprocess
 import sys
@@ -256,3 +257,123 @@ def test_traced_params_are_skipped_inside_jit():
     # static fields are never traced, so they are checked even under jit
     with pytest.raises(ParameterError, match="n_az"):
         f(jg.TACTICAL.replace(n_az=2))
+
+
+# ----------------------------------------------------------------------------------------------
+# parameter files (jaxguide.params.io)
+
+
+def _assert_params_equal(a, b):
+    from dataclasses import fields
+
+    for group in ("vehicle", "guidance"):
+        ga, gb = getattr(a, group), getattr(b, group)
+        for f in fields(ga):
+            xa, xb = getattr(ga, f.name), getattr(gb, f.name)
+            assert type(xa) is type(xb) or (isinstance(xa, np.ndarray) and isinstance(xb, np.ndarray)), f.name
+            assert np.array_equal(np.asarray(xa), np.asarray(xb)), f.name  # bit for bit
+            assert np.asarray(xa).dtype == np.asarray(xb).dtype, f.name
+
+
+@pytest.mark.parametrize("name", ["tactical", "reckless"])
+def test_params_json_round_trip_presets(name):
+    p = jg.preset(name)
+    q = jg.Params.from_json(p.to_json())
+    _assert_params_equal(p, q)
+    assert jax.tree_util.tree_structure(p) == jax.tree_util.tree_structure(q)  # static fields equal too
+
+
+def test_params_json_round_trip_every_field_changed():
+    # every field moved off its default (static ones too), floats with awkward binary expansions
+    p = jg.TACTICAL.replace(
+        m=1.2345678901234567, inertia=np.array([0.011, 0.0125, 0.021]), mu1=0.1 + 0.2, mu4=np.array(7, np.int32),
+        mu8=1 / 3,
+        n_az=6, n_el=3, nu_s=3, n_t=7, K_H=256, connectivity=18, n_rays=8, tilt_sides=6, n_infeas=3,
+        hard_terminal=True, barrier_weighting=False, erratum15_strict=True,
+        R_r=np.diag([2.0, 3.0, 4.0]), R_l=np.eye(4) * 0.02, q_r=np.array([0.1, -0.2, 0.3]), dT=0.04,
+    )  # fmt: skip
+    validate(p)
+    text = p.to_json()
+    d = json.loads(text)
+    assert d["schema"] == "jaxguide.params" and d["version"] == jg.params.SCHEMA_VERSION
+    assert set(d["vehicle"]) == set(jg.Vehicle.__dataclass_fields__)
+    assert set(d["guidance"]) == set(jg.Guidance.__dataclass_fields__)
+    assert d["guidance"]["n_az"] == 6 and d["guidance"]["hard_terminal"] is True and d["guidance"]["mu4"] == 7
+    q = jg.Params.from_json(text)
+    _assert_params_equal(p, q)
+    assert q.guidance.n_az == 6 and q.guidance.erratum15_strict is True
+
+
+def test_params_json_batched_round_trip():
+    p = jg.TACTICAL.replace(mu8=np.array([0.3, 0.45, 0.6]), mu4=np.array([8, 16, 32], np.int32))
+    q = jg.Params.from_json(p.to_json())
+    _assert_params_equal(p, q)
+
+
+def test_params_file_save_load(tmp_path):
+    from jaxguide.params import load, save
+
+    save(jg.RECKLESS, tmp_path / "r.json")
+    _assert_params_equal(jg.RECKLESS, load(tmp_path / "r.json"))
+
+
+def test_params_json_partial_file_takes_base():
+    q = jg.Params.from_json('{"version": 1, "guidance": {"mu8": 0.5}}', base=jg.RECKLESS)
+    assert q.guidance.mu8 == 0.5 and q.guidance.mu13 == jg.RECKLESS.guidance.mu13
+
+
+@pytest.mark.parametrize(
+    "text, fragment",
+    [
+        ('{"version": 2}', "version 2"),
+        ('{"schema": "other", "version": 1}', "schema"),
+        ('{"version": 1, "guidance": {"mu99": 1}}', "mu99"),
+        ('{"version": 1, "rotor": {}}', "rotor"),
+        ('{"version": 1, "guidance": {"mu8": 1.5}}', "mu8"),  # range, on load
+        ('{"version": 1, "guidance": {"mu7": 0.7}}', "mu7"),  # cross condition mu7 > mu6
+        ('{"version": 1, "guidance": {"n_az": 8.0}}', "n_az"),  # static int as float
+        ('{"version": 1, "guidance": {"hard_terminal": 1}}', "hard_terminal"),
+        ('{"version": 1, "guidance": {"R_r": [1, 2, 3]}}', "R_r"),
+        ('{"version": 1, "guidance": {"mu4": 2.5}}', "mu4"),
+        ('{"version": 1, "guidance": {"mu2": "half"}}', "mu2"),
+        ("{not json", "not valid JSON"),
+    ],
+)
+def test_params_json_bad_files_raise_named_errors(text, fragment):
+    with pytest.raises(ParameterError, match=fragment):
+        jg.Params.from_json(text)
+
+
+def test_params_json_validate_false_skips_range_checks():
+    q = jg.Params.from_json('{"version": 1, "guidance": {"mu8": 1.5}}', validate=False)
+    assert q.guidance.mu8 == 1.5
+
+
+def test_cli_fly_params_file_reaches_fly_and_bad_file_exits_2(tmp_path, monkeypatch, capsys):
+    """``jaxguide fly --params FILE``: the loaded (validated) parameters reach sims.fly.fly; a bad file
+    or a missing one exits 2 with one line naming it, before anything flies."""
+    import sims.fly
+    from jaxguide import cli
+
+    monkeypatch.setenv("JAXGUIDE_COMPILE_CACHE", "0")
+    calls = []
+
+    class _Stop(Exception):
+        pass
+
+    def stub(*a, **kw):
+        calls.append(kw)
+        raise _Stop
+
+    monkeypatch.setattr(sims.fly, "fly", stub)
+    good, bad = tmp_path / "good.json", tmp_path / "bad.json"
+    good.write_text(jg.RECKLESS.replace(mu8=0.5).to_json())
+    bad.write_text('{"version": 1, "guidance": {"mu8": 1.5}}')
+    with pytest.raises(_Stop):
+        cli.main(["fly", "--params", str(good), "--out", str(tmp_path / "o"), "--no-progress"])
+    assert calls[0]["params"].guidance.mu8 == 0.5 and calls[0]["params"].guidance.mu13 == 1.0
+    for path, fragment in ((bad, "mu8"), (tmp_path / "missing.json", "--params")):
+        rc = cli.main(["fly", "--params", str(path), "--out", str(tmp_path / "o")])
+        err = capsys.readouterr().err.strip().splitlines()
+        assert rc == 2 and len(err) == 1 and fragment in err[0], err
+    assert len(calls) == 1
