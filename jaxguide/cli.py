@@ -6,6 +6,8 @@ Subcommands:
                [--start X Y Z] [--goal X Y Z] [--out DIR] [--small] [--max-steps N] ...
                plan (LPA*) and fly (MPC + Bubble Bath + MJX) a tactical path; write trajectory.npz,
                metrics.json and plots into DIR
+  jaxguide tune --method taguchi|random|grid --objective SPEC --factors FILE --budget N [--out DIR]
+               a study of the factor file's parameters over a built-in case set (tuning.tune)
 
 A bad argument (or a library error: ParameterError, PlanningError, MPCInputError, FlightError, an
 unwritable --out) exits with code 2 and one line on stderr naming it; ``fly`` checks its arguments
@@ -127,6 +129,38 @@ def _cmd_fly(args) -> int:
     return 0 if m["reached_goal"] and not m["collision"] else 1
 
 
+def _cmd_tune(args) -> int:
+    if args.budget < 1:
+        raise UsageError(f"argument --budget: must be an integer >= 1 (rollouts = rows x cases), got {args.budget}")
+    if args.steps < 1 or args.n_noise < 1:
+        raise UsageError(f"arguments --steps and --n-noise: must be integers >= 1, got {args.steps}, {args.n_noise}")
+    if not os.path.isfile(args.factors):
+        raise UsageError(f"argument --factors: {args.factors!r} is not a file (a factor file, see tuning.factors)")
+    from tuning import objectives
+
+    try:
+        objectives.parse(args.objective)
+    except ValueError as e:
+        raise UsageError(f"argument --objective: {e}") from None
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    _compile_cache(args)
+    from tuning.tune import run_tune
+
+    pool = None if args.pool is None else ("auto" if args.pool == "auto" else [s for s in args.pool.split(",") if s])
+    r = run_tune(args.method, args.objective, args.factors, args.budget, args.out, cases=args.cases,
+                 n_noise=args.n_noise, steps=args.steps, seed=args.seed, pool=pool, progress=not args.no_progress)
+    b = r["budget"]
+    print(f"jaxguide tune: {r['method']}{' ' + r['array'] if 'array' in r else ''}, {b['rows']} rows x {b['cases']} "
+          f"cases = {b['rollouts']} rollouts (budget {b['limit']}); case {args.cases}, {args.steps} MPC steps; "
+          f"{r['sweep']['compiles']} compile(s), sweep {r['sweep']['wall_s']:.1f} s, total {r['wall_s']:.1f} s")
+    print(open(os.path.join(args.out, "confirmation.txt")).read().rstrip())
+    print(f"wrote {args.out}/results.json, best_params.json, confirmation.txt"
+          + (", response_table.txt, main_effects.png, sn_ratios.png" if r["method"] == "taguchi" else ""))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = _Parser(prog="jaxguide", description="Tactical coverage guidance for quadcopters (JAX).")
     sub = ap.add_subparsers(dest="cmd", required=True, parser_class=_Parser)
@@ -151,6 +185,22 @@ def build_parser() -> argparse.ArgumentParser:
     fp.add_argument("--no-progress", action="store_true")
     _add_compile_cache_flag(fp)
     fp.set_defaults(func=_cmd_fly)
+    tp = sub.add_parser("tune", help="a Taguchi, random or grid study of the parameters in a factor file")
+    tp.add_argument("--method", choices=["taguchi", "random", "grid"], default="taguchi")
+    tp.add_argument("--objective", default="exposure+tracking",
+                    help="weighted sum of objectives, e.g. 'exposure+0.5*tracking' (tuning.objectives; smaller is "
+                         "better)")
+    tp.add_argument("--factors", required=True, metavar="FILE", help="factor file (JSON, see tuning.factors)")
+    tp.add_argument("--budget", type=int, required=True, help="rollouts allowed (design rows x cases)")
+    tp.add_argument("--out", default="jaxguide_tune", help="output folder (default ./jaxguide_tune)")
+    tp.add_argument("--cases", choices=["high_bay"], default="high_bay", help="built-in case set")
+    tp.add_argument("--n-noise", type=int, default=2, help="noise cases (outer design), default 2")
+    tp.add_argument("--steps", type=int, default=100, help="MPC steps per rollout, default 100 (5 s)")
+    tp.add_argument("--seed", type=int, default=0)
+    tp.add_argument("--pool", default=None, help="Taguchi: comma-separated factors to pool, or 'auto'")
+    tp.add_argument("--no-progress", action="store_true")
+    _add_compile_cache_flag(tp)
+    tp.set_defaults(func=_cmd_tune)
     return ap
 
 
@@ -164,7 +214,7 @@ def main(argv=None) -> int:
     try:
         args = ap.parse_args(argv)
     except UsageError as e:
-        cmd = next((a for a in (sys.argv[1:] if argv is None else argv) if a in ("params", "fly")), None)
+        cmd = next((a for a in (sys.argv[1:] if argv is None else argv) if a in ("params", "fly", "tune")), None)
         print(f"jaxguide{' ' + cmd if cmd else ''}: error: {_one_line(e)}", file=sys.stderr)
         return 2
     try:

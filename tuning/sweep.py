@@ -39,12 +39,15 @@ import jax
 import numpy as np
 
 from jaxguide.params import Params
+from jaxguide.planning import _core
+from jaxguide.planning.safety import SAFETY_FIELDS
+from jaxguide.trajectory import TRAJECTORY_FIELDS
 from tuning import objectives as obj
 from tuning.cases import Case, apply_wind, plant_vehicle
 
 WORK_FACTOR = 8  #: solver temporaries per member, in units of its state + records (an estimate)
-PLANNER_FIELDS = ("mu6", "mu7", "mu8", "extra_clearance", "connectivity", "M", "M1", "r_danger", "h_danger",
-                  "cone_height", "n_rays", "voxel", "safety_radius_factor", "nominal_speed", "n_t", "dT", "radius")
+#: what shapes the planned path and its schedule (the planner's, Algorithm 3.3's and the trajectory stage's)
+PLANNER_FIELDS = tuple(dict.fromkeys(_core.PLANNER_FIELDS + SAFETY_FIELDS + TRAJECTORY_FIELDS + ("connectivity",)))
 
 
 def _vals(p: Params, names):
