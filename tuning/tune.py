@@ -79,9 +79,11 @@ def run_tune(method: str, objective: str, factors_path, budget: int, out_dir, *,
     if method == "taguchi":
         name, cols, D = fac.taguchi_rows(factors)
         sn = tg.sn_ratio(y, "smaller")
-        table = tg.anova(D, sn, names, pool=pool or ())
-        if table.df_e < 2 and not pool:
-            table = tg.anova(D, sn, names, pool="auto")
+        if pool:
+            table = tg.anova(D, sn, names, pool=pool)
+        else:  # Taguchi's pooling-up when the design leaves fewer than 2 error df (saturated arrays)
+            saturated = len(D) - 1 - sum(len(f.levels) - 1 for f in factors) < 2
+            table = tg.anova(D, sn, names, pool="auto" if saturated else ())
         pred = tg.optimum(table, maximize=True, alpha=alpha, r=1)
         best_vals = {f.name: f.levels[pred.levels.get(f.name, _best_level(D, sn, j))]
                      for j, f in enumerate(factors)}  # fmt: skip

@@ -1,0 +1,90 @@
+"""``jaxguide tune``: argument errors exit 2 before anything flies; the study's analysis and output files on a
+stubbed sweep (a synthetic response, no closed-loop compile); the real study is a slow test."""
+
+import json
+import pathlib
+
+import numpy as np
+import pytest
+
+import jaxguide as jg
+from jaxguide import cli
+from tuning.sweep import SweepResult
+
+EXAMPLES = pathlib.Path(__file__).parents[2] / "tuning" / "examples"
+
+
+@pytest.fixture(autouse=True)
+def _no_cache(monkeypatch):
+    monkeypatch.setenv("JAXGUIDE_COMPILE_CACHE", "0")
+
+
+@pytest.mark.parametrize("argv, fragment", [
+    (["tune", "--factors", "nope.json", "--budget", "10"], "--factors"),
+    (["tune", "--factors", str(EXAMPLES / "factors_small.json"), "--budget", "0"], "--budget"),
+    (["tune", "--factors", str(EXAMPLES / "factors_small.json"), "--budget", "9", "--objective", "speed"],
+     "--objective"),
+    (["tune", "--factors", str(EXAMPLES / "factors_small.json"), "--budget", "9", "--method", "bayes"], "--method"),
+])  # fmt: skip
+def test_tune_bad_arguments_exit_2_with_one_line(argv, fragment, capsys, tmp_path):
+    rc = cli.main(argv + ["--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and fragment in err[0], err
+
+
+class _Case:
+    def __init__(self, j):
+        self.name, self.seed = f"stub/{j}", j
+
+
+def _stub_sweep(calls):
+    """A sweep whose tracking objective is an additive function of mu13 and q_psi plus a noise-case term."""
+
+    def sweep(members, cases, **kw):
+        calls.append(len(members))
+        rows = []
+        for i, p in enumerate(members):
+            g = p.guidance
+            for j in range(2):
+                t = 0.05 + 0.3 * (float(g.mu13) - 0.6) ** 2 + 0.02 * float(g.q_psi) + 0.01 * j
+                rows.append({"member": i, "case": j, "tracking": t, "exposure": 1.0})
+        return SweepResult(rows, [], len(members), 2, 4, 1, 0, 1, 0.1, 1)
+
+    return sweep
+
+
+def test_run_tune_taguchi_on_a_stubbed_sweep_writes_every_output(monkeypatch, tmp_path):
+    import tuning.sweep
+    import tuning.tune
+
+    calls = []
+    monkeypatch.setattr(tuning.sweep, "sweep", _stub_sweep(calls))
+    monkeypatch.setattr(tuning.tune, "_cases", lambda *a: ([_Case(0), _Case(1)], []))
+    r = tuning.tune.run_tune("taguchi", "tracking", EXAMPLES / "factors_small.json", 18, tmp_path, progress=False)
+    assert r["array"] == "L9" and r["budget"] == {"limit": 18, "rollouts": 18, "rows": 9, "cases": 2}
+    assert calls == [9, 1]  # the design, then the confirmation run
+    assert r["prediction"]["levels"]["mu13"] == 1  # mu13 = 0.6 minimizes the stub
+    assert r["confirmation"]["values"]["mu13"] == 0.6
+    for f in ("results.json", "best_params.json", "confirmation.txt", "response_table.txt", "main_effects.png",
+              "sn_ratios.png"):
+        assert (tmp_path / f).exists(), f
+    best = jg.params.load(tmp_path / "best_params.json")
+    assert best.guidance.mu13 == 0.6
+    assert json.loads((tmp_path / "results.json").read_text())["anova"][-1]["source"] == "total"
+    with pytest.raises(jg.ParameterError, match="over --budget"):
+        tuning.tune.run_tune("taguchi", "tracking", EXAMPLES / "factors_small.json", 17, tmp_path, progress=False)
+
+
+def test_run_tune_random_and_grid_on_a_stubbed_sweep(monkeypatch, tmp_path):
+    import tuning.sweep
+    import tuning.tune
+
+    calls = []
+    monkeypatch.setattr(tuning.sweep, "sweep", _stub_sweep(calls))
+    monkeypatch.setattr(tuning.tune, "_cases", lambda *a: ([_Case(0), _Case(1)], []))
+    r = tuning.tune.run_tune("random", "tracking", EXAMPLES / "factors_small.json", 20, tmp_path, progress=False)
+    assert r["budget"]["rows"] == 10 and calls[0] == 10
+    y = np.asarray(r["y"])
+    assert r["best_row"] == int(np.argmin(y.mean(1)))
+    r = tuning.tune.run_tune("grid", "tracking", EXAMPLES / "factors_small.json", 162, tmp_path, progress=False)
+    assert r["budget"]["rows"] == 81
