@@ -128,7 +128,7 @@ def test_sweep_compiles_once_and_equals_single_rollouts(high_bay_cases, tmp_path
     for ci, c in enumerate(high_bay_cases):
         plant = quad.mjx_plant(plant_vehicle(jg.TACTICAL.vehicle, c))
         loop = ClosedLoop(plant, jg.MPC())
-        for i in range(0, 16, 5):  # members 0, 5, 10, 15 (each single rollout reuses one compile)
+        for i in range(16):  # every member (the single rollouts share one compile)
             st = loop.reset(members[i], c.x0, c.traj, c.world, goal_hold=2.0)
             import dataclasses
 
