@@ -167,3 +167,17 @@ def test_sweep_sharded_over_two_host_devices_equals_one_device(tmp_path):
     assert r.returncode == 0, r.stderr[-3000:]
     d = json.loads(r.stdout.strip().splitlines()[-1])
     assert d["devices"] == 2 and d["err"] <= 1e-9
+
+
+@pytest.mark.slow
+def test_chunk_size_follows_the_memory_budget(high_bay_cases):
+    """The budget-derived chunk: proportional to memory_mb, at least 1 (abstract evaluation, no compile)."""
+    from sims import quadcopter as quad
+    from sims.closed_loop import ClosedLoop
+    from tuning.sweep import _chunk_size
+
+    loop = ClosedLoop(quad.mjx_plant(jg.TACTICAL.vehicle), jg.MPC())
+    c = high_bay_cases[0]
+    small, big = _chunk_size(loop, jg.TACTICAL, c, 64.0), _chunk_size(loop, jg.TACTICAL, c, 1024.0)
+    assert 1 <= small < big and abs(big / small - 16) <= 1
+    assert _chunk_size(loop, jg.TACTICAL, c, 1e-6) == 1
