@@ -143,8 +143,16 @@ def _shard(state, mesh):
         if f.name in ("n_sub", "mapped"):
             continue
         s = bat if f.name in state.mapped else rep
-        kw[f.name] = jax.tree_util.tree_map(lambda a, s=s: jax.device_put(a, s), getattr(state, f.name))
+        kw[f.name] = jax.tree_util.tree_map(lambda a, s=s: jax.device_put(a, s) if isinstance(a, jax.Array) else a,
+                                            getattr(state, f.name))
     return dataclasses.replace(state, **kw)
+
+
+def _replicate(tree, mesh):
+    from jax.sharding import NamedSharding, PartitionSpec
+
+    rep = NamedSharding(mesh, PartitionSpec())
+    return jax.tree_util.tree_map(lambda a: jax.device_put(a, rep) if isinstance(a, jax.Array) else a, tree)
 
 
 def run_count() -> int:
@@ -222,6 +230,8 @@ def sweep(members, cases, *, memory_mb: float = 1024.0, chunk: int | None = None
             elems = [(i, ci) for i in idx for ci in cidx]
             if bkey[0] not in plants:
                 plants[bkey[0]] = quad.mjx_plant(plant_vehicle(rep.vehicle, c0))
+                if mesh is not None:  # the shared plant model replicated on every device (NumPy leaves stay)
+                    plants[bkey[0]] = _replicate(plants[bkey[0]], mesh)
             plant = plants[bkey[0]]
             loop = ClosedLoop(plant, mpc, corridors=corridors)
             if size is None:  # one chunk size for the whole sweep: one executable per group
