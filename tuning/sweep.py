@@ -164,7 +164,7 @@ def run_count() -> int:
 
 def sweep(members, cases, *, memory_mb: float = 1024.0, chunk: int | None = None, out=None, progress: bool = True,
           mpc=None, corridors: str = "bubble_bath", goal_hold: float = 2.0, devices=None,
-          keep_states: bool = False) -> SweepResult:
+          keep_states: bool = False, backend: str = "local") -> SweepResult:
     """Fly every member over every case (see the module docstring).
 
     Args:
@@ -178,6 +178,8 @@ def sweep(members, cases, *, memory_mb: float = 1024.0, chunk: int | None = None
         mpc: the controller (default ``jaxguide.MPC()``); corridors: "bubble_bath" or "box".
         goal_hold: seconds at the goal before a member is done.
         devices: devices to shard over (default ``jax.local_devices()``).
+        backend: "local" (this process, sharded over ``devices``) or "ray" (each chunk one Ray task on the
+            cluster of ``ray.init()``, one jitted vmapped chunk per task; install the ``tune`` extra).
         keep_states: also keep each element's MPC-rate states (``res.info["x"][(member, case)]`` f[steps, 12]).
     Returns:
         :class:`SweepResult`.
@@ -187,7 +189,6 @@ def sweep(members, cases, *, memory_mb: float = 1024.0, chunk: int | None = None
     import jaxguide as jg
     from sims import quadcopter as quad
     from sims.closed_loop import ClosedLoop
-    from sims.metrics import Metrics
 
     members = list(members)
     if not members:
@@ -196,6 +197,15 @@ def sweep(members, cases, *, memory_mb: float = 1024.0, chunk: int | None = None
         raise ValueError(f"sweep: memory_mb = {memory_mb} must be > 0")
     if chunk is not None and chunk < 1:
         raise ValueError(f"sweep: chunk = {chunk} must be an integer >= 1")
+    if backend not in ("local", "ray"):
+        raise ValueError(f"sweep: backend {backend!r} is not one of local, ray")
+    if backend == "ray":
+        try:
+            import ray
+        except ImportError:
+            raise ImportError("sweep(backend='ray') needs Ray: pip install 'jaxguide[tune]'") from None
+        if not ray.is_initialized():
+            raise RuntimeError("sweep(backend='ray'): call ray.init(...) first (a local or a cluster address)")
     replans = callable(cases)
     devices = list(jax.local_devices() if devices is None else devices)
     n_dev = len(devices)
@@ -214,10 +224,30 @@ def sweep(members, cases, *, memory_mb: float = 1024.0, chunk: int | None = None
     done = _done_chunks(out, digest)
     compiles0 = run_count()
     rows, ginfo, xs = [], [], {}
-    n_run = n_skip = 0
+    n_skip = 0
     total = len(members) * n_cases
     bar = tqdm(total=total, desc="sweep", unit="rollout", disable=not progress)
     size = None
+    pending = []
+    counts = {"run": 0}
+
+    def finish(key, part, cs, outs):
+        chunk_rows = []
+        for (i, ci), (vals, x) in zip(part, outs, strict=True):
+            if keep_states:
+                xs[(i, ci)] = x
+            chunk_rows.append({"member": i, "case": ci, "case_name": cs[ci].name, "seed": cs[ci].seed, **vals})
+        rows.extend(chunk_rows)
+        counts["run"] += 1
+        bar.update(len(part))
+        if out is not None:
+            gi, bi, k = key
+            line = {"type": "chunk", "sweep": digest, "group": gi, "batch": bi, "chunk": k,
+                    "elements": [list(e) for e in part], "seeds": [cs[ci].seed for _, ci in part],
+                    "rows": chunk_rows}  # fmt: skip
+            with open(out, "a") as f:
+                f.write(json.dumps(line) + "\n")
+
     for gi, (idx, cs) in enumerate(group_cases):
         rep = members[idx[0]]
         ginfo.append({"group": gi, "members": idx, "static": _describe(rep, replans)})
@@ -247,43 +277,75 @@ def sweep(members, cases, *, memory_mb: float = 1024.0, chunk: int | None = None
                     bar.update(len(part))
                     continue
                 padded = part + [part[-1]] * (size - len(part))
-                P = stack([members[i] for i, _ in padded])
-                X0 = np.stack([cs[ci].x0 for _, ci in padded])
-                W = np.stack([cs[ci].wind for _, ci in padded])
-                state = loop.reset(P, X0, c0.traj, c0.world, goal_hold=goal_hold)
-                state = dataclasses.replace(state, plant=apply_wind(plant, state.plant, W))
-                if mesh is not None:
-                    state = _shard(state, mesh)
-                state, rec = loop.run(state, c0.steps)
-                rec = jax.tree_util.tree_map(np.asarray, rec)
-                fin = jax.tree_util.tree_map(np.asarray, state)
-                chunk_rows = []
-                for e, (i, ci) in enumerate(part):
-                    pick = lambda a, e=e: a[e]
-                    rec_e = jax.tree_util.tree_map(pick, rec)
-                    st_e = dataclasses.replace(fin, **{f: jax.tree_util.tree_map(pick, getattr(fin, f))
-                                                       for f in ("goal_time", "status", "n_phys", "n_clamped",
-                                                                 "n_infeas")})  # fmt: skip
-                    m = Metrics.of(rec_e, c0.world, members[i], st_e, float(np.asarray(plant.h)))
-                    vals = obj.evaluate(rec_e, m, cs[ci], members[i])
-                    if keep_states:
-                        xs[(i, ci)] = np.asarray(rec_e.x)
-                    chunk_rows.append({"member": i, "case": ci, "case_name": cs[ci].name, "seed": cs[ci].seed,
-                                       **vals, "reached_goal": m.reached_goal, "diverged": m.diverged,
-                                       "collision": m.collision, "final_status": m.final_status})  # fmt: skip
-                rows.extend(chunk_rows)
-                n_run += 1
-                bar.update(len(part))
-                if out is not None:
-                    line = {"type": "chunk", "sweep": digest, "group": gi, "batch": bi, "chunk": k,
-                            "elements": [list(e) for e in part], "seeds": [cs[ci].seed for _, ci in part],
-                            "rows": chunk_rows}  # fmt: skip
-                    with open(out, "a") as f:
-                        f.write(json.dumps(line) + "\n")
+                args = ([members[i] for i, _ in padded], [cs[ci] for _, ci in padded], len(part), goal_hold)
+                if backend == "ray":
+                    pv = plant_vehicle(rep.vehicle, c0)
+                    pending.append(((gi, bi, k), part, cs, _ray_task().remote(pv, mpc, corridors, *args)))
+                else:
+                    finish((gi, bi, k), part, cs, _fly_chunk(loop, plant, *args, mesh=mesh))
+    if backend == "ray":
+        import ray
+
+        for key, part, cs, fut in pending:
+            finish(key, part, cs, ray.get(fut))
     bar.close()
     rows.sort(key=lambda r: (r["member"], r["case"]))
-    return SweepResult(rows, ginfo, len(members), n_cases, int(size or 0), n_run, n_skip, run_count() - compiles0,
+    return SweepResult(rows, ginfo, len(members), n_cases, int(size or 0), counts["run"], n_skip,
+                       run_count() - compiles0 if backend == "local" else 0,
                        time.perf_counter() - t0, n_dev, {"sweep": digest, "work_factor": WORK_FACTOR, "x": xs})
+
+
+def _fly_chunk(loop, plant, members, cases, n_real: int, goal_hold: float, mesh=None):
+    """One chunk: reset a batch of (member, case) elements, apply the wind, run, score the first ``n_real``.
+
+    Returns a list of (values dict: objectives and outcome, MPC-rate states f[steps, 12]).
+    """
+    from sims.metrics import Metrics
+
+    c0 = cases[0]
+    state = loop.reset(stack(members), np.stack([c.x0 for c in cases]), c0.traj, c0.world, goal_hold=goal_hold)
+    state = dataclasses.replace(state, plant=apply_wind(plant, state.plant, np.stack([c.wind for c in cases])))
+    if mesh is not None:
+        state = _shard(state, mesh)
+    state, rec = loop.run(state, c0.steps)
+    rec = jax.tree_util.tree_map(np.asarray, rec)
+    fin = jax.tree_util.tree_map(np.asarray, state)
+    outs = []
+    for e in range(n_real):
+        pick = lambda a, e=e: a[e]
+        rec_e = jax.tree_util.tree_map(pick, rec)
+        st_e = dataclasses.replace(fin, **{f: jax.tree_util.tree_map(pick, getattr(fin, f))
+                                           for f in ("goal_time", "status", "n_phys", "n_clamped", "n_infeas")})
+        m = Metrics.of(rec_e, c0.world, members[e], st_e, float(np.asarray(plant.h)))
+        vals = obj.evaluate(rec_e, m, cases[e], members[e])
+        vals.update(reached_goal=m.reached_goal, diverged=m.diverged, collision=m.collision,
+                    final_status=m.final_status)
+        outs.append((vals, np.asarray(rec_e.x)))
+    return outs
+
+
+_WORKER_LOOPS: dict = {}
+
+
+def _ray_chunk(plant_vehicle_, mpc, corridors, members, cases, n_real, goal_hold):
+    """A Ray task: one chunk on a worker (its plant and loop built once per worker process and reused, so the
+    worker compiles once per group)."""
+    jax.config.update("jax_enable_x64", True)
+    from sims import quadcopter as quad
+    from sims.closed_loop import ClosedLoop
+
+    key = (Params(plant_vehicle_).to_json(indent=None), repr(mpc), corridors)
+    if key not in _WORKER_LOOPS:
+        plant = quad.mjx_plant(plant_vehicle_)
+        _WORKER_LOOPS[key] = (ClosedLoop(plant, mpc, corridors=corridors), plant)
+    loop, plant = _WORKER_LOOPS[key]
+    return _fly_chunk(loop, plant, members, cases, n_real, goal_hold)
+
+
+def _ray_task():
+    import ray
+
+    return ray.remote(_ray_chunk)
 
 
 def _chunk_size(loop, p: Params, case: Case, memory_mb: float) -> int:

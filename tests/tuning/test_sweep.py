@@ -181,3 +181,42 @@ def test_chunk_size_follows_the_memory_budget(high_bay_cases):
     small, big = _chunk_size(loop, jg.TACTICAL, c, 64.0), _chunk_size(loop, jg.TACTICAL, c, 1024.0)
     assert 1 <= small < big and abs(big / small - 16) <= 1
     assert _chunk_size(loop, jg.TACTICAL, c, 1e-6) == 1
+
+
+@pytest.mark.slow
+def test_ray_backend_equals_local(tmp_path):
+    """sweep(backend="ray") on a real local Ray (num_cpus=2): each chunk a task; equal to the local run."""
+    ray = pytest.importorskip("ray")
+    from tuning.cases import case_set
+    from tuning.sweep import sweep
+
+    root = str(__import__("pathlib").Path(__file__).parents[2])
+    cases = case_set("high_bay", jg.TACTICAL, n_noise=2, steps=3)
+    members = [jg.TACTICAL.replace(mu13=v) for v in (0.5, 0.6, 0.7, 0.8)]
+    local = sweep(members, cases, chunk=4, progress=False, corridors="box", keep_states=True)
+    ray.init(num_cpus=2, include_dashboard=False, runtime_env={"env_vars": {
+        "PYTHONPATH": root, "JAX_PLATFORMS": "cpu", "JAX_ENABLE_X64": "1"}})  # fmt: skip
+    try:
+        remote = sweep(members, cases, chunk=4, progress=False, corridors="box", keep_states=True, backend="ray")
+    finally:
+        ray.shutdown()
+    assert remote.chunks_run == local.chunks_run == 2
+    for k in local.info["x"]:
+        np.testing.assert_allclose(remote.info["x"][k], local.info["x"][k], rtol=0, atol=1e-12)
+    assert [r["tracking"] for r in remote.rows] == pytest.approx([r["tracking"] for r in local.rows], abs=1e-12)
+
+
+def test_ray_backend_without_init_or_unknown_backend_raises():
+    from tuning.sweep import sweep
+
+    with pytest.raises(ValueError, match="backend"):
+        sweep([jg.TACTICAL], [], backend="dask")
+    try:
+        import ray
+    except ImportError:
+        with pytest.raises(ImportError, match="tune"):
+            sweep([jg.TACTICAL], [], backend="ray")
+        return
+    if not ray.is_initialized():
+        with pytest.raises(RuntimeError, match="ray.init"):
+            sweep([jg.TACTICAL], [], backend="ray")
