@@ -265,8 +265,10 @@ def sweep(members, cases, *, memory_mb: float = 1024.0, chunk: int | None = None
             plant = plants[bkey[0]]
             loop = ClosedLoop(plant, mpc, corridors=corridors)
             if size is None:  # one chunk size for the whole sweep: one executable per group
-                size = chunk or _chunk_size(loop, rep, c0, memory_mb)
-                size = min(size, max(total, 1))
+                if chunk is None:  # from the budget, no larger than the sweep
+                    size = min(_chunk_size(loop, rep, c0, memory_mb), max(total, 1))
+                else:  # as given, even past the sweep's size: a later sweep of the same chunk reuses the executable
+                    size = chunk
                 size = n_dev * math.ceil(size / n_dev)
             n_chunks = math.ceil(len(elems) / size)
             for k in range(n_chunks):
