@@ -32,7 +32,6 @@ import numpy as np
 
 from jaxguide.params import SPEC_BY_NAME, ParameterError, Params, max_mu17, preset, validate
 from jaxguide.params.io import from_dict
-from jaxguide.params.specs import _parse_bound
 
 COUPLED = {
     "mu7-mu6": ("mu7", "width of the kappa band mu7 - mu6", "m", (0.0, None)),
@@ -61,8 +60,15 @@ def _default_levels(name: str, base: Params) -> tuple:
         s = SPEC_BY_NAME[name]
         obj = base.vehicle if s.group == "vehicle" else base.guidance
         v = float(np.asarray(getattr(obj, name)))
-        b = _parse_bound(s.bound)
-        lo, hi = (b[0], b[2]) if b else (None, None)
+        raw = [0.5 * v, v, 1.5 * v] if v != 0 else [0.0, 0.5, 1.0]
+        out = []
+        for x in raw:  # a level outside the spec's range moves toward the preset value until it is inside
+            for _ in range(60):
+                if s.check(x):
+                    break
+                x = v + 0.5 * (x - v)
+            out.append(float(x))
+        return tuple(out)
     raw = [0.5 * v, v, 1.5 * v] if v != 0 else [0.0, 0.5, 1.0]
     eps = 1e-3 * max(abs(v), 1e-3)
     lo_c = -math.inf if lo is None else lo + eps

@@ -39,7 +39,6 @@ import jax
 import numpy as np
 
 from jaxguide.params import Params
-from jaxguide.planning import _core
 from jaxguide.planning.safety import SAFETY_FIELDS
 from jaxguide.trajectory import TRAJECTORY_FIELDS
 from tuning import objectives as obj
@@ -47,7 +46,9 @@ from tuning.cases import Case, apply_wind, plant_vehicle
 
 WORK_FACTOR = 8  #: solver temporaries per member, in units of its state + records (an estimate)
 #: what shapes the planned path and its schedule (the planner's, Algorithm 3.3's and the trajectory stage's)
-PLANNER_FIELDS = tuple(dict.fromkeys(_core.PLANNER_FIELDS + SAFETY_FIELDS + TRAJECTORY_FIELDS + ("connectivity",)))
+#: (the graph planner's fields, as jaxguide.planning checks them, plus the safety bias's and the trajectory stage's)
+_GRAPH_FIELDS = ("mu6", "mu7", "mu8", "M", "M1", "radius", "voxel", "n_az", "n_el", "extra_clearance", "connectivity")
+PLANNER_FIELDS = tuple(dict.fromkeys(_GRAPH_FIELDS + SAFETY_FIELDS + TRAJECTORY_FIELDS))
 
 
 def _vals(p: Params, names):
