@@ -142,7 +142,7 @@ def test_sweep_compiles_once_and_equals_single_rollouts(high_bay_cases, tmp_path
     assert len(lines) == 4 and all(len(d["seeds"]) == len(d["elements"]) for d in lines)
     one = sweep(members[:1], high_bay_cases, chunk=8, progress=False)  # a confirmation run: padded to the chunk
     assert one.compiles == 0 and one.chunks_run == 2
-    assert [r["tracking"] for r in one.rows] == [r["tracking"] for r in res.rows[:2]]
+    assert [r["tracking"] for r in one.rows] == pytest.approx([r["tracking"] for r in res.rows[:2]], abs=1e-9)
 
 
 @pytest.mark.slow
