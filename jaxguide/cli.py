@@ -2,7 +2,7 @@
 
 Subcommands:
   jaxguide params [--preset tactical|reckless]   print the parameter table
-  jaxguide fly [--scenario office|building|house|random] [--preset tactical|reckless]
+  jaxguide fly [--scenario office|building|house|random] [--preset tactical|reckless] [--params FILE]
                [--start X Y Z] [--goal X Y Z] [--out DIR] [--small] [--max-steps N] ...
                plan (LPA*) and fly (MPC + Bubble Bath + MJX) a tactical path; write trajectory.npz,
                metrics.json and plots into DIR
@@ -10,6 +10,8 @@ Subcommands:
                [--map FILE [--prior-explored]] [--params FILE] [--out DIR] [--time-limit T] [--small] ...
                the coverage mission (camera, growing map, Algorithm 3.1, D* Lite, MPC on MJX) until
                MAPPED, no reachable goal or the time limit; write metrics.json, mission.npz and plots
+  jaxguide tune --method taguchi|random|grid --objective SPEC --factors FILE --budget N [--out DIR]
+               a study of the factor file's parameters over a built-in case set (tuning.tune)
 
 A bad argument (or a library error: ParameterError, PlanningError, MPCInputError, FlightError, an
 unwritable --out) exits with code 2 and one line on stderr naming it; ``fly`` checks its arguments
@@ -51,6 +53,8 @@ def _check_fly_args(args) -> None:
         v = getattr(args, name)
         if v is not None and not all(math.isfinite(x) for x in v):
             raise UsageError(f"argument --{name}: must be 3 finite coordinates X Y Z (m), got {v}")
+    if getattr(args, "params", None) is not None and not os.path.isfile(args.params):
+        raise UsageError(f"argument --params: {args.params!r} is not a file (a parameter file from Params.to_json)")
     if args.max_steps is not None and args.max_steps < 1:
         raise UsageError(f"argument --max-steps: must be an integer >= 1 (MPC steps), got {args.max_steps}")
     # --out: create the folder and a probe file now, not after the whole flight
@@ -102,8 +106,6 @@ def _cmd_mission(args) -> int:
     if args.params is not None:
         from jaxguide.params import Params
 
-        if not hasattr(Params, "from_json"):
-            raise UsageError("argument --params: this build has no Params.from_json (the parameter-file issue)")
         with open(args.params) as fh:
             params = Params.from_json(fh.read())
     if args.map is not None:
@@ -166,13 +168,16 @@ def _cmd_fly(args) -> int:
     _compile_cache(args)  # before the first compile (JAX reads the setting once)
     # sims is imported lazily: jaxguide itself never imports it (SPEC, Layout)
     from jaxguide.mpc import MPC
+    from jaxguide.params import load, preset
     from sims.fly import fly
+
+    params = None if args.params is None else load(args.params, base=preset(args.preset))  # validated on load
 
     print(f"jaxguide fly: scenario {args.scenario!r}{' (small)' if args.small else ''}, preset {args.preset!r}; "
           "the map is taken as fully explored (camera and online replanning come with the mission)")
     fl = fly(args.scenario, args.preset, start=args.start, goal=args.goal, out_dir=args.out, small=args.small,
              max_steps=args.max_steps, polytopes=args.polytopes, progress=not args.no_progress,
-             mpc=MPC(warm_start=not args.cold_start))
+             mpc=MPC(warm_start=not args.cold_start), params=params)
     m = fl.to_dict()
     ft = f"{m['flight_time_s']:.2f} s" if m["reached_goal"] else "not reached"
     print(f"path: {m['path_waypoints']} waypoints, {m['path_length_m']:.2f} m, flown as {m['trajectory_rows']} "
@@ -196,6 +201,38 @@ def _cmd_fly(args) -> int:
     return 0 if m["reached_goal"] and not m["collision"] else 1
 
 
+def _cmd_tune(args) -> int:
+    if args.budget < 1:
+        raise UsageError(f"argument --budget: must be an integer >= 1 (rollouts = rows x cases), got {args.budget}")
+    if args.steps < 1 or args.n_noise < 1:
+        raise UsageError(f"arguments --steps and --n-noise: must be integers >= 1, got {args.steps}, {args.n_noise}")
+    if not os.path.isfile(args.factors):
+        raise UsageError(f"argument --factors: {args.factors!r} is not a file (a factor file, see tuning.factors)")
+    from tuning import objectives
+
+    try:
+        objectives.parse(args.objective)
+    except ValueError as e:
+        raise UsageError(f"argument --objective: {e}") from None
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    _compile_cache(args)
+    from tuning.tune import run_tune
+
+    pool = None if args.pool is None else ("auto" if args.pool == "auto" else [s for s in args.pool.split(",") if s])
+    r = run_tune(args.method, args.objective, args.factors, args.budget, args.out, cases=args.cases,
+                 n_noise=args.n_noise, steps=args.steps, seed=args.seed, pool=pool, progress=not args.no_progress)
+    b = r["budget"]
+    print(f"jaxguide tune: {r['method']}{' ' + r['array'] if 'array' in r else ''}, {b['rows']} rows x {b['cases']} "
+          f"cases = {b['rollouts']} rollouts (budget {b['limit']}); case {args.cases}, {args.steps} MPC steps; "
+          f"{r['sweep']['compiles']} compile(s), sweep {r['sweep']['wall_s']:.1f} s, total {r['wall_s']:.1f} s")
+    print(open(os.path.join(args.out, "confirmation.txt")).read().rstrip())
+    print(f"wrote {args.out}/results.json, best_params.json, confirmation.txt"
+          + (", response_table.txt, main_effects.png, sn_ratios.png" if r["method"] == "taguchi" else ""))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = _Parser(prog="jaxguide", description="Tactical coverage guidance for quadcopters (JAX).")
     sub = ap.add_subparsers(dest="cmd", required=True, parser_class=_Parser)
@@ -205,6 +242,8 @@ def build_parser() -> argparse.ArgumentParser:
     fp = sub.add_parser("fly", help="plan and fly a tactical path on a built-in scenario")
     fp.add_argument("--scenario", default="office", help="office (default), building, house or random")
     fp.add_argument("--preset", choices=["tactical", "reckless"], default="tactical")
+    fp.add_argument("--params", default=None, metavar="FILE",
+                    help="parameter file (JSON, Params.to_json); fields it omits come from --preset")
     fp.add_argument("--start", type=float, nargs=3, metavar=("X", "Y", "Z"), default=None,
                     help="start (m); default the scenario's (full office: the high-bay hop (11, 11, 2.8))")
     fp.add_argument("--goal", type=float, nargs=3, metavar=("X", "Y", "Z"), default=None,
@@ -233,6 +272,22 @@ def build_parser() -> argparse.ArgumentParser:
     mp.add_argument("--no-progress", action="store_true")
     _add_compile_cache_flag(mp)
     mp.set_defaults(func=_cmd_mission)
+    tp = sub.add_parser("tune", help="a Taguchi, random or grid study of the parameters in a factor file")
+    tp.add_argument("--method", choices=["taguchi", "random", "grid"], default="taguchi")
+    tp.add_argument("--objective", default="exposure+tracking",
+                    help="weighted sum of objectives, e.g. 'exposure+0.5*tracking' (tuning.objectives; smaller is "
+                         "better)")
+    tp.add_argument("--factors", required=True, metavar="FILE", help="factor file (JSON, see tuning.factors)")
+    tp.add_argument("--budget", type=int, required=True, help="rollouts allowed (design rows x cases)")
+    tp.add_argument("--out", default="jaxguide_tune", help="output folder (default ./jaxguide_tune)")
+    tp.add_argument("--cases", choices=["high_bay"], default="high_bay", help="built-in case set")
+    tp.add_argument("--n-noise", type=int, default=2, help="noise cases (outer design), default 2")
+    tp.add_argument("--steps", type=int, default=100, help="MPC steps per rollout, default 100 (5 s)")
+    tp.add_argument("--seed", type=int, default=0)
+    tp.add_argument("--pool", default=None, help="Taguchi: comma-separated factors to pool, or 'auto'")
+    tp.add_argument("--no-progress", action="store_true")
+    _add_compile_cache_flag(tp)
+    tp.set_defaults(func=_cmd_tune)
     return ap
 
 
@@ -246,7 +301,8 @@ def main(argv=None) -> int:
     try:
         args = ap.parse_args(argv)
     except UsageError as e:
-        cmd = next((a for a in (sys.argv[1:] if argv is None else argv) if a in ("params", "fly", "mission")), None)
+        cmd = next((a for a in (sys.argv[1:] if argv is None else argv) if a in ("params", "fly", "mission", "tune")),
+                   None)
         print(f"jaxguide{' ' + cmd if cmd else ''}: error: {_one_line(e)}", file=sys.stderr)
         return 2
     try:
