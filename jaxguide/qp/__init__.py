@@ -120,6 +120,7 @@ def solve(
     warm_floor: float = 1e-2,
     tau: float = 0.995,
     products: str = "fused",
+    batch_chunk: int | None = None,
 ) -> QPSolution:
     """Solve the LQ-MPC QP of the module docstring by a Riccati-based interior-point method.
 
@@ -188,8 +189,10 @@ def solve(
     """
     if adjoint not in ("implicit", "unrolled"):
         raise ValueError(f"adjoint must be 'implicit' or 'unrolled', got {adjoint!r}")
-    if products not in ("fused", "dot"):
-        raise ValueError(f"products must be 'fused' or 'dot', got {products!r}")
+    if products not in ("fused", "dot", "last"):
+        raise ValueError(f"products must be 'fused', 'dot' or 'last', got {products!r}")
+    if batch_chunk is not None and (not isinstance(batch_chunk, int) or batch_chunk < 1):
+        raise ValueError(f"batch_chunk must be None or an integer >= 1, got {batch_chunk!r}")
     if int(max_iter) < 1:
         raise ValueError(f"max_iter must be an integer >= 1, got {max_iter}")
     _check_shapes(prob)
@@ -206,7 +209,7 @@ def solve(
     _check_setting("warm_floor", warm_floor, 0.0, 0.5, hi_open=True)
     _check_setting("infeas_tol", infeas_tol, 0.0, float("inf"), hi_open=True)
     _check_setting("soft_tol", soft_tol, 0.0, float("inf"), hi_open=True)
-    cfg = _Config(int(max_iter), float(tol), float(tau), products=products)
+    cfg = _Config(int(max_iter), float(tol), float(tau), products=products, chunk=batch_chunk)
 
     fl = lambda a: jnp.asarray(a, dtype)
     probf = jax.tree_util.tree_map(fl, prob)
@@ -250,6 +253,8 @@ def solve(
         # the differentiable identity at the solution: the implicit VJP there
         it = _at_solution(cfg, probs, lax.stop_gradient(it))
     else:
+        # custom_vmap (the batch-last kernels, the chunked loop) has no reverse mode
+        cfg = cfg._replace(products="fused" if products == "last" else products, chunk=None)
         it, k, conv, brk = _run_scan(probs, cfg, it0, ok)
         ite, ke, conve, brke, fac = _escalate(probs_ng, cfg, lax.stop_gradient(it), k, conv, brk, ok, thr, warm_floor)
         esc = fac > 1
@@ -277,7 +282,7 @@ def solve(
         | i32(infeas, Status.PRIMAL_INFEASIBLE)
         | i32(softened, Status.TERMINAL_SOFTENED)
         | i32(conv & ~infeas & (fac > 1), Status.PENALTY_SATURATED)
-        | i32(_nonconvex(probs_ng), Status.NONCONVEX)
+        | i32(_nonconvex(probs_ng, cfg.products), Status.NONCONVEX)
         | i32(brk, Status.BREAKDOWN)
         | i32(~warm_ok, Status.WARM_START_REJECTED)
     )

@@ -12,9 +12,8 @@ from functools import partial
 import jax
 import jax.numpy as jnp
 
-from jaxguide.qp.ipm import _cap_D, _cap_scale, _CTz, _qtilde, _residuals, _row_D, _stage_Cx
+from jaxguide.qp.ipm import _cap_D, _cap_scale, _CTz, _kernels, _qtilde, _residuals, _row_D, _stage_Cx
 from jaxguide.qp.problem import _full_precision
-from jaxguide.qp.riccati import _factor, _lq_solve, _ops
 
 
 def kkt_residual(prob, it):
@@ -50,8 +49,8 @@ def _at_solution_bwd(cfg, resid, bar):
     # consistent O(1/D_MAX) perturbation of the active constraints (tested against FD).
     dmax = cfg.dmax_bwd if cfg.dmax_bwd is not None else (1e8 if it.x.dtype == jnp.float64 else 1e3)
     it = _cap_D(it, dmax * _cap_scale(prob))
-    ops = _ops(cfg.products)
-    fac = _factor(_qtilde(prob, _row_D(it.rs, ms), _row_D(it.rT, mT)), prob.S, prob.R, prob.A, prob.B, ops)
+    factor, lq_solve = _kernels(cfg.products)
+    fac = factor(_qtilde(prob, _row_D(it.rs, ms), _row_D(it.rT, mT)), prob.S, prob.R, prob.A, prob.B)
 
     def row_e(rw, brw, mask):
         # transposed row elimination with b = -bar (b_s, b_v are 0: s and v are internal)
@@ -63,7 +62,7 @@ def _at_solution_bwd(cfg, resid, bar):
     eT = row_e(it.rT, bar.rT, mT)
     gx = bar.x + _CTz(prob.C, es)
     gx = gx.at[-1].add(prob.CT.T @ eT)
-    lx, lu, ly = _lq_solve(fac, prob.A, prob.B, gx, bar.u, bar.y, ops)
+    lx, lu, ly = lq_solve(fac, prob.A, prob.B, gx, bar.u, bar.y)
     Cls, ClT = _stage_Cx(prob, lx)
 
     def row_l(rw, brw, mask, Cl):

@@ -8,6 +8,7 @@ The method and its numerics are described in the :mod:`jaxguide.qp` docstring.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from functools import partial
 from typing import Any, NamedTuple
 
@@ -15,7 +16,8 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from jaxguide.qp.riccati import _factor, _lq_solve_refined, _mtv, _mv, _ops
+from jaxguide.qp import batched
+from jaxguide.qp.riccati import _factor, _lq_solve, _lq_solve_refined, _mtv, _mv, _ops
 
 
 class _Rows(NamedTuple):
@@ -124,7 +126,16 @@ def _qtilde(prob, Ds, DT):
     return Qt.at[-1].add(jnp.einsum("mi,m,mk->ik", prob.CT, DT, prob.CT))
 
 
-def _direction(prob, fac, Qt, n_refine, ops, it, res, comp_s, comp_T):
+def _kernels(products):
+    """(factor(Qt, S, R, A, B), lq_solve(fac, A, B, gx, gu, f)) for a ``products`` setting: "last" is
+    the batch-last pair of :mod:`jaxguide.qp.batched` (per-instance "fused" unless vmapped)."""
+    if products == "last":
+        return batched.factor, batched.lq_solve
+    ops = _ops(products)
+    return partial(_factor, ops=ops), partial(_lq_solve, ops=ops)
+
+
+def _direction(prob, fac, Qt, n_refine, products, it, res, comp_s, comp_T):
     """Newton direction for complementarity targets ``comp = (rsz, rtv)`` per block."""
     rx, ru, f, (rts, rps), (rtT, rpT) = res
     ms, mT = prob.row_mask, prob.maskT
@@ -132,7 +143,8 @@ def _direction(prob, fac, Qt, n_refine, ops, it, res, comp_s, comp_T):
     eT, gT = _row_e(it.rT, mT, rtT, rpT, *comp_T)
     gx = rx + _CTz(prob.C, es)
     gx = gx.at[-1].add(prob.CT.T @ eT)
-    dx, du, dy = _lq_solve_refined(fac, Qt, prob.S, prob.R, prob.A, prob.B, gx, ru, f, n_refine, ops)
+    solve = _kernels(products)[1]
+    dx, du, dy = _lq_solve_refined(fac, Qt, prob.S, prob.R, prob.A, prob.B, gx, ru, f, n_refine, solve=solve)
     Cdxs, CdxT = _stage_Cx(prob, dx)
     ds_ = _row_back(it.rs, ms, Cdxs, es, gs, rps, comp_s[1])
     dT_ = _row_back(it.rT, mT, CdxT, eT, gT, rpT, comp_T[1])
@@ -162,7 +174,8 @@ class _Config(NamedTuple):
     tau: float
     dmax: float | None = None  # cap of D in the iterations, relative to 1 + max|q, r, w|
     dmax_bwd: float | None = None  # cap of D in the adjoint
-    products: str = "fused"  # see _Ops
+    products: str = "fused"  # see _Ops; "last": jaxguide.qp.batched
+    chunk: int | None = None  # under vmap, the iterations run in chunks of this many members (see _run_while)
 
 
 #: iterative-refinement steps per corrector solve (both precisions): with D capped at ``_dmax`` the
@@ -275,8 +288,8 @@ def _ipm_step(prob, cfg, it, res):
     else:  # float32: the former cap (the row cap solved 85 instead of 93 of 94 MPC instances there)
         itc = _cap_D(it, _dmax(it.x.dtype, cfg.dmax) * _cap_scale(prob))
     Qt = _qtilde(prob, _row_D(itc.rs, ms), _row_D(itc.rT, mT))
-    ops = _ops(cfg.products)
-    fac = _factor(Qt, prob.S, prob.R, prob.A, prob.B, ops)
+    ops = cfg.products
+    fac = _kernels(ops)[0](Qt, prob.S, prob.R, prob.A, prob.B)
     # predictor (affine scaling)
     comp_s, comp_T = (it.rs.s * it.rs.z, it.rs.t * it.rs.v), (it.rT.s * it.rT.z, it.rT.t * it.rT.v)
     # the predictor only sets the centring and the second-order term: no refinement needed there
@@ -313,11 +326,52 @@ def _body(prob, cfg, st):
     return jax.tree_util.tree_map(lambda a, b: jnp.where(finite, a, b), new, stop)
 
 
-def _run_while(prob, cfg, it0, ok):
+def _run_while1(prob, cfg, it0, ok):
     st = lax.while_loop(
         lambda st: (~st.done) & (st.k < cfg.max_iter), partial(_body, prob, cfg), _init_state(prob, cfg, it0, ok)
     )
     return st.it, st.k, st.conv, st.brk
+
+
+def _run_while(prob, cfg, it0, ok):
+    """The iterations (``lax.while_loop``) from ``it0``; returns (it, k, conv, brk).
+
+    Under ``vmap`` a ``while_loop`` runs every member until the slowest one has converged.  With
+    ``cfg.chunk`` set, the vmapped loop instead runs over consecutive chunks of ``chunk`` members
+    (``lax.map``; the batch is padded with done members to a multiple), each chunk stopping at its
+    own slowest member: a few slow members cost their chunks' time, not the batch's.  Each member's
+    iterations are the same as unbatched (converged members are frozen either way).
+    """
+    if cfg.chunk is None:
+        return _run_while1(prob, cfg, it0, ok)
+    return _chunked_while(cfg)(prob, it0, ok)
+
+
+@functools.cache
+def _chunked_while(cfg):
+    @jax.custom_batching.custom_vmap
+    def run(prob, it0, ok):
+        return _run_while1(prob, cfg, it0, ok)
+
+    @run.def_vmap
+    def rule(axis_size, in_batched, prob, it0, ok):
+        leaves, tree = jax.tree_util.tree_flatten((prob, it0, ok))
+        leaves = batched._batch_first(axis_size, in_batched, leaves)
+        c = min(cfg.chunk, axis_size)
+        n = -(-axis_size // c)
+        pad = n * c - axis_size
+        prob, it0, ok = jax.tree_util.tree_unflatten(tree, leaves)
+        if pad:
+            rep = lambda a: jnp.concatenate([a, jnp.repeat(a[:1], pad, 0)], 0)
+            prob, it0 = jax.tree_util.tree_map(rep, (prob, it0))
+            ok = jnp.concatenate([ok, jnp.zeros((pad,), bool)], 0)  # padding: done at the start
+        split = lambda a: a.reshape(n, c, *a.shape[1:])
+        xs = jax.tree_util.tree_map(split, (prob, it0, ok))
+        out = lax.map(lambda a: jax.vmap(partial(_run_while1, cfg=cfg))(a[0], it0=a[1], ok=a[2]), xs)
+        out = jax.tree_util.tree_map(lambda a: a.reshape(n * c, *a.shape[2:])[:axis_size], out)
+        return out, jax.tree_util.tree_map(lambda _: True, out)
+
+    return run
 
 
 def _run_scan(prob, cfg, it0, ok):
@@ -439,11 +493,11 @@ def _escalate(prob, cfg, it, k, conv, brk, ok, thr, warm_floor):
     return pick(ite, it), ke, jnp.where(use, conve, conv), jnp.where(use, brke, brk), jnp.where(use, fac, one)
 
 
-def _nonconvex(prob):
+def _nonconvex(prob, products="fused"):
     """True when some G_j = R_j + B_j' P_{j+1} B_j of the barrier-free Riccati recursion on (Q, S,
     R, A, B) is not positive definite: the reduced Hessian (on the dynamics' null space) is not PD,
     so the QP is not strictly convex in u (an indefinite Q with PD G_j is fine)."""
-    fac = _factor(prob.Q, prob.S, prob.R, prob.A, prob.B)
+    fac = _kernels(products)[0](prob.Q, prob.S, prob.R, prob.A, prob.B)
     return jnp.min(fac.piv, initial=jnp.inf) <= 10 * jnp.finfo(prob.Q.dtype).eps
 
 

@@ -37,18 +37,31 @@ def _spd_inverse(G):
 def _spd_inverse_piv(G):
     """:func:`_spd_inverse` and the smallest relative pivot ``acc_i / |G_ii|`` of its Cholesky
     (``[...]``; <= 0 where a pivot was clamped at finfo.tiny: G is not positive definite)."""
-    n = G.shape[-1]
+    Lim, piv = _chol_inv_factor(lambda i, j: G[..., i, j], G.shape[-1], G.dtype, -1)
+    return jnp.einsum("...ki,...kj->...ij", Lim, Lim), piv
+
+
+def _spd_inverse_piv_last(G):
+    """:func:`_spd_inverse_piv` on ``[n, n, batch]`` (the batch axis last)."""
+    Lim, piv = _chol_inv_factor(lambda i, j: G[i, j], G.shape[0], G.dtype, 0)
+    return jnp.sum(Lim[:, :, None] * Lim[:, None, :], axis=0), piv
+
+
+def _chol_inv_factor(g, n, dtype, axis):
+    """``L^-1`` of the Cholesky factor of the SPD matrices whose entries ``g(i, j)`` are arrays of the
+    batch shape, stacked into ``[..., n, n]`` (axis -1) or ``[n, n, ...]`` (axis 0), and the pivot."""
     L = [[None] * n for _ in range(n)]
     piv = None
+    tiny = jnp.finfo(dtype).tiny
     for i in range(n):
         for j in range(i + 1):
-            acc = G[..., i, j]
+            acc = g(i, j)
             for k in range(j):
                 acc = acc - L[i][k] * L[j][k]
             if i == j:
-                rel = jnp.where(acc > jnp.finfo(G.dtype).tiny, acc / jnp.maximum(jnp.abs(G[..., i, i]), acc), -1.0)
+                rel = jnp.where(acc > tiny, acc / jnp.maximum(jnp.abs(g(i, i)), acc), -1.0)
                 piv = rel if piv is None else jnp.minimum(piv, rel)
-                L[i][i] = jnp.sqrt(jnp.maximum(acc, jnp.finfo(G.dtype).tiny))
+                L[i][i] = jnp.sqrt(jnp.maximum(acc, tiny))
             else:
                 L[i][j] = acc / L[j][j]
     # inverse of L (lower triangular), then G^-1 = L^-T L^-1
@@ -60,9 +73,9 @@ def _spd_inverse_piv(G):
             for k in range(j, i):
                 acc = acc + L[i][k] * Li[k][j]
             Li[i][j] = -acc * Li[i][i]
-    zero = jnp.zeros_like(G[..., 0, 0])
-    Lim = jnp.stack([jnp.stack([Li[i][j] if j <= i else zero for j in range(n)], -1) for i in range(n)], -2)
-    return jnp.einsum("...ki,...kj->...ij", Lim, Lim), piv
+    zero = jnp.zeros_like(g(0, 0))
+    rows = [jnp.stack([Li[i][j] if j <= i else zero for j in range(n)], axis) for i in range(n)]
+    return jnp.stack(rows, axis - 1 if axis < 0 else 0), piv
 
 
 # --------------------------------------------------------------------------------------------
@@ -175,12 +188,15 @@ def _lq_residual(Qt, S, R, A, B, gx, gu, f, dx, du, dy):
     return rx, ru, rf
 
 
-def _lq_solve_refined(fac, Qt, S, R, A, B, gx, gu, f, n_refine, ops=_FUSED):
+def _lq_solve_refined(fac, Qt, S, R, A, B, gx, gu, f, n_refine, ops=_FUSED, solve=None):
     """:func:`_lq_solve` plus ``n_refine`` steps of iterative refinement with the same factorization
-    (see ``jaxguide.qp.ipm._N_REFINE``)."""
-    dx, du, dy = _lq_solve(fac, A, B, gx, gu, f, ops)
+    (see ``jaxguide.qp.ipm._N_REFINE``); ``solve(fac, A, B, gx, gu, f)`` replaces :func:`_lq_solve`
+    (e.g. the batch-last kernel of :mod:`jaxguide.qp.batched`)."""
+    if solve is None:
+        solve = lambda fac, A, B, gx, gu, f: _lq_solve(fac, A, B, gx, gu, f, ops)
+    dx, du, dy = solve(fac, A, B, gx, gu, f)
     for _ in range(n_refine):
         rx, ru, rf = _lq_residual(Qt, S, R, A, B, gx, gu, f, dx, du, dy)
-        cx, cu, cy = _lq_solve(fac, A, B, rx, ru, rf, ops)
+        cx, cu, cy = solve(fac, A, B, rx, ru, rf)
         dx, du, dy = dx + cx, du + cu, dy + cy
     return dx, du, dy

@@ -1,0 +1,139 @@
+r"""Batch-last Riccati kernels, used automatically when :func:`jaxguide.qp.solve` is vmapped.
+
+Under ``vmap`` the recursions of :mod:`jaxguide.qp.riccati` become, per stage, batched products of
+14 x 14 matrices: each a library call on a tiny GEMM.  Here the batch axis is the last one
+(``[..., n, n, batch]``) and every product is a broadcast multiply-sum over the matrix indices,
+which XLA fuses into loops that vectorize over the batch (SIMD lanes on a CPU, threads on a GPU).
+
+:func:`factor` and :func:`lq_solve` are ``jax.custom_batching.custom_vmap`` functions: called on one
+instance they are exactly :func:`~jaxguide.qp.riccati._factor` / :func:`~jaxguide.qp.riccati._lq_solve`
+(the "fused" products); under ``vmap`` their rule moves the batch axis last, runs the batch-last
+recursions and moves it back.  Both compute the same operations in the same order as the
+per-instance recursions (rounding aside).  ``custom_vmap`` supports forward mode only, so the
+interior-point iterations (never differentiated with ``adjoint="implicit"``) and the implicit
+adjoint's solve use them, and ``adjoint="unrolled"`` keeps the per-instance kernels.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+from jaxguide.qp.riccati import _FUSED, _Factor, _spd_inverse_piv_last
+from jaxguide.qp.riccati import _factor as _factor1
+from jaxguide.qp.riccati import _lq_solve as _lq_solve1
+
+# products with the batch axis last: a [n, k, b], b [k, m, b], v [k, b]
+
+
+def _mm(a, b):
+    return jnp.einsum("ikb,kjb->ijb", a, b)
+
+
+def _mtm(a, b):
+    return jnp.einsum("kib,kjb->ijb", a, b)
+
+
+def _mv(a, v):
+    return jnp.einsum("ikb,kb->ib", a, v)
+
+
+def _mtv(a, v):
+    return jnp.einsum("kib,kb->ib", a, v)
+
+
+def _T(a):
+    return jnp.swapaxes(a, 0, 1)
+
+
+def _factor_last(Qt, S, R, A, B):
+    """:func:`jaxguide.qp.riccati._factor` on batch-last arrays (``Qt [N+1, nx, nx, b]`` ...)."""
+
+    def step(P, inp):
+        Qj, Sj, Rj, Aj, Bj = inp
+        PA = _mm(P, Aj)
+        PB = _mm(P, Bj)
+        Guu = Rj + _mtm(Bj, PB)
+        Gux = _T(Sj) + _mtm(Bj, PA)
+        Ginv, piv = _spd_inverse_piv_last(0.5 * (Guu + _T(Guu)))
+        K = -_mm(Ginv, Gux)
+        Acl = Aj + _mm(Bj, K)
+        SK = _mm(Sj, K)
+        Pn = Qj + SK + _T(SK) + _mtm(K, _mm(Rj, K)) + _mtm(Acl, _mm(P, Acl))
+        Pn = 0.5 * (Pn + _T(Pn))
+        return Pn, (Pn, K, Ginv, piv)
+
+    PN = Qt[-1]
+    _, (P, K, Ginv, piv) = lax.scan(step, PN, (Qt[:-1], S, R, A, B), reverse=True)
+    return _Factor(jnp.concatenate([P, PN[None]], 0), K, Ginv, piv)
+
+
+def _lq_solve_last(fac, A, B, gx, gu, f):
+    """:func:`jaxguide.qp.riccati._lq_solve` on batch-last arrays."""
+
+    def bwd(p, inp):
+        Pn, Aj, Bj, Kj, Gj, gxj, guj, fn = inp
+        b = _mv(Pn, fn) + p
+        hu = guj + _mtv(Bj, b)
+        k = -_mv(Gj, hu)
+        pj = gxj + _mtv(Aj, b) + _mtv(Kj, hu)
+        return pj, (pj, k)
+
+    pN = gx[-1]
+    _, (p, k) = lax.scan(bwd, pN, (fac.P[1:], A, B, fac.K, fac.Ginv, gx[:-1], gu, f[1:]), reverse=True)
+    p = jnp.concatenate([p, pN[None]], 0)
+
+    def fwd(dx, inp):
+        Kj, kj, Aj, Bj, fn = inp
+        du = _mv(Kj, dx) + kj
+        return _mv(Aj, dx) + _mv(Bj, du) + fn, (dx, du)
+
+    dxN, (dx, du) = lax.scan(fwd, f[0], (fac.K, k, A, B, f[1:]))
+    dx = jnp.concatenate([dx, dxN[None]], 0)
+    dy = jnp.einsum("jikb,jkb->jib", fac.P, dx) + p
+    return dx, du, dy
+
+
+def _batch_first(axis_size, in_batched, args):
+    """The args with a leading batch axis (broadcast where unbatched)."""
+    return [
+        a if b else jnp.broadcast_to(a, (axis_size, *jnp.shape(a)))
+        for a, b in zip(args, jax.tree_util.tree_leaves(in_batched), strict=True)
+    ]
+
+
+def _last(a):
+    return jnp.moveaxis(a, 0, -1)
+
+
+def _first(a):
+    return jnp.moveaxis(a, -1, 0)
+
+
+@jax.custom_batching.custom_vmap
+def factor(Qt, S, R, A, B):
+    """:func:`jaxguide.qp.riccati._factor` ("fused" products); batch-last under ``vmap``."""
+    return _factor1(Qt, S, R, A, B, _FUSED)
+
+
+@factor.def_vmap
+def _factor_rule(axis_size, in_batched, Qt, S, R, A, B):
+    args = [_last(a) for a in _batch_first(axis_size, in_batched, [Qt, S, R, A, B])]
+    out = jax.tree_util.tree_map(_first, _factor_last(*args))
+    return out, jax.tree_util.tree_map(lambda _: True, out)
+
+
+@jax.custom_batching.custom_vmap
+def lq_solve(fac, A, B, gx, gu, f):
+    """:func:`jaxguide.qp.riccati._lq_solve` ("fused" products); batch-last under ``vmap``."""
+    return _lq_solve1(fac, A, B, gx, gu, f, _FUSED)
+
+
+@lq_solve.def_vmap
+def _lq_solve_rule(axis_size, in_batched, fac, A, B, gx, gu, f):
+    leaves, tree = jax.tree_util.tree_flatten((fac, A, B, gx, gu, f))
+    leaves = [_last(a) for a in _batch_first(axis_size, in_batched, leaves)]
+    fac, A, B, gx, gu, f = jax.tree_util.tree_unflatten(tree, leaves)
+    out = tuple(_first(a) for a in _lq_solve_last(fac, A, B, gx, gu, f))
+    return out, (True, True, True)
