@@ -5,13 +5,20 @@ window with a box polytope, at random measured states near hover (random positio
 velocities) and random horizon positions i.  Times the vmapped ``jaxguide.qp.solve`` after warm-up and
 prints one JSON line per (dtype, batch).  Without a GPU it prints a skip line and exits 0.
 
-    python benchmarks/gpu_mpc_qp.py [--quick]
+    python benchmarks/gpu_mpc_qp.py [--quick] [--batches 1024 16384] [--variants '{"products": "dot"}' ...]
+        [--label NAME] [--out FILE]
+
+``--variants``: the keyword arguments of ``qp.solve`` to time, one JSON object each (default: the
+"fused" and "dot" products; "last" is the batch-last kernel, ``batch_chunk`` the chunked loop);
+``--label`` names the code under test in every line (a baseline checkout run with the same script);
+``--out`` appends the lines to a file as well.  Every line carries the host's load average.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 
 import jax
@@ -56,6 +63,11 @@ def instances(P, B, dtype, seed=0):
 def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--batches", type=int, nargs="+", default=None)
+    ap.add_argument("--variants", nargs="+", default=['{"products": "fused"}', '{"products": "dot"}'])
+    ap.add_argument("--dtypes", nargs="+", default=["float32", "float64"], choices=["float32", "float64"])
+    ap.add_argument("--label", default="")
+    ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     dev = jax.devices()[0]
     if dev.platform != "gpu":
@@ -65,34 +77,43 @@ def main(argv=None):
     from jaxguide import TACTICAL, qp
     from jaxguide.status import ok
 
-    batches = [1024] if args.quick else [1, 1024, 4096, 16384]
-    for dtype, tol in ((jnp.float32, 1e-4), (jnp.float64, 1e-8)):
-        for B, products in ((b, pr) for b in batches for pr in ("fused", "dot")):
+    batches = args.batches or ([1024] if args.quick else [1, 1024, 4096, 16384])
+    variants = [json.loads(v) for v in args.variants]
+    tols = {"float32": (jnp.float32, 1e-4), "float64": (jnp.float64, 1e-8)}
+    for dtype, tol in (tols[d] for d in args.dtypes):
+        for B in batches:
             probs = instances(TACTICAL, B, dtype)
-            solve = jax.jit(jax.vmap(lambda p, tol=tol, pr=products: qp.solve(p, max_iter=40, tol=tol, products=pr)))
-            t0 = time.perf_counter()
-            sol = solve(probs)
-            jax.block_until_ready(sol.x)
-            compile_s = time.perf_counter() - t0
-            times = []
-            for _ in range(3 if args.quick else 5):
+            for kw in variants:
+                solve = jax.jit(jax.vmap(lambda p, tol=tol, kw=kw: qp.solve(p, max_iter=40, tol=tol, **kw)))
                 t0 = time.perf_counter()
                 sol = solve(probs)
                 jax.block_until_ready(sol.x)
-                times.append(time.perf_counter() - t0)
-            med = float(np.median(times))
-            st = np.asarray(sol.status)
-            print(json.dumps({
-                "bench": "gpu_mpc_qp", "case": {"N": TACTICAL.guidance.horizon, "batch": B,
-                                                "dtype": jnp.dtype(dtype).name, "tol": tol, "products": products},
-                "batch_ms": med * 1e3, "us_per_solve": med / B * 1e6, "solves_per_s": B / med,
-                "iterations_max": int(np.max(np.asarray(sol.iterations))),
-                "iterations_median": float(np.median(np.asarray(sol.iterations))),
-                "solved_fraction": float(np.mean((st & 1) != 0)),  # the SOLVED bit (kept for old results)
-                "ok_fraction": float(np.mean(np.asarray(ok(st)))),  # jaxguide.status.ok: the usable share
-                "finite": bool(np.all(np.isfinite(np.asarray(sol.x)))), "compile_s": compile_s,
-                "machine": f"{dev.device_kind}, jax {jax.__version__}",
-            }), flush=True)
+                compile_s = time.perf_counter() - t0
+                times = []
+                for _ in range(3 if args.quick else 5):
+                    t0 = time.perf_counter()
+                    sol = solve(probs)
+                    jax.block_until_ready(sol.x)
+                    times.append(time.perf_counter() - t0)
+                med = float(np.median(times))
+                st = np.asarray(sol.status)
+                its = np.asarray(sol.iterations)
+                line = json.dumps({
+                    "bench": "gpu_mpc_qp", "code": args.label,
+                    "case": {"N": TACTICAL.guidance.horizon, "batch": B, "dtype": jnp.dtype(dtype).name, "tol": tol,
+                             **kw},
+                    "batch_ms": med * 1e3, "us_per_solve": med / B * 1e6, "solves_per_s": B / med,
+                    "iterations_max": int(its.max()), "iterations_mean": float(its.mean()),
+                    "iterations_median": float(np.median(its)),
+                    "solved_fraction": float(np.mean((st & 1) != 0)),  # the SOLVED bit (kept for old results)
+                    "ok_fraction": float(np.mean(np.asarray(ok(st)))),  # jaxguide.status.ok: the usable share
+                    "finite": bool(np.all(np.isfinite(np.asarray(sol.x)))), "compile_s": compile_s,
+                    "machine": f"{dev.device_kind}, jax {jax.__version__}, host load avg {os.getloadavg()[0]:.1f}",
+                })  # fmt: skip
+                print(line, flush=True)
+                if args.out:
+                    with open(args.out, "a") as fh:
+                        fh.write(line + "\n")
     return 0
 
 

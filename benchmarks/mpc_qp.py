@@ -173,6 +173,7 @@ PEERS = {
     "proxsuite_dense": None,
     "proxsuite_sparse": None,
     "osqp": dict(solver="osqp", eps_abs=1e-8, eps_rel=0.0, polish=True, max_iter=200_000),
+    "osqp_default": dict(solver="osqp"),  # OSQP's own defaults (eps 1e-3): fast, inaccurate
     "piqp": dict(solver="piqp", eps_abs=1e-8, eps_rel=0.0),
     "clarabel": dict(solver="clarabel", tol_gap_abs=1e-8, tol_gap_rel=1e-8, tol_feas=1e-8),
 }
@@ -261,13 +262,15 @@ def bench(args):
             OUT.write_text("")
         WRITE[0] = True
     rng = np.random.default_rng(0)
-    Ns = [20] if args.quick else [20, 40, 80]
-    batches = [64] if args.quick else [64, 1024]
+    Ns = [20] if args.quick else args.Ns
+    batches = [64] if args.quick else args.batches
+    variants = [json.loads(v) for v in args.variants]
     dtypes = [jnp.float64] if args.quick else [{"float64": jnp.float64, "float32": jnp.float32}[d] for d in args.dtypes]
     n_inst = 4 if args.quick else args.instances
-    peers = ["proxsuite_dense", "osqp", "piqp"] if args.quick else list(PEERS)
+    peers = ["proxsuite_dense", "osqp", "piqp"] if args.quick else (args.peers or list(PEERS))
     single_ms = {}
     osqp_ms = {}
+    piqp_ms = {}
     for N in Ns:
         insts = [instance(rng, N) for _ in range(n_inst)]
         forms = [qpsolvers_form(p) for p in insts]
@@ -290,6 +293,7 @@ def bench(args):
         ref = peer_x[ref_name]  # all instances; proxsuite agreement reported on its subset
         prox = peer_x.get("proxsuite_dense", [])
         osqp_ms[N] = peer_ms.get("osqp")
+        piqp_ms[N] = peer_ms.get("piqp")
         peer_diff = {
             k: float(max(np.abs(x[: F["nz"]] - r[: F["nz"]]).max() for x, r, F in zip(v, prox, forms, strict=False)))
             for k, v in peer_x.items()
@@ -320,26 +324,29 @@ def bench(args):
                  max_abs_diff_vs_proxsuite=dprox if prox else None, n_proxsuite=len(prox),
                  peer_diff_vs_proxsuite=peer_diff,
                  passes=float(np.mean(its)), us_per_pass=1e3 * ours / float(np.mean(its)))  # fmt: skip
-            for nb in batches:
-                ps = [insts[k % n_inst] if k < n_inst else instance(rng, N) for k in range(nb)]
-                fb = jax.jit(jax.vmap(lambda p, tol=tol: qp.solve(p, tol=tol, products="dot")))
+            batch_ps = {}
+            for nb, kw in ((nb, kw) for nb in batches for kw in variants):
+                if nb not in batch_ps:  # the same QPs for every variant
+                    batch_ps[nb] = [insts[k % n_inst] if k < n_inst else instance(rng, N) for k in range(nb)]
+                ps = batch_ps[nb]
+                fb = jax.jit(jax.vmap(lambda p, tol=tol, kw=kw: qp.solve(p, tol=tol, **kw)))
                 P = to_problem(ps, dtype)
                 t0 = time.perf_counter()
                 jax.block_until_ready(fb(P))
                 compile_s = time.perf_counter() - t0
-                t, sol = timeit(fb, P, reps=3 if nb <= 64 else 1)
+                t, sol = timeit(fb, P, reps=3 if nb <= 64 else args.reps_1024)
                 per = 1e3 * t / nb
                 diff = max(float(np.abs(primal(sol, i) - ref[i][: forms[i]["nz"]]).max()) for i in range(n_inst))
                 passes = int(np.max(np.asarray(sol.iterations)))
                 emit(rows, bench="mpc_qp", case=dict(mode="batch", N=N, batch=nb, dtype=dname, m=M, mT=MT, tol=tol,
-                                                     products="dot"),
+                                                     **kw),
                      ours_ms=per, compile_s=compile_s, peers_ms=peer_ms,
                      ratio={k: v / per for k, v in peer_ms.items()}, max_abs_diff=diff, passes=passes,
                      passes_mean=float(np.mean(np.asarray(sol.iterations))), us_per_pass=1e3 * per / passes,
                      solved=float(np.mean(np.asarray(sol.status) & 1)),  # the SOLVED bit (kept for old results)
                      ok_fraction=float(np.mean(np.asarray(ok(sol.status)))))  # fmt: skip
                 if nb == 1024:
-                    single_ms[(N, dname, "b1024")] = per
+                    single_ms[(N, dname, "b1024")] = min(per, single_ms.get((N, dname, "b1024"), per))
     if jax.devices()[0].platform == "gpu":
         for N in Ns:
             for dtype in dtypes:
@@ -362,18 +369,20 @@ def bench(args):
                              solved=float(np.mean(np.asarray(sol.status) & 1)),  # the SOLVED bit (kept for old results)
                              ok_fraction=float(np.mean(np.asarray(ok(sol.status)))))  # fmt: skip
     if not args.quick and jnp.float64 in dtypes:
+        # issue 19's acceptance, against PIQP one problem at a time in the same run
         tg = {}
         s40 = single_ms.get((40, "float64"))
-        tg["single_N40_le_1ms"] = dict(value_ms=s40, met=bool(s40 is not None and s40 <= 1.0))
-        b = single_ms.get((40, "float64", "b1024"))
-        if b is not None and osqp_ms.get(40):
-            tg["batch1024_ge_20x_osqp"] = dict(ratio=osqp_ms[40] / b, met=bool(osqp_ms[40] / b >= 20))
-        b32 = single_ms.get((40, "float32", "b1024"))
-        if b32 is not None and osqp_ms.get(40):
-            tg["batch1024_f32_ge_20x_osqp"] = dict(ratio=osqp_ms[40] / b32, met=bool(osqp_ms[40] / b32 >= 20))
+        pq = piqp_ms.get(40)
+        if s40 is not None and pq:
+            tg["single_N40_le_piqp"] = dict(value_ms=s40, piqp_ms=pq, met=bool(s40 <= pq))
+        for dname, k in (("float64", 5), ("float32", 8)):
+            b = single_ms.get((40, dname, "b1024"))
+            if b is not None and pq:
+                name = f"batch1024_{dname}_le_piqp_over_{k}"
+                tg[name] = dict(value_ms=b, piqp_ms=pq, ratio=pq / b, met=bool(b <= pq / k))
         if (80, "float64") in single_ms and s40:
             r = single_ms[(80, "float64")] / s40
-            tg["N80_over_N40_le_2.3"] = dict(ratio=r, met=bool(r <= 2.3))
+            tg["N80_over_N40_le_2.2"] = dict(ratio=r, met=bool(r <= 2.2))
         emit(rows, bench="mpc_qp", case=dict(mode="targets"), targets=tg)
     return rows
 
@@ -384,6 +393,14 @@ def main():
     ap.add_argument("--instances", type=int, default=10, help="instances per N for the single-solve and peer cases")
     ap.add_argument("--dtypes", nargs="+", default=["float64", "float32"], choices=["float64", "float32"])
     ap.add_argument("--append", action="store_true", help="append to the results file instead of replacing it")
+    ap.add_argument("--Ns", type=int, nargs="+", default=[20, 40, 80], help="horizons")
+    ap.add_argument("--batches", type=int, nargs="+", default=[64, 1024], help="vmapped batch sizes")
+    ap.add_argument("--peers", nargs="+", default=None, choices=list(PEERS), help="peers (default: all)")
+    ap.add_argument("--reps-1024", type=int, default=3, help="timed repetitions of the batch-1024 cases")
+    ap.add_argument(
+        "--variants", nargs="+", default=['{"products": "dot"}', '{"products": "dot", "batch_chunk": 64}'],
+        help="qp.solve keyword arguments of the batch cases, one JSON object each (the first: the former setting)",
+    )
     bench(ap.parse_args())
 
 

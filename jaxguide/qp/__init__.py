@@ -121,6 +121,7 @@ def solve(
     tau: float = 0.995,
     products: str = "fused",
     batch_chunk: int | None = None,
+    batch_compact: bool = False,
 ) -> QPSolution:
     """Solve the LQ-MPC QP of the module docstring by a Riccati-based interior-point method.
 
@@ -154,9 +155,23 @@ def solve(
             ``[floor w, (1 - floor) w]``); in (0, 0.5).
         tau: fraction-to-the-boundary factor of the step length, in (0, 1).
         products: how the Riccati recursions multiply their small matrices: "fused" (broadcast
-            multiply-sums that XLA fuses; the fastest single solve on CPU, ~1.5x at N = 40) or
-            "dot" (matrix products; ~1.3x faster than "fused" under ``vmap`` on CPU, where they
-            become batched GEMMs).  Same results to rounding.
+            multiply-sums that XLA fuses; the fastest single solve on CPU, ~1.5x at N = 40), "dot"
+            (matrix products; faster than "fused" under ``vmap`` on CPU, where they become batched
+            GEMMs), "auto" ("fused" for one instance, "dot" when vmapped, through
+            ``jax.custom_batching.custom_vmap``) or "last" ("fused" for one instance; vmapped, the
+            batch axis moved last and every product vectorized over it: :mod:`jaxguide.qp.batched`).
+            Same results to rounding.  ``adjoint="unrolled"`` runs "auto" and "last" as "fused".
+        batch_chunk: None, or under ``vmap`` run the iterations over consecutive chunks of this many
+            members (static), each chunk stopping when its own slowest member has converged (a
+            ``while_loop`` under ``vmap`` otherwise runs the whole batch until its slowest member
+            is done).  Each member's iterations, status and answer are the same bit for bit.  No
+            effect on one instance.
+        batch_compact: under ``vmap``, run the whole batch until at most 1/8 of it is unconverged,
+            then gather those members into a bucket of 1/8 the size (static) and go on there, down
+            to buckets of 8 (static bool; overrides ``batch_chunk``).  The iterations, status and
+            answer of each member are the same bit for bit; the batch costs about the sum over the
+            buckets of (bucket size x its iterations) instead of (batch size x the slowest
+            member's iterations).  No effect on one instance.
 
     Returns:
         :class:`QPSolution`.  Test it with ``jaxguide.status.ok(sol.status)`` (SOLVED and no
@@ -164,7 +179,7 @@ def solve(
 
     Raises:
         ValueError: bad shapes or dtypes, nu = 0, or a concrete setting out of range (tol, tau,
-        warm_floor, infeas_tol, soft_tol, max_iter, adjoint, products).  Bad *data* (NaN/inf,
+        warm_floor, infeas_tol, soft_tol, max_iter, adjoint, products, batch_chunk).  Bad *data* (NaN/inf,
         w <= 0 on an unmasked row) never raises: it is a status bit, so one bad member of a batch
         leaves the others untouched.
 
@@ -189,8 +204,8 @@ def solve(
     """
     if adjoint not in ("implicit", "unrolled"):
         raise ValueError(f"adjoint must be 'implicit' or 'unrolled', got {adjoint!r}")
-    if products not in ("fused", "dot", "last"):
-        raise ValueError(f"products must be 'fused', 'dot' or 'last', got {products!r}")
+    if products not in ("auto", "fused", "dot", "last"):
+        raise ValueError(f"products must be 'auto', 'fused', 'dot' or 'last', got {products!r}")
     if batch_chunk is not None and (not isinstance(batch_chunk, int) or batch_chunk < 1):
         raise ValueError(f"batch_chunk must be None or an integer >= 1, got {batch_chunk!r}")
     if int(max_iter) < 1:
@@ -209,7 +224,8 @@ def solve(
     _check_setting("warm_floor", warm_floor, 0.0, 0.5, hi_open=True)
     _check_setting("infeas_tol", infeas_tol, 0.0, float("inf"), hi_open=True)
     _check_setting("soft_tol", soft_tol, 0.0, float("inf"), hi_open=True)
-    cfg = _Config(int(max_iter), float(tol), float(tau), products=products, chunk=batch_chunk)
+    cfg = _Config(int(max_iter), float(tol), float(tau), products=products, chunk=batch_chunk,
+                  compact=bool(batch_compact))
 
     fl = lambda a: jnp.asarray(a, dtype)
     probf = jax.tree_util.tree_map(fl, prob)
@@ -254,7 +270,7 @@ def solve(
         it = _at_solution(cfg, probs, lax.stop_gradient(it))
     else:
         # custom_vmap (the batch-last kernels, the chunked loop) has no reverse mode
-        cfg = cfg._replace(products="fused" if products == "last" else products, chunk=None)
+        cfg = cfg._replace(products="fused" if products in ("auto", "last") else products, chunk=None, compact=False)
         it, k, conv, brk = _run_scan(probs, cfg, it0, ok)
         ite, ke, conve, brke, fac = _escalate(probs_ng, cfg, lax.stop_gradient(it), k, conv, brk, ok, thr, warm_floor)
         esc = fac > 1

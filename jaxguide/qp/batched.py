@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from jaxguide.qp.riccati import _FUSED, _Factor, _spd_inverse_piv_last
+from jaxguide.qp.riccati import _DOT, _FUSED, _Factor, _spd_inverse_piv_last
 from jaxguide.qp.riccati import _factor as _factor1
 from jaxguide.qp.riccati import _lq_solve as _lq_solve1
 
@@ -136,4 +136,36 @@ def _lq_solve_rule(axis_size, in_batched, fac, A, B, gx, gu, f):
     leaves = [_last(a) for a in _batch_first(axis_size, in_batched, leaves)]
     fac, A, B, gx, gu, f = jax.tree_util.tree_unflatten(tree, leaves)
     out = tuple(_first(a) for a in _lq_solve_last(fac, A, B, gx, gu, f))
+    return out, (True, True, True)
+
+
+# "auto": the per-instance "fused" products, and under vmap the "dot" products (batched GEMMs; the
+# fastest batched form on a CPU: at N = 40, batch 1024, float64, per problem and factorization
+# 0.73 ms against 1.0 ms batch-last and 1.7 ms "fused" vmapped, same process)
+
+
+@jax.custom_batching.custom_vmap
+def factor_auto(Qt, S, R, A, B):
+    """:func:`jaxguide.qp.riccati._factor`: "fused" products, "dot" under ``vmap``."""
+    return _factor1(Qt, S, R, A, B, _FUSED)
+
+
+@factor_auto.def_vmap
+def _factor_auto_rule(axis_size, in_batched, Qt, S, R, A, B):
+    args = _batch_first(axis_size, in_batched, [Qt, S, R, A, B])
+    out = jax.vmap(lambda *a: _factor1(*a, _DOT))(*args)
+    return out, jax.tree_util.tree_map(lambda _: True, out)
+
+
+@jax.custom_batching.custom_vmap
+def lq_solve_auto(fac, A, B, gx, gu, f):
+    """:func:`jaxguide.qp.riccati._lq_solve`: "fused" products, "dot" under ``vmap``."""
+    return _lq_solve1(fac, A, B, gx, gu, f, _FUSED)
+
+
+@lq_solve_auto.def_vmap
+def _lq_solve_auto_rule(axis_size, in_batched, fac, A, B, gx, gu, f):
+    leaves, tree = jax.tree_util.tree_flatten((fac, A, B, gx, gu, f))
+    args = jax.tree_util.tree_unflatten(tree, _batch_first(axis_size, in_batched, leaves))
+    out = jax.vmap(lambda *a: _lq_solve1(*a, _DOT))(*args)
     return out, (True, True, True)

@@ -131,6 +131,8 @@ def _kernels(products):
     the batch-last pair of :mod:`jaxguide.qp.batched` (per-instance "fused" unless vmapped)."""
     if products == "last":
         return batched.factor, batched.lq_solve
+    if products == "auto":
+        return batched.factor_auto, batched.lq_solve_auto
     ops = _ops(products)
     return partial(_factor, ops=ops), partial(_lq_solve, ops=ops)
 
@@ -176,6 +178,7 @@ class _Config(NamedTuple):
     dmax_bwd: float | None = None  # cap of D in the adjoint
     products: str = "fused"  # see _Ops; "last": jaxguide.qp.batched
     chunk: int | None = None  # under vmap, the iterations run in chunks of this many members (see _run_while)
+    compact: bool = False  # under vmap, unconverged members are compacted into smaller buckets (see _run_while)
 
 
 #: iterative-refinement steps per corrector solve (both precisions): with D capped at ``_dmax`` the
@@ -342,9 +345,58 @@ def _run_while(prob, cfg, it0, ok):
     own slowest member: a few slow members cost their chunks' time, not the batch's.  Each member's
     iterations are the same as unbatched (converged members are frozen either way).
     """
+    if cfg.compact:
+        return _compacted_while(cfg)(prob, it0, ok)
     if cfg.chunk is None:
         return _run_while1(prob, cfg, it0, ok)
     return _chunked_while(cfg)(prob, it0, ok)
+
+
+#: compaction (cfg.compact): the vmapped loop runs the whole batch until at most 1/_BUCKET_RATIO of
+#: it is unconverged, then gathers those members into a bucket of that static size and goes on
+#: there, and so on, down to buckets of _MIN_BUCKET members
+_BUCKET_RATIO = 8
+_MIN_BUCKET = 8
+
+
+@functools.cache
+def _compacted_while(cfg):
+    @jax.custom_batching.custom_vmap
+    def run(prob, it0, ok):
+        return _run_while1(prob, cfg, it0, ok)
+
+    @run.def_vmap
+    def rule(axis_size, in_batched, prob, it0, ok):
+        leaves, tree = jax.tree_util.tree_flatten((prob, it0, ok))
+        prob, it0, ok = jax.tree_util.tree_unflatten(tree, batched._batch_first(axis_size, in_batched, leaves))
+        st = jax.vmap(partial(_init_state, cfg=cfg))(prob, it0=it0, ok=ok)
+        st = _compact_run(cfg, prob, st, axis_size)
+        out = (st.it, st.k, st.conv, st.brk)
+        return out, jax.tree_util.tree_map(lambda _: True, out)
+
+    return run
+
+
+def _compact_run(cfg, prob, st, size):
+    """Iterate the batch ``st`` (``size`` members) until every member is done, compacting (see above)."""
+    active = lambda st: (~st.done) & (st.k < cfg.max_iter)
+    sub = size // _BUCKET_RATIO
+    limit = sub if sub >= _MIN_BUCKET else 0
+    body1 = jax.vmap(partial(_body, cfg=cfg))
+
+    def body(st):
+        new = body1(prob, st=st)
+        on = active(st)
+        return jax.tree_util.tree_map(lambda a, b: jnp.where(on.reshape(on.shape + (1,) * (a.ndim - 1)), a, b), new, st)
+
+    st = lax.while_loop(lambda st: jnp.sum(active(st)) > limit, body, st)
+    if limit == 0:
+        return st
+    # the (at most ``sub``) unconverged members first, then done ones (unchanged by the bucket's loop)
+    idx = jnp.argsort(~active(st), stable=True)[:sub]
+    take = lambda a: a[idx]
+    st_sub = _compact_run(cfg, jax.tree_util.tree_map(take, prob), jax.tree_util.tree_map(take, st), sub)
+    return jax.tree_util.tree_map(lambda a, b: a.at[idx].set(b), st, st_sub)
 
 
 @functools.cache
