@@ -27,7 +27,11 @@ That LQ problem is solved by a Riccati recursion in ``lax.scan`` (one factorizat
 iteration, reused by predictor and corrector): work linear in N, no dense KKT matrix.
 Iterations run in ``lax.while_loop`` with a fixed maximum; under ``vmap`` converged members are
 frozen (the batching rule of ``while_loop`` selects on the per-member predicate), so batched
-and unbatched answers agree.
+and unbatched answers agree.  Under ``vmap`` the Riccati kernels switch, through
+``jax.custom_batching.custom_vmap``, to batched matrix products or to batch-last loops
+(:mod:`jaxguide.qp.batched`; the ``products`` setting), and ``batch_compact`` gathers the
+unconverged members into smaller static buckets so that a few slow members do not set the batch's
+cost.
 
 Numerics that decide how far it converges (float64 reaches a mean complementarity of ~1e-14,
 float32 ~1e-6; see the MPC tests):
@@ -119,7 +123,7 @@ def solve(
     soft_tol: Any = 1e-3,
     warm_floor: float = 1e-2,
     tau: float = 0.995,
-    products: str = "fused",
+    products: str = "auto",
     batch_chunk: int | None = None,
     batch_compact: bool = False,
 ) -> QPSolution:
@@ -157,7 +161,7 @@ def solve(
         products: how the Riccati recursions multiply their small matrices: "fused" (broadcast
             multiply-sums that XLA fuses; the fastest single solve on CPU, ~1.5x at N = 40), "dot"
             (matrix products; faster than "fused" under ``vmap`` on CPU, where they become batched
-            GEMMs), "auto" ("fused" for one instance, "dot" when vmapped, through
+            GEMMs), "auto" (the default: "fused" for one instance, "dot" when vmapped, through
             ``jax.custom_batching.custom_vmap``) or "last" ("fused" for one instance; vmapped, the
             batch axis moved last and every product vectorized over it: :mod:`jaxguide.qp.batched`).
             Same results to rounding.  ``adjoint="unrolled"`` runs "auto" and "last" as "fused".

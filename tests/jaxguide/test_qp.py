@@ -263,11 +263,9 @@ def test_float32(batch, batch_sol):
 
 
 def test_vmap_equals_loop(batch, batch_sol, solve1):
-    for i in range(0, len(batch), 7):
-        s = solve1(to_problem(batch[i]))
-        assert np.abs(primal(s) - primal(batch_sol, i)).max() <= 1e-10
-        assert int(s.iterations) == int(batch_sol.iterations[i])
-        assert int(s.status) == int(batch_sol.status[i])
+    # issue 19: the bound is x, u to 1e-8 relative (was 1e-10 absolute): under vmap the default
+    # products="auto" runs batched matrix products, the single solve fused loops (rounding apart)
+    _check_batched_equals_single(batch, solve1, batch_sol, every=7)
 
 
 def test_products_dot_equals_fused(batch, batch_sol):
@@ -637,3 +635,56 @@ def test_no_stall_on_random_systems():
         assert np.abs(u - tr["u"]).max() <= 1e-6 * max(1.0, np.abs(tr["u"]).max())
     assert n_checked >= 6
 
+
+
+# ------------------------------------------------------------------------------------------
+# issue 19: the batched kernels and the compacted loop (speed choices: same answers)
+
+
+def _rel(a, b):
+    return float(np.abs(np.asarray(a) - np.asarray(b)).max() / max(1.0, np.abs(np.asarray(b)).max()))
+
+
+def _check_batched_equals_single(batch, solve1, sol, every=1):
+    """Every member's x, u to 1e-8 relative of the single solve (tol 1e-10, the default), the same
+    status and iterations."""
+    for i in range(0, len(batch), every):
+        s = solve1(to_problem(batch[i]))
+        assert _rel(sol.x[i], s.x) <= 1e-8 and _rel(sol.u[i], s.u) <= 1e-8, i
+        assert int(sol.status[i]) == int(s.status), (i, describe(int(sol.status[i])), describe(int(s.status)))
+        assert int(sol.iterations[i]) == int(s.iterations), i
+
+
+def test_batch_last_compacted_equals_single(batch, solve1):
+    """vmap with the batch-last Riccati kernels and the compacted loop (64 members: one bucket of 8
+    after the full batch) gives each member's single-solve answer, status and iteration count."""
+    ps = (batch * 2)[:64]
+    sol = jax.jit(jax.vmap(lambda p: qp.solve(p, products="last", batch_compact=True)))(stack(ps))
+    _check_batched_equals_single(ps[:50], solve1, sol, every=3)
+
+
+@pytest.mark.slow
+def test_auto_chunked_equals_single(batch, solve1):
+    sol = jax.jit(jax.vmap(lambda p: qp.solve(p, products="auto", batch_chunk=16)))(stack(batch))
+    _check_batched_equals_single(batch, solve1, sol)
+
+
+def test_grad_through_batched_kernels(grad_case, grad_implicit):
+    """vmap of grad and grad of vmap through the custom_vmap paths (batch-last kernels in the
+    iterations and in the implicit adjoint, the compacted loop) equal the single-path gradients."""
+    prob, _ = grad_case
+    probs = jax.tree_util.tree_map(lambda a: jnp.stack([a, a]), prob)
+    probs = dataclasses.replace(probs, Q=probs.Q.at[1].multiply(1.1))
+    kw = dict(products="last", batch_compact=True, tol=1e-12)
+    loss = lambda p: loss_of(qp.solve(p, **kw))
+    g_vg = jax.jit(jax.vmap(jax.grad(loss, allow_int=True)))(probs)
+    g_gv = jax.jit(jax.grad(lambda ps: jnp.sum(jax.vmap(loss)(ps)), allow_int=True))(probs)
+    g1 = grad_implicit(prob)
+    g2 = grad_implicit(jax.tree_util.tree_map(lambda a: a[1], probs))
+    for name in ("q", "x0", "d", "Q", "A"):
+        for gb in (g_vg, g_gv):
+            for i, gs in ((0, g1), (1, g2)):
+                np.testing.assert_allclose(
+                    np.asarray(getattr(gb, name)[i]), np.asarray(getattr(gs, name)), atol=1e-8, rtol=1e-5
+                )
+    assert np.abs(np.asarray(g_vg.q[1] - g_vg.q[0])).max() > 1e-6  # members differ
