@@ -535,7 +535,8 @@ def _escalate(prob, cfg, it, k, conv, brk, ok, thr, warm_floor):
         # warm from the elastic solution (its slacks and duals): ~half the iterations of a cold start
         ms, mT = p.row_mask, p.maskT
         warm = _WarmView(it.x, it.u, ms * it.rs.t, mT * it.rT.t, ms * it.rs.z, mT * it.rT.z, it.y)
-        it, k2, conv, brk2 = _run_while(p, cfg, _initial_iterate(p, warm, warm_floor), ok)
+        # (not compacted: rare, and each compacted loop is one more compiled copy of the iteration)
+        it, k2, conv, brk2 = _run_while(p, cfg._replace(compact=False), _initial_iterate(p, warm, warm_floor), ok)
         return r + 1, it, k + k2, conv, brk | brk2, fac
 
     init = (jnp.int32(0), it, k, conv, brk, one)
