@@ -123,7 +123,7 @@ def solve(
     soft_tol: Any = 1e-3,
     warm_floor: float = 1e-2,
     tau: float = 0.995,
-    products: str = "auto",
+    products: str = "fused",
     batch_chunk: int | None = None,
     batch_compact: bool = False,
 ) -> QPSolution:
@@ -161,19 +161,23 @@ def solve(
         products: how the Riccati recursions multiply their small matrices: "fused" (broadcast
             multiply-sums that XLA fuses; the fastest single solve on CPU, ~1.5x at N = 40), "dot"
             (matrix products; faster than "fused" under ``vmap`` on CPU, where they become batched
-            GEMMs), "auto" (the default: "fused" for one instance, "dot" when vmapped, through
+            GEMMs), "auto" ("fused" for one instance, "dot" when vmapped, through
             ``jax.custom_batching.custom_vmap``) or "last" ("fused" for one instance; vmapped, the
             batch axis moved last and every product vectorized over it: :mod:`jaxguide.qp.batched`).
-            Same results to rounding.  ``adjoint="unrolled"`` runs "auto" and "last" as "fused".
+            Same results to rounding (but rounding decides some float32 outcomes: on 240 fuzz
+            instances vmapped "auto" changed 10 float32 statuses of "fused", none in float64).
+            ``adjoint="unrolled"`` runs "auto" and "last" as "fused".
         batch_chunk: None, or under ``vmap`` run the iterations over consecutive chunks of this many
             members (static), each chunk stopping when its own slowest member has converged (a
             ``while_loop`` under ``vmap`` otherwise runs the whole batch until its slowest member
-            is done).  Each member's iterations, status and answer are the same bit for bit.  No
-            effect on one instance.
+            is done).  Each member runs the same iterations (rounding apart: a batched product's
+            rounding may depend on the batch size).  No effect on one instance.
         batch_compact: under ``vmap``, run the whole batch until at most 1/8 of it is unconverged,
             then gather those members into a bucket of 1/8 the size (static) and go on there, down
-            to buckets of 8 (static bool; overrides ``batch_chunk``).  The iterations, status and
-            answer of each member are the same bit for bit; the batch costs about the sum over the
+            to buckets of 8 (static bool; overrides ``batch_chunk``).  Each member runs the same
+            iterations (rounding apart, as for ``batch_chunk``: on 240 fuzz instances float64 agreed
+            to 9e-13 with the same statuses and iteration counts; float32 to 9e-3 on a few
+            ill-conditioned members, 3 iteration counts differing); the batch costs about the sum over the
             buckets of (bucket size x its iterations) instead of (batch size x the slowest
             member's iterations).  No effect on one instance.
 

@@ -343,7 +343,8 @@ def _run_while(prob, cfg, it0, ok):
     ``cfg.chunk`` set, the vmapped loop instead runs over consecutive chunks of ``chunk`` members
     (``lax.map``; the batch is padded with done members to a multiple), each chunk stopping at its
     own slowest member: a few slow members cost their chunks' time, not the batch's.  Each member's
-    iterations are the same as unbatched (converged members are frozen either way).
+    iterations are those of the plain vmapped loop (converged members are frozen either way), up to
+    rounding: a batched product's rounding may depend on the batch size.
     """
     if cfg.compact:
         return _compacted_while(cfg)(prob, it0, ok)

@@ -263,8 +263,8 @@ def test_float32(batch, batch_sol):
 
 
 def test_vmap_equals_loop(batch, batch_sol, solve1):
-    # issue 19: the bound is x, u to 1e-8 relative (was 1e-10 absolute): under vmap the default
-    # products="auto" runs batched matrix products, the single solve fused loops (rounding apart)
+    # issue 19: the bound is x, u to 1e-8 relative (was 1e-10 absolute), the acceptance bound of the
+    # batched kernels (products="auto"/"last" run other products under vmap than the single solve)
     _check_batched_equals_single(batch, solve1, batch_sol, every=7)
 
 
