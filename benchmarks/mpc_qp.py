@@ -398,7 +398,7 @@ def main():
     ap.add_argument("--peers", nargs="+", default=None, choices=list(PEERS), help="peers (default: all)")
     ap.add_argument("--reps-1024", type=int, default=3, help="timed repetitions of the batch-1024 cases")
     ap.add_argument(
-        "--variants", nargs="+", default=['{"products": "dot"}', '{"products": "dot", "batch_chunk": 64}'],
+        "--variants", nargs="+", default=['{"products": "dot"}', '{"products": "auto", "batch_compact": true}'],
         help="qp.solve keyword arguments of the batch cases, one JSON object each (the first: the former setting)",
     )
     bench(ap.parse_args())
