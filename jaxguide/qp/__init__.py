@@ -27,7 +27,11 @@ That LQ problem is solved by a Riccati recursion in ``lax.scan`` (one factorizat
 iteration, reused by predictor and corrector): work linear in N, no dense KKT matrix.
 Iterations run in ``lax.while_loop`` with a fixed maximum; under ``vmap`` converged members are
 frozen (the batching rule of ``while_loop`` selects on the per-member predicate), so batched
-and unbatched answers agree.
+and unbatched answers agree.  Under ``vmap`` the Riccati kernels switch, through
+``jax.custom_batching.custom_vmap``, to batched matrix products or to batch-last loops
+(:mod:`jaxguide.qp.batched`; the ``products`` setting), and ``batch_compact`` gathers the
+unconverged members into smaller static buckets so that a few slow members do not set the batch's
+cost.
 
 Numerics that decide how far it converges (float64 reaches a mean complementarity of ~1e-14,
 float32 ~1e-6; see the MPC tests):
@@ -120,6 +124,8 @@ def solve(
     warm_floor: float = 1e-2,
     tau: float = 0.995,
     products: str = "fused",
+    batch_chunk: int | None = None,
+    batch_compact: bool = False,
 ) -> QPSolution:
     """Solve the LQ-MPC QP of the module docstring by a Riccati-based interior-point method.
 
@@ -153,9 +159,27 @@ def solve(
             ``[floor w, (1 - floor) w]``); in (0, 0.5).
         tau: fraction-to-the-boundary factor of the step length, in (0, 1).
         products: how the Riccati recursions multiply their small matrices: "fused" (broadcast
-            multiply-sums that XLA fuses; the fastest single solve on CPU, ~1.5x at N = 40) or
-            "dot" (matrix products; ~1.3x faster than "fused" under ``vmap`` on CPU, where they
-            become batched GEMMs).  Same results to rounding.
+            multiply-sums that XLA fuses; the fastest single solve on CPU, ~1.5x at N = 40), "dot"
+            (matrix products; faster than "fused" under ``vmap`` on CPU, where they become batched
+            GEMMs), "auto" ("fused" for one instance, "dot" when vmapped, through
+            ``jax.custom_batching.custom_vmap``) or "last" ("fused" for one instance; vmapped, the
+            batch axis moved last and every product vectorized over it: :mod:`jaxguide.qp.batched`).
+            Same results to rounding (but rounding decides some float32 outcomes: on 240 fuzz
+            instances vmapped "auto" changed 10 float32 statuses of "fused", none in float64).
+            ``adjoint="unrolled"`` runs "auto" and "last" as "fused".
+        batch_chunk: None, or under ``vmap`` run the iterations over consecutive chunks of this many
+            members (static), each chunk stopping when its own slowest member has converged (a
+            ``while_loop`` under ``vmap`` otherwise runs the whole batch until its slowest member
+            is done).  Each member runs the same iterations (rounding apart: a batched product's
+            rounding may depend on the batch size).  No effect on one instance.
+        batch_compact: under ``vmap``, run the whole batch until at most 1/8 of it is unconverged,
+            then gather those members into a bucket of 1/8 the size (static) and go on there, down
+            to buckets of 8 (static bool; overrides ``batch_chunk``).  Each member runs the same
+            iterations (rounding apart, as for ``batch_chunk``: on 240 fuzz instances float64 agreed
+            to 9e-13 with the same statuses and iteration counts; float32 to 9e-3 on a few
+            ill-conditioned members, 3 iteration counts differing); the batch costs about the sum over the
+            buckets of (bucket size x its iterations) instead of (batch size x the slowest
+            member's iterations).  No effect on one instance.
 
     Returns:
         :class:`QPSolution`.  Test it with ``jaxguide.status.ok(sol.status)`` (SOLVED and no
@@ -163,7 +187,7 @@ def solve(
 
     Raises:
         ValueError: bad shapes or dtypes, nu = 0, or a concrete setting out of range (tol, tau,
-        warm_floor, infeas_tol, soft_tol, max_iter, adjoint, products).  Bad *data* (NaN/inf,
+        warm_floor, infeas_tol, soft_tol, max_iter, adjoint, products, batch_chunk).  Bad *data* (NaN/inf,
         w <= 0 on an unmasked row) never raises: it is a status bit, so one bad member of a batch
         leaves the others untouched.
 
@@ -188,8 +212,10 @@ def solve(
     """
     if adjoint not in ("implicit", "unrolled"):
         raise ValueError(f"adjoint must be 'implicit' or 'unrolled', got {adjoint!r}")
-    if products not in ("fused", "dot"):
-        raise ValueError(f"products must be 'fused' or 'dot', got {products!r}")
+    if products not in ("auto", "fused", "dot", "last"):
+        raise ValueError(f"products must be 'auto', 'fused', 'dot' or 'last', got {products!r}")
+    if batch_chunk is not None and (not isinstance(batch_chunk, int) or batch_chunk < 1):
+        raise ValueError(f"batch_chunk must be None or an integer >= 1, got {batch_chunk!r}")
     if int(max_iter) < 1:
         raise ValueError(f"max_iter must be an integer >= 1, got {max_iter}")
     _check_shapes(prob)
@@ -206,7 +232,8 @@ def solve(
     _check_setting("warm_floor", warm_floor, 0.0, 0.5, hi_open=True)
     _check_setting("infeas_tol", infeas_tol, 0.0, float("inf"), hi_open=True)
     _check_setting("soft_tol", soft_tol, 0.0, float("inf"), hi_open=True)
-    cfg = _Config(int(max_iter), float(tol), float(tau), products=products)
+    cfg = _Config(int(max_iter), float(tol), float(tau), products=products, chunk=batch_chunk,
+                  compact=bool(batch_compact))
 
     fl = lambda a: jnp.asarray(a, dtype)
     probf = jax.tree_util.tree_map(fl, prob)
@@ -250,6 +277,8 @@ def solve(
         # the differentiable identity at the solution: the implicit VJP there
         it = _at_solution(cfg, probs, lax.stop_gradient(it))
     else:
+        # custom_vmap (the batch-last kernels, the chunked loop) has no reverse mode
+        cfg = cfg._replace(products="fused" if products in ("auto", "last") else products, chunk=None, compact=False)
         it, k, conv, brk = _run_scan(probs, cfg, it0, ok)
         ite, ke, conve, brke, fac = _escalate(probs_ng, cfg, lax.stop_gradient(it), k, conv, brk, ok, thr, warm_floor)
         esc = fac > 1
@@ -277,7 +306,7 @@ def solve(
         | i32(infeas, Status.PRIMAL_INFEASIBLE)
         | i32(softened, Status.TERMINAL_SOFTENED)
         | i32(conv & ~infeas & (fac > 1), Status.PENALTY_SATURATED)
-        | i32(_nonconvex(probs_ng), Status.NONCONVEX)
+        | i32(_nonconvex(probs_ng, cfg.products), Status.NONCONVEX)
         | i32(brk, Status.BREAKDOWN)
         | i32(~warm_ok, Status.WARM_START_REJECTED)
     )

@@ -8,6 +8,7 @@ The method and its numerics are described in the :mod:`jaxguide.qp` docstring.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from functools import partial
 from typing import Any, NamedTuple
 
@@ -15,7 +16,8 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from jaxguide.qp.riccati import _factor, _lq_solve_refined, _mtv, _mv, _ops
+from jaxguide.qp import batched
+from jaxguide.qp.riccati import _factor, _lq_solve, _lq_solve_refined, _mtv, _mv, _ops
 
 
 class _Rows(NamedTuple):
@@ -124,7 +126,18 @@ def _qtilde(prob, Ds, DT):
     return Qt.at[-1].add(jnp.einsum("mi,m,mk->ik", prob.CT, DT, prob.CT))
 
 
-def _direction(prob, fac, Qt, n_refine, ops, it, res, comp_s, comp_T):
+def _kernels(products):
+    """(factor(Qt, S, R, A, B), lq_solve(fac, A, B, gx, gu, f)) for a ``products`` setting: "last" is
+    the batch-last pair of :mod:`jaxguide.qp.batched` (per-instance "fused" unless vmapped)."""
+    if products == "last":
+        return batched.factor, batched.lq_solve
+    if products == "auto":
+        return batched.factor_auto, batched.lq_solve_auto
+    ops = _ops(products)
+    return partial(_factor, ops=ops), partial(_lq_solve, ops=ops)
+
+
+def _direction(prob, fac, Qt, n_refine, products, it, res, comp_s, comp_T):
     """Newton direction for complementarity targets ``comp = (rsz, rtv)`` per block."""
     rx, ru, f, (rts, rps), (rtT, rpT) = res
     ms, mT = prob.row_mask, prob.maskT
@@ -132,7 +145,8 @@ def _direction(prob, fac, Qt, n_refine, ops, it, res, comp_s, comp_T):
     eT, gT = _row_e(it.rT, mT, rtT, rpT, *comp_T)
     gx = rx + _CTz(prob.C, es)
     gx = gx.at[-1].add(prob.CT.T @ eT)
-    dx, du, dy = _lq_solve_refined(fac, Qt, prob.S, prob.R, prob.A, prob.B, gx, ru, f, n_refine, ops)
+    solve = _kernels(products)[1]
+    dx, du, dy = _lq_solve_refined(fac, Qt, prob.S, prob.R, prob.A, prob.B, gx, ru, f, n_refine, solve=solve)
     Cdxs, CdxT = _stage_Cx(prob, dx)
     ds_ = _row_back(it.rs, ms, Cdxs, es, gs, rps, comp_s[1])
     dT_ = _row_back(it.rT, mT, CdxT, eT, gT, rpT, comp_T[1])
@@ -162,7 +176,9 @@ class _Config(NamedTuple):
     tau: float
     dmax: float | None = None  # cap of D in the iterations, relative to 1 + max|q, r, w|
     dmax_bwd: float | None = None  # cap of D in the adjoint
-    products: str = "fused"  # see _Ops
+    products: str = "fused"  # see _Ops; "last": jaxguide.qp.batched
+    chunk: int | None = None  # under vmap, the iterations run in chunks of this many members (see _run_while)
+    compact: bool = False  # under vmap, unconverged members are compacted into smaller buckets (see _run_while)
 
 
 #: iterative-refinement steps per corrector solve (both precisions): with D capped at ``_dmax`` the
@@ -275,8 +291,8 @@ def _ipm_step(prob, cfg, it, res):
     else:  # float32: the former cap (the row cap solved 85 instead of 93 of 94 MPC instances there)
         itc = _cap_D(it, _dmax(it.x.dtype, cfg.dmax) * _cap_scale(prob))
     Qt = _qtilde(prob, _row_D(itc.rs, ms), _row_D(itc.rT, mT))
-    ops = _ops(cfg.products)
-    fac = _factor(Qt, prob.S, prob.R, prob.A, prob.B, ops)
+    ops = cfg.products
+    fac = _kernels(ops)[0](Qt, prob.S, prob.R, prob.A, prob.B)
     # predictor (affine scaling)
     comp_s, comp_T = (it.rs.s * it.rs.z, it.rs.t * it.rs.v), (it.rT.s * it.rT.z, it.rT.t * it.rT.v)
     # the predictor only sets the centring and the second-order term: no refinement needed there
@@ -313,11 +329,102 @@ def _body(prob, cfg, st):
     return jax.tree_util.tree_map(lambda a, b: jnp.where(finite, a, b), new, stop)
 
 
-def _run_while(prob, cfg, it0, ok):
+def _run_while1(prob, cfg, it0, ok):
     st = lax.while_loop(
         lambda st: (~st.done) & (st.k < cfg.max_iter), partial(_body, prob, cfg), _init_state(prob, cfg, it0, ok)
     )
     return st.it, st.k, st.conv, st.brk
+
+
+def _run_while(prob, cfg, it0, ok):
+    """The iterations (``lax.while_loop``) from ``it0``; returns (it, k, conv, brk).
+
+    Under ``vmap`` a ``while_loop`` runs every member until the slowest one has converged.  With
+    ``cfg.chunk`` set, the vmapped loop instead runs over consecutive chunks of ``chunk`` members
+    (``lax.map``; the batch is padded with done members to a multiple), each chunk stopping at its
+    own slowest member: a few slow members cost their chunks' time, not the batch's.  Each member's
+    iterations are those of the plain vmapped loop (converged members are frozen either way), up to
+    rounding: a batched product's rounding may depend on the batch size.
+    """
+    if cfg.compact:
+        return _compacted_while(cfg)(prob, it0, ok)
+    if cfg.chunk is None:
+        return _run_while1(prob, cfg, it0, ok)
+    return _chunked_while(cfg)(prob, it0, ok)
+
+
+#: compaction (cfg.compact): the vmapped loop runs the whole batch until at most 1/_BUCKET_RATIO of
+#: it is unconverged, then gathers those members into a bucket of that static size and goes on
+#: there, and so on, down to buckets of _MIN_BUCKET members
+_BUCKET_RATIO = 8
+_MIN_BUCKET = 8
+
+
+@functools.cache
+def _compacted_while(cfg):
+    @jax.custom_batching.custom_vmap
+    def run(prob, it0, ok):
+        return _run_while1(prob, cfg, it0, ok)
+
+    @run.def_vmap
+    def rule(axis_size, in_batched, prob, it0, ok):
+        leaves, tree = jax.tree_util.tree_flatten((prob, it0, ok))
+        prob, it0, ok = jax.tree_util.tree_unflatten(tree, batched._batch_first(axis_size, in_batched, leaves))
+        st = jax.vmap(partial(_init_state, cfg=cfg))(prob, it0=it0, ok=ok)
+        st = _compact_run(cfg, prob, st, axis_size)
+        out = (st.it, st.k, st.conv, st.brk)
+        return out, jax.tree_util.tree_map(lambda _: True, out)
+
+    return run
+
+
+def _compact_run(cfg, prob, st, size):
+    """Iterate the batch ``st`` (``size`` members) until every member is done, compacting (see above)."""
+    active = lambda st: (~st.done) & (st.k < cfg.max_iter)
+    sub = size // _BUCKET_RATIO
+    limit = sub if sub >= _MIN_BUCKET else 0
+    body1 = jax.vmap(partial(_body, cfg=cfg))
+
+    def body(st):
+        new = body1(prob, st=st)
+        on = active(st)
+        return jax.tree_util.tree_map(lambda a, b: jnp.where(on.reshape(on.shape + (1,) * (a.ndim - 1)), a, b), new, st)
+
+    st = lax.while_loop(lambda st: jnp.sum(active(st)) > limit, body, st)
+    if limit == 0:
+        return st
+    # the (at most ``sub``) unconverged members first, then done ones (unchanged by the bucket's loop)
+    idx = jnp.argsort(~active(st), stable=True)[:sub]
+    take = lambda a: a[idx]
+    st_sub = _compact_run(cfg, jax.tree_util.tree_map(take, prob), jax.tree_util.tree_map(take, st), sub)
+    return jax.tree_util.tree_map(lambda a, b: a.at[idx].set(b), st, st_sub)
+
+
+@functools.cache
+def _chunked_while(cfg):
+    @jax.custom_batching.custom_vmap
+    def run(prob, it0, ok):
+        return _run_while1(prob, cfg, it0, ok)
+
+    @run.def_vmap
+    def rule(axis_size, in_batched, prob, it0, ok):
+        leaves, tree = jax.tree_util.tree_flatten((prob, it0, ok))
+        leaves = batched._batch_first(axis_size, in_batched, leaves)
+        c = min(cfg.chunk, axis_size)
+        n = -(-axis_size // c)
+        pad = n * c - axis_size
+        prob, it0, ok = jax.tree_util.tree_unflatten(tree, leaves)
+        if pad:
+            rep = lambda a: jnp.concatenate([a, jnp.repeat(a[:1], pad, 0)], 0)
+            prob, it0 = jax.tree_util.tree_map(rep, (prob, it0))
+            ok = jnp.concatenate([ok, jnp.zeros((pad,), bool)], 0)  # padding: done at the start
+        split = lambda a: a.reshape(n, c, *a.shape[1:])
+        xs = jax.tree_util.tree_map(split, (prob, it0, ok))
+        out = lax.map(lambda a: jax.vmap(partial(_run_while1, cfg=cfg))(a[0], it0=a[1], ok=a[2]), xs)
+        out = jax.tree_util.tree_map(lambda a: a.reshape(n * c, *a.shape[2:])[:axis_size], out)
+        return out, jax.tree_util.tree_map(lambda _: True, out)
+
+    return run
 
 
 def _run_scan(prob, cfg, it0, ok):
@@ -429,7 +536,8 @@ def _escalate(prob, cfg, it, k, conv, brk, ok, thr, warm_floor):
         # warm from the elastic solution (its slacks and duals): ~half the iterations of a cold start
         ms, mT = p.row_mask, p.maskT
         warm = _WarmView(it.x, it.u, ms * it.rs.t, mT * it.rT.t, ms * it.rs.z, mT * it.rT.z, it.y)
-        it, k2, conv, brk2 = _run_while(p, cfg, _initial_iterate(p, warm, warm_floor), ok)
+        # (not compacted: rare, and each compacted loop is one more compiled copy of the iteration)
+        it, k2, conv, brk2 = _run_while(p, cfg._replace(compact=False), _initial_iterate(p, warm, warm_floor), ok)
         return r + 1, it, k + k2, conv, brk | brk2, fac
 
     init = (jnp.int32(0), it, k, conv, brk, one)
@@ -439,11 +547,11 @@ def _escalate(prob, cfg, it, k, conv, brk, ok, thr, warm_floor):
     return pick(ite, it), ke, jnp.where(use, conve, conv), jnp.where(use, brke, brk), jnp.where(use, fac, one)
 
 
-def _nonconvex(prob):
+def _nonconvex(prob, products="fused"):
     """True when some G_j = R_j + B_j' P_{j+1} B_j of the barrier-free Riccati recursion on (Q, S,
     R, A, B) is not positive definite: the reduced Hessian (on the dynamics' null space) is not PD,
     so the QP is not strictly convex in u (an indefinite Q with PD G_j is fine)."""
-    fac = _factor(prob.Q, prob.S, prob.R, prob.A, prob.B)
+    fac = _kernels(products)[0](prob.Q, prob.S, prob.R, prob.A, prob.B)
     return jnp.min(fac.piv, initial=jnp.inf) <= 10 * jnp.finfo(prob.Q.dtype).eps
 
 
