@@ -18,9 +18,8 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-from jax import lax
 
-from jaxguide.qp.riccati import _DOT, _FUSED, _Factor, _spd_inverse_piv_last
+from jaxguide.qp.riccati import _DOT, _FUSED, _Ops, _spd_inverse_piv_last
 from jaxguide.qp.riccati import _factor as _factor1
 from jaxguide.qp.riccati import _lq_solve as _lq_solve1
 
@@ -43,56 +42,19 @@ def _mtv(a, v):
     return jnp.einsum("kib,kb->ib", a, v)
 
 
-def _T(a):
-    return jnp.swapaxes(a, 0, 1)
+#: the recursions of jaxguide.qp.riccati with every product over a trailing batch axis
+_LAST = _Ops(_mm, _mtm, _mv, _mtv, T=lambda a: jnp.swapaxes(a, 0, 1), spd_inverse=_spd_inverse_piv_last,
+             stage_mv=lambda M, v: jnp.einsum("jikb,jkb->jib", M, v))
 
 
 def _factor_last(Qt, S, R, A, B):
     """:func:`jaxguide.qp.riccati._factor` on batch-last arrays (``Qt [N+1, nx, nx, b]`` ...)."""
-
-    def step(P, inp):
-        Qj, Sj, Rj, Aj, Bj = inp
-        PA = _mm(P, Aj)
-        PB = _mm(P, Bj)
-        Guu = Rj + _mtm(Bj, PB)
-        Gux = _T(Sj) + _mtm(Bj, PA)
-        Ginv, piv = _spd_inverse_piv_last(0.5 * (Guu + _T(Guu)))
-        K = -_mm(Ginv, Gux)
-        Acl = Aj + _mm(Bj, K)
-        SK = _mm(Sj, K)
-        Pn = Qj + SK + _T(SK) + _mtm(K, _mm(Rj, K)) + _mtm(Acl, _mm(P, Acl))
-        Pn = 0.5 * (Pn + _T(Pn))
-        return Pn, (Pn, K, Ginv, piv)
-
-    PN = Qt[-1]
-    _, (P, K, Ginv, piv) = lax.scan(step, PN, (Qt[:-1], S, R, A, B), reverse=True)
-    return _Factor(jnp.concatenate([P, PN[None]], 0), K, Ginv, piv)
+    return _factor1(Qt, S, R, A, B, _LAST)
 
 
 def _lq_solve_last(fac, A, B, gx, gu, f):
     """:func:`jaxguide.qp.riccati._lq_solve` on batch-last arrays."""
-
-    def bwd(p, inp):
-        Pn, Aj, Bj, Kj, Gj, gxj, guj, fn = inp
-        b = _mv(Pn, fn) + p
-        hu = guj + _mtv(Bj, b)
-        k = -_mv(Gj, hu)
-        pj = gxj + _mtv(Aj, b) + _mtv(Kj, hu)
-        return pj, (pj, k)
-
-    pN = gx[-1]
-    _, (p, k) = lax.scan(bwd, pN, (fac.P[1:], A, B, fac.K, fac.Ginv, gx[:-1], gu, f[1:]), reverse=True)
-    p = jnp.concatenate([p, pN[None]], 0)
-
-    def fwd(dx, inp):
-        Kj, kj, Aj, Bj, fn = inp
-        du = _mv(Kj, dx) + kj
-        return _mv(Aj, dx) + _mv(Bj, du) + fn, (dx, du)
-
-    dxN, (dx, du) = lax.scan(fwd, f[0], (fac.K, k, A, B, f[1:]))
-    dx = jnp.concatenate([dx, dxN[None]], 0)
-    dy = jnp.einsum("jikb,jkb->jib", fac.P, dx) + p
-    return dx, du, dy
+    return _lq_solve1(fac, A, B, gx, gu, f, _LAST)
 
 
 def _batch_first(axis_size, in_batched, args):

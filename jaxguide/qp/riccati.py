@@ -89,10 +89,16 @@ def _chol_inv_factor(g, n, dtype, axis):
 
 
 class _Ops(NamedTuple):
+    """How the recursions multiply (one stage's matrices; the batch-last kernels of
+    :mod:`jaxguide.qp.batched` carry a trailing batch axis through the same recursions)."""
+
     mm: Any  # a @ b
     mtm: Any  # a' @ b
     mv: Any  # a @ v
     mtv: Any  # a' @ v
+    T: Any = lambda a: a.T  # a'
+    spd_inverse: Any = None  # (inverse, smallest relative pivot) of an SPD matrix; None: _spd_inverse_piv
+    stage_mv: Any = None  # M[j] @ v[j] over a stack of stages; None: _mv
 
 
 _FUSED = _Ops(
@@ -124,19 +130,21 @@ def _factor(Qt, S, R, A, B, ops=_FUSED):
     then overflowed, on 13 of 64 MPC instances.
     """
 
+    mm, mtm, T = ops.mm, ops.mtm, ops.T
+    spd_inverse = ops.spd_inverse or _spd_inverse_piv
+
     def step(P, inp):
         Qj, Sj, Rj, Aj, Bj = inp
-        mm, mtm = ops.mm, ops.mtm
         PA = mm(P, Aj)
         PB = mm(P, Bj)
         Guu = Rj + mtm(Bj, PB)
-        Gux = Sj.T + mtm(Bj, PA)
-        Ginv, piv = _spd_inverse_piv(0.5 * (Guu + Guu.T))
+        Gux = T(Sj) + mtm(Bj, PA)
+        Ginv, piv = spd_inverse(0.5 * (Guu + T(Guu)))
         K = -mm(Ginv, Gux)
         Acl = Aj + mm(Bj, K)
         SK = mm(Sj, K)
-        Pn = Qj + SK + SK.T + mtm(K, mm(Rj, K)) + mtm(Acl, mm(P, Acl))
-        Pn = 0.5 * (Pn + Pn.T)
+        Pn = Qj + SK + T(SK) + mtm(K, mm(Rj, K)) + mtm(Acl, mm(P, Acl))
+        Pn = 0.5 * (Pn + T(Pn))
         return Pn, (Pn, K, Ginv, piv)
 
     PN = Qt[-1]
@@ -175,7 +183,7 @@ def _lq_solve(fac, A, B, gx, gu, f, ops=_FUSED):
 
     dxN, (dx, du) = lax.scan(fwd, f[0], (fac.K, k, A, B, f[1:]))
     dx = jnp.concatenate([dx, dxN[None]], 0)
-    dy = _mv(fac.P, dx) + p
+    dy = (ops.stage_mv or _mv)(fac.P, dx) + p
     return dx, du, dy
 
 
