@@ -360,8 +360,9 @@ _BUCKET_RATIO = 8
 _MIN_BUCKET = 8
 
 
-@functools.cache
-def _compacted_while(cfg):
+def _batched_while(cfg, batched_run):
+    """The while loop of one member, and under ``vmap`` ``batched_run(prob, it0, ok, size)`` on the batch."""
+
     @jax.custom_batching.custom_vmap
     def run(prob, it0, ok):
         return _run_while1(prob, cfg, it0, ok)
@@ -370,12 +371,20 @@ def _compacted_while(cfg):
     def rule(axis_size, in_batched, prob, it0, ok):
         leaves, tree = jax.tree_util.tree_flatten((prob, it0, ok))
         prob, it0, ok = jax.tree_util.tree_unflatten(tree, batched._batch_first(axis_size, in_batched, leaves))
-        st = jax.vmap(partial(_init_state, cfg=cfg))(prob, it0=it0, ok=ok)
-        st = _compact_run(cfg, prob, st, axis_size)
-        out = (st.it, st.k, st.conv, st.brk)
+        out = batched_run(prob, it0, ok, axis_size)
         return out, jax.tree_util.tree_map(lambda _: True, out)
 
     return run
+
+
+@functools.cache
+def _compacted_while(cfg):
+    def batched_run(prob, it0, ok, size):
+        st = jax.vmap(partial(_init_state, cfg=cfg))(prob, it0=it0, ok=ok)
+        st = _compact_run(cfg, prob, st, size)
+        return st.it, st.k, st.conv, st.brk
+
+    return _batched_while(cfg, batched_run)
 
 
 def _compact_run(cfg, prob, st, size):
@@ -402,18 +411,10 @@ def _compact_run(cfg, prob, st, size):
 
 @functools.cache
 def _chunked_while(cfg):
-    @jax.custom_batching.custom_vmap
-    def run(prob, it0, ok):
-        return _run_while1(prob, cfg, it0, ok)
-
-    @run.def_vmap
-    def rule(axis_size, in_batched, prob, it0, ok):
-        leaves, tree = jax.tree_util.tree_flatten((prob, it0, ok))
-        leaves = batched._batch_first(axis_size, in_batched, leaves)
-        c = min(cfg.chunk, axis_size)
-        n = -(-axis_size // c)
-        pad = n * c - axis_size
-        prob, it0, ok = jax.tree_util.tree_unflatten(tree, leaves)
+    def batched_run(prob, it0, ok, size):
+        c = min(cfg.chunk, size)
+        n = -(-size // c)
+        pad = n * c - size
         if pad:
             rep = lambda a: jnp.concatenate([a, jnp.repeat(a[:1], pad, 0)], 0)
             prob, it0 = jax.tree_util.tree_map(rep, (prob, it0))
@@ -421,10 +422,9 @@ def _chunked_while(cfg):
         split = lambda a: a.reshape(n, c, *a.shape[1:])
         xs = jax.tree_util.tree_map(split, (prob, it0, ok))
         out = lax.map(lambda a: jax.vmap(partial(_run_while1, cfg=cfg))(a[0], it0=a[1], ok=a[2]), xs)
-        out = jax.tree_util.tree_map(lambda a: a.reshape(n * c, *a.shape[2:])[:axis_size], out)
-        return out, jax.tree_util.tree_map(lambda _: True, out)
+        return jax.tree_util.tree_map(lambda a: a.reshape(n * c, *a.shape[2:])[:size], out)
 
-    return run
+    return _batched_while(cfg, batched_run)
 
 
 def _run_scan(prob, cfg, it0, ok):
