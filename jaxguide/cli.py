@@ -57,13 +57,17 @@ def _check_fly_args(args) -> None:
         raise UsageError(f"argument --params: {args.params!r} is not a file (a parameter file from Params.to_json)")
     if args.max_steps is not None and args.max_steps < 1:
         raise UsageError(f"argument --max-steps: must be an integer >= 1 (MPC steps), got {args.max_steps}")
-    # --out: create the folder and a probe file now, not after the whole flight
+    _check_out(args.out)
+
+
+def _check_out(out) -> None:
+    """--out: create the folder and a probe file now, not after the whole flight or mission."""
     try:
-        os.makedirs(args.out, exist_ok=True)
-        with tempfile.NamedTemporaryFile(dir=args.out, prefix=".jaxguide_probe_"):
+        os.makedirs(out, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=out, prefix=".jaxguide_probe_"):
             pass
     except OSError as e:
-        raise UsageError(f"argument --out: {args.out!r} is not a writable folder ({e.strerror or e})") from e
+        raise UsageError(f"argument --out: {out!r} is not a writable folder ({e.strerror or e})") from e
 
 
 MISSION_SCENARIOS = ("two_story", "office", "house", "random")
@@ -85,12 +89,7 @@ def _check_mission_args(args) -> None:
             raise UsageError(f"argument --{name}: {f!r} is not a file")
     if args.prior_explored and args.map is None:
         raise UsageError("argument --prior-explored: needs --map FILE (the explored set stored in it)")
-    try:
-        os.makedirs(args.out, exist_ok=True)
-        with tempfile.NamedTemporaryFile(dir=args.out, prefix=".jaxguide_probe_"):
-            pass
-    except OSError as e:
-        raise UsageError(f"argument --out: {args.out!r} is not a writable folder ({e.strerror or e})") from e
+    _check_out(args.out)
 
 
 def _cmd_mission(args) -> int:
@@ -99,15 +98,11 @@ def _cmd_mission(args) -> int:
 
     jax.config.update("jax_enable_x64", True)
     _compile_cache(args)
+    from jaxguide.params import load, preset
     from sims import mapfile, scenarios
     from sims.mission import run_mission
 
-    params = None
-    if args.params is not None:
-        from jaxguide.params import Params
-
-        with open(args.params) as fh:
-            params = Params.from_json(fh.read())
+    params = None if args.params is None else load(args.params, base=preset(args.preset))  # validated on load
     if args.map is not None:
         sc = mapfile.load_map(args.map, prior_explored=args.prior_explored, start=args.start)
         prior = sc.map.explored if args.prior_explored else None
@@ -208,6 +203,7 @@ def _cmd_tune(args) -> int:
         raise UsageError(f"arguments --steps and --n-noise: must be integers >= 1, got {args.steps}, {args.n_noise}")
     if not os.path.isfile(args.factors):
         raise UsageError(f"argument --factors: {args.factors!r} is not a file (a factor file, see tuning.factors)")
+    _check_out(args.out)
     from tuning import objectives
 
     try:
