@@ -252,14 +252,22 @@ class DStarLite(_IncrementalBase):
         The UAV's voxel is recorded even when planning from it fails (e.g. UnreachableGoalError):
         later calls plan from there, as a fresh search would.
         """
-        gr = self.grid
 
         def move():
-            si = gr.to_index(new_start, "new_start")
-            s = gr.lin(si)
-            if not gr.free[s]:
-                raise StartInObstacleError(f"new_start {np.asarray(new_start).tolist()} m (voxel {si}) lies in O")
-            self.anchor = int(s)
+            self.set_anchor(new_start)
             return self.plan()  # checks the goal, snaps the start, moves it (km) and repairs
 
         return guarded(self.throw, move)
+
+    def set_anchor(self, new_start) -> None:
+        """Record the UAV's voxel at world position new_start float[3] (m) without replanning.
+
+        Raises:
+            ValueError: outside the map; StartInObstacleError: the voxel lies in O.
+        """
+        gr = self.grid
+        si = gr.to_index(new_start, "new_start")
+        s = gr.lin(si)
+        if not gr.free[s]:
+            raise StartInObstacleError(f"new_start {np.asarray(new_start).tolist()} m (voxel {si}) lies in O")
+        self.anchor = int(s)

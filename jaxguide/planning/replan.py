@@ -33,7 +33,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from jaxguide.params import Params
-from jaxguide.planning._core import Path, StartInObstacleError, guarded
+from jaxguide.planning._core import Path, guarded
 from jaxguide.planning.astar import astar
 from jaxguide.planning.dstar_lite import DStarLite
 
@@ -212,18 +212,7 @@ class Replanner:
 
     def move_start(self, new_start) -> Path:
         """Move the UAV to new_start float[3] (m) and replan (a start in O raises / fails as in D* Lite)."""
-        ds = self.ds
-        gr = ds.grid
-
-        def move():
-            si = gr.to_index(new_start, "new_start")
-            s = gr.lin(si)
-            if not gr.free[s]:
-                raise StartInObstacleError(f"new_start {np.asarray(new_start).tolist()} m (voxel {si}) lies in O")
-            ds.anchor = int(s)
-            return None
-
-        failed = guarded(self.throw, move)
+        failed = guarded(self.throw, lambda: self.ds.set_anchor(new_start))
         self._bucket = "off_path" if self._pending is None else self._bucket
         return failed if failed is not None else self._replan()
 
