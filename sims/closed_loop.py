@@ -214,8 +214,14 @@ def _check_waypoints(waypoints, length):
         n = int(length)
         if not 1 <= n <= L:
             raise ParameterError(f"trajectory length = {length} must lie in [1, L_max = {L}]")
-        if not isinstance(waypoints, jax.core.Tracer) and not np.all(np.isfinite(np.asarray(waypoints)[:n])):
-            raise ParameterError("trajectory waypoints contain NaN or inf in their first `length` rows")
+        if not isinstance(waypoints, jax.core.Tracer):
+            valid = np.asarray(waypoints)[:n]
+            if not np.all(np.isfinite(valid)):
+                raise ParameterError("trajectory waypoints contain NaN or inf in their first `length` rows")
+            same = np.flatnonzero(np.all(valid[1:] == valid[:-1], axis=1))
+            if len(same):  # the MPC needs distinct consecutive waypoints (Sect. 3.4.3); inside jit: INVALID_INPUT
+                raise ParameterError(f"trajectory waypoints {same[0]} and {same[0] + 1} are equal: consecutive valid "
+                                     "waypoints must differ (jaxguide.schedule removes repeated points)")
     return jnp.asarray(waypoints), jnp.asarray(length, jnp.int32)
 
 
@@ -298,7 +304,13 @@ class ClosedLoop:
                 sweep: stack presets with ``jax.tree_util.tree_map``), None when they are shared.
         """
         if np.ndim(x0) == 2 and params_axis == 0:  # a sweep: every member (concrete ones) is checked
-            for b in range(np.shape(x0)[0]):
+            B = np.shape(x0)[0]
+            for path, leaf in jax.tree_util.tree_leaves_with_path(params):
+                if np.shape(leaf)[:1] != (B,):
+                    raise ParameterError(f"params_axis=0: every parameter needs a leading batch axis of x0's B = {B}; "
+                                         f"params{jax.tree_util.keystr(path)} has shape {np.shape(leaf)} (stack "
+                                         "presets with jax.tree_util.tree_map, or pass params_axis=None)")
+            for b in range(B):
                 check(jax.tree_util.tree_map(lambda a, b=b: a[b], params), None, f"ClosedLoop.reset (member {b})")
         else:
             check(params, None, "ClosedLoop.reset")

@@ -171,6 +171,15 @@ def test_bad_inputs_raise(mjx_plant):
         ClosedLoop(mjx_plant, corridors="tube")
     with pytest.raises(TypeError, match="init and step"):
         ClosedLoop(mjx_plant, controller=object())
+    # a repeated waypoint (zero-length segment) is named at the boundary, not solved as INVALID_INPUT steps
+    rep = Traj(jnp.asarray([[0, 0, 1.0], [0.5, 0, 1.0], [0.5, 0, 1.0]]), 3)
+    with pytest.raises(ParameterError, match="waypoints 1 and 2 are equal"):
+        loop.reset(P, x0, rep)
+    loop.reset(P, x0, Traj(rep.waypoints, 2))  # the repeat beyond the valid rows is padding: accepted
+    # a batch whose parameters lack the batch axis is named (params_axis=0 is the default for x0 [B, 12])
+    with pytest.raises(ParameterError, match="leading batch axis"):
+        loop.reset(P, np.stack([x0, x0]), Traj(pp, L))
+    loop.reset(P, np.stack([x0, x0]), Traj(pp, L), params_axis=None)
 
 
 # ----------------------------------------------------------------------------------------------
