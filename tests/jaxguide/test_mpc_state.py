@@ -97,3 +97,21 @@ def test_shift_warm_matches_numpy(i_prev, i, shift):
     np.testing.assert_array_equal(np.asarray(w.zT), old.zT)
     # the error coordinates round-trip: the world-frame prediction is unchanged by the re-expression
     np.testing.assert_allclose(np.asarray(w.x)[:, 0:3] + r_new, old.x[jx, 0:3] + r_old, atol=1e-14)
+
+
+@pytest.mark.slow  # one MPC compile
+def test_warm_start_only_after_an_ok_step():
+    """The next state carries a warm start only after an ok step: a start outside its polytope (PRIMAL_INFEASIBLE)
+    clears it, so the following solve starts cold; an ok step sets it (one vmapped program, two members)."""
+    m = jg.MPC()
+    n_p = G.n_az * G.n_el
+    inside = box_polytope(np.array([-1.0, -1.0, 0.0]), np.array([2.0, 1.0, 2.0]), n_p)
+    outside = box_polytope(np.array([1.0, -1.0, 0.0]), np.array([2.0, 1.0, 2.0]), n_p)  # x >= 1 m: chi0 is out
+    polys = jax.tree_util.tree_map(lambda a, b: jnp.stack([jnp.asarray(a), jnp.asarray(b)]), inside, outside)
+    s0 = m.init(P)
+    step = jax.jit(jax.vmap(lambda poly: m.step(s0, jnp.asarray(_chi0()), _reference(), poly, P)))
+    out, s1 = step(polys)
+    st = np.asarray(out.status)
+    assert jg.ok(int(st[0])) and not jg.ok(int(st[1])) and int(st[1]) & int(jg.Status.START_OUTSIDE_POLYTOPE)
+    np.testing.assert_array_equal(np.asarray(s1.has_warm), [True, False])
+    assert not np.any(np.asarray(out.warm_started))  # the first step is cold for both
