@@ -145,6 +145,25 @@ def test_references_world_lookup(rng):
     np.testing.assert_allclose(np.asarray(world.d2), distance_transform_np(vmap).d2, atol=1e-12)
 
 
+def test_references_empty_world_and_map_edges():
+    """An empty O (no obstacle anywhere) and waypoints outside the grid: r_O masked and d_term the 'exposed'
+    constant, never a NaN or a lookup of a clipped index."""
+    occ = np.zeros((10, 10, 10), bool)
+    empty = jg.World.from_map(make_map(occ, np.ones_like(occ), voxel=0.2), P)
+    occ[9, 9, 9] = True  # one obstacle voxel in the far corner
+    corner = jg.World.from_map(make_map(occ, np.ones_like(occ), voxel=0.2), P)
+    path = np.array([[0.4, 0.4, 0.4], [0.6, 0.4, 0.4], [-3.0, 0.4, 0.4], [-3.2, 0.4, 0.4], [-3.4, 0.4, 0.4],
+                     [-3.6, 0.4, 0.4]])  # rows 2.. lie outside the 2 m grid
+    pp, L = _pad(path)
+    inp, _, _ = refs.reference_at(pp, L, empty, jnp.int32(0), 0.0, P)
+    assert not bool(jnp.any(inp.r_O_mask)) and float(inp.d_term) == refs.NO_WORLD_DISTANCE
+    inp, _, _ = refs.reference_at(pp, L, corner, jnp.int32(0), 0.0, P)
+    assert [bool(m) for m in inp.r_O_mask] == [True, True, False, False]  # inside the grid: the corner voxel found
+    np.testing.assert_allclose(np.asarray(inp.r_O[0]), [1.8, 1.8, 1.8], atol=1e-12)
+    assert float(inp.d_term) == refs.NO_WORLD_DISTANCE  # the terminal waypoint lies outside the grid
+    assert all(bool(jnp.all(jnp.isfinite(a))) for a in (inp.r_O, inp.d_term, inp.psi_f))
+
+
 def test_bad_inputs_raise(mjx_plant):
     pp, L = _pad([[0, 0, 1.0], [1, 0, 1]])
     loop = ClosedLoop(mjx_plant, Linear(), corridors="box")
