@@ -113,7 +113,7 @@ def raw_mjx(plant, X0, n_steps):
     return c, t, n
 
 
-def mpc_solve(params, path, X0, plant, reps=3):
+def mpc_solve(params, path, X0, plant, reps=3, ctrl=None):
     """(compile_s, median_s, median and max iterations, timed runs, ok fraction): one batched MPC step from
     hover at s = 0 (the ok fraction by jaxguide.status.ok over the batch).
 
@@ -124,7 +124,7 @@ def mpc_solve(params, path, X0, plant, reps=3):
 
     box = ClosedLoop(plant, Linear(), corridors="box").reset(params, X0[0], path).box
     v = params.vehicle
-    ctrl = MPC()
+    ctrl = MPC() if ctrl is None else ctrl
     state0 = ctrl.init(params, dtype=X0.dtype)
 
     def one(x):
@@ -205,6 +205,9 @@ def main(argv=None):
     ap.add_argument("--no-grad", action="store_true", help="skip the gradient case")
     ap.add_argument("--append", action="store_true", help="append to the results file instead of replacing it")
     ap.add_argument("--out", type=Path, default=RESULTS, help="results file of a full run (default %(default)s)")
+    ap.add_argument("--mpc-settings", nargs="*", default=[],
+                    help="extra MPC controllers to time beside jaxguide.MPC(): JSON objects of MPC settings, e.g. "
+                         "'{\"products\": \"auto\", \"batch_compact\": true}' (case name mpc+<settings>)")
     ap.add_argument("--n-mpc-large", type=int, default=4,
                     help="MPC steps of the closed-loop MPC case at batch > 64 (run once; default %(default)s)")
     args = ap.parse_args(argv)
@@ -213,11 +216,14 @@ def main(argv=None):
     n_sub = 25  # dT = 0.05 s over h = 2 ms
     batches = [4] if args.quick else [1, 64, 1024]
     controllers = [("mpc", MPC()), ("linear", Linear())]
+    for js in args.mpc_settings:
+        kw = json.loads(js)
+        controllers.insert(-1, ("mpc+" + ",".join(f"{k}={v}" for k, v in kw.items()), MPC(**kw)))
     if args.quick:
         controllers = [c for c in controllers if c[0] == "linear"]
     if args.batches:
         batches = args.batches
-    run_ctrl = [c for c in controllers if not args.controllers or c[0] in args.controllers]
+    run_ctrl = [c for c in controllers if not args.controllers or c[0].split("+")[0] in args.controllers]
     lines = []
     mach = machine()
     out = None
@@ -246,11 +252,12 @@ def main(argv=None):
         for name, ctrl in run_ctrl:
             # MPC steps per closed-loop call and timed repeats: batch 1024 x MPC costs seconds per MPC step
             # on 2 cores, so the large MPC case runs --n-mpc-large steps once (said in its case)
-            n_mpc = 2 if args.quick else (10 if not large else (args.n_mpc_large if name == "mpc" else 4))
+            is_mpc = name.startswith("mpc")
+            n_mpc = 2 if args.quick else (10 if not large else (args.n_mpc_large if is_mpc else 4))
             reps = 1 if large else 2
             res[name] = (n_mpc,) + closed_loop(params, path, X0, plant, ctrl, n_mpc, reps=reps)
         t_lin = res["linear"][2] / res["linear"][0] if "linear" in res else float("nan")  # per MPC interval
-        for name, _ in run_ctrl:
+        for name, ctrl in run_ctrl:
             n_mpc, c_cl, t_cl, it_med, it_max, reps, ok_loop = res[name]
             t_int = t_cl / n_mpc  # closed loop, per MPC interval (n_sub physics steps)
             case = {"batch": B, "controller": name, "dtype": args.dtype, "n_sub": n_sub, "n_mpc": n_mpc,
@@ -268,9 +275,9 @@ def main(argv=None):
                 "ok_fraction": {"in_loop": ok_loop},  # controller steps with jaxguide.status.ok
                 "machine": mach,
             }
-            if name == "mpc":
+            if name.startswith("mpc"):
                 m_reps = 2 if large else 3
-                c_m, t_m, iters, iters_max, m_n, ok_sep = mpc_solve(params, path, X0, plant, reps=m_reps)
+                c_m, t_m, iters, iters_max, m_n, ok_sep = mpc_solve(params, path, X0, plant, reps=m_reps, ctrl=ctrl)
                 line["ok_fraction"]["separate"] = ok_sep
                 case["mpc_solve_reps"] = m_n
                 implied = t_m + n_sub * t_mjx

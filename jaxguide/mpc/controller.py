@@ -167,7 +167,12 @@ class MPC:
         tol: convergence tolerance; None = the solver's default per dtype (1e-10 float64, 1e-4 float32;
             see :func:`jaxguide.qp.solve`).
         adjoint: "implicit" (KKT implicit differentiation) or "unrolled".
-        products: "fused" or "dot" (how the Riccati recursion multiplies; see :func:`jaxguide.qp.solve`).
+        products: "fused", "dot", "auto" or "last" (how the Riccati recursion multiplies, one instance and
+            under ``vmap``; see :func:`jaxguide.qp.solve`).
+        batch_compact: under ``vmap`` (a batch of closed loops or a sweep), gather the unconverged members
+            into smaller static buckets so a few slow members do not set the batch's cost (see
+            :func:`jaxguide.qp.solve`); no effect on one instance.
+        batch_chunk: None, or under ``vmap`` iterate over consecutive chunks of this many members.
         warm_start: start each solve from the previous ``ok`` step's solution, shifted (:func:`shift_warm`).
         warm_floor: how far a warm start is pushed into the interior (see :func:`jaxguide.qp.solve`).
 
@@ -182,6 +187,8 @@ class MPC:
     tol: float | None = None
     adjoint: str = "implicit"
     products: str = "fused"
+    batch_compact: bool = False
+    batch_chunk: int | None = None
     warm_start: bool = True
     warm_floor: float = 1e-2
 
@@ -192,8 +199,13 @@ class MPC:
             raise ValueError(f"MPC tol = {self.tol!r} must be > 0 (or None: the default per dtype)")
         if self.adjoint not in ("implicit", "unrolled"):
             raise ValueError(f"MPC adjoint must be 'implicit' or 'unrolled', got {self.adjoint!r}")
-        if self.products not in ("fused", "dot"):
-            raise ValueError(f"MPC products must be 'fused' or 'dot', got {self.products!r}")
+        if self.products not in ("fused", "dot", "auto", "last"):
+            raise ValueError(f"MPC products must be 'fused', 'dot', 'auto' or 'last', got {self.products!r}")
+        if not isinstance(self.batch_compact, bool):
+            raise ValueError(f"MPC batch_compact must be a bool, got {self.batch_compact!r}")
+        if self.batch_chunk is not None and not (isinstance(self.batch_chunk, int | np.integer)
+                                                 and not isinstance(self.batch_chunk, bool) and self.batch_chunk >= 1):
+            raise ValueError(f"MPC batch_chunk = {self.batch_chunk!r} must be None or an integer >= 1")
         if not isinstance(self.warm_start, bool):
             raise ValueError(f"MPC warm_start must be a bool, got {self.warm_start!r}")
         if not 0.0 < float(self.warm_floor) < 0.5:
@@ -320,7 +332,8 @@ class MPC:
 
     def _solve(self, prob, warm: WarmStart, use_warm, g):
         kw = dict(max_iter=self.max_iter, tol=self.tol, adjoint=self.adjoint, infeas_tol=g.infeas_tol,
-                  soft_tol=g.terminal_tol, products=self.products)
+                  soft_tol=g.terminal_tol, products=self.products, batch_compact=self.batch_compact,
+                  batch_chunk=self.batch_chunk)
         if not self.warm_start:
             return qp.solve(prob, **kw)
         return qp.solve(prob, warm=warm, warm_valid=use_warm, warm_floor=self.warm_floor, **kw)

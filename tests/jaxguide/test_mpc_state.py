@@ -55,10 +55,28 @@ def test_state_size_mismatch_is_named():
 @pytest.mark.parametrize("kw, frag", [(dict(max_iter=0), "max_iter"), (dict(max_iter=2.5), "max_iter"),
                                       (dict(tol=-1.0), "tol"), (dict(adjoint="fd"), "adjoint"),
                                       (dict(products="x"), "products"), (dict(warm_start=1), "warm_start"),
-                                      (dict(warm_floor=0.5), "warm_floor")])
+                                      (dict(warm_floor=0.5), "warm_floor"), (dict(products="last"), None),
+                                      (dict(batch_compact=1), "batch_compact"), (dict(batch_chunk=0), "batch_chunk"),
+                                      (dict(batch_chunk=True), "batch_chunk")])
 def test_settings_checked(kw, frag):
+    if frag is None:  # accepted
+        assert jg.MPC(**kw) == jg.MPC(**kw)
+        return
     with pytest.raises(ValueError, match=frag):
         jg.MPC(**kw)
+
+
+def test_batched_settings_reach_the_solver(monkeypatch):
+    """products, batch_compact and batch_chunk are passed to qp.solve as given (cold and warm paths)."""
+    seen = []
+    monkeypatch.setattr(mpc.controller.qp, "solve", lambda prob, **kw: seen.append(kw))
+    g = P.guidance
+    for ws in (False, True):
+        m = jg.MPC(products="auto", batch_compact=True, batch_chunk=64, warm_start=ws)
+        m._solve(None, None, True, g)
+    assert len(seen) == 2
+    for kw in seen:
+        assert (kw["products"], kw["batch_compact"], kw["batch_chunk"]) == ("auto", True, 64)
 
 
 def test_equal_settings_hash_equal():
