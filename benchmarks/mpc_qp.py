@@ -216,24 +216,30 @@ def run_peer(name, F, reps=1):
     args = dict(P=F["P"], q=F["q"], G=F["G"], h=F["h"], A=F["A"], b=F["b"], lb=F["lb"])
     times, x = [], None
     for _ in range(reps):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             x = qpsolvers.solve_qp(**args, solver=solver, **kw)
-        times.append(time.perf_counter() - t0)
-    return min(times), x
+        times.append((time.perf_counter() - t0, time.process_time() - c0))
+    CPU_S[0] = min(c for _, c in times)  # process CPU time of the fastest repeat (robust to a shared machine)
+    return min(t for t, _ in times), x
 
 
 def timeit(fn, *args, reps=5):
     out = fn(*args)
     jax.block_until_ready(out)
-    ts = []
+    ts, cs = [], []
     for _ in range(reps):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         out = fn(*args)
         jax.block_until_ready(out)
         ts.append(time.perf_counter() - t0)
+        cs.append(time.process_time() - c0)
+    CPU_S[0] = statistics.median(cs)  # process CPU time (all of XLA's threads), median
     return statistics.median(ts), out
+
+
+CPU_S = [0.0]  # the process CPU seconds of the last timeit / run_peer call
 
 
 def emit(rows, **row):
@@ -271,29 +277,34 @@ def bench(args):
     single_ms = {}
     osqp_ms = {}
     piqp_ms = {}
+    cpu_ms = {}  # the same keys as single_ms and piqp ("piqp", N): process CPU time
     for N in Ns:
         insts = [instance(rng, N) for _ in range(n_inst)]
         forms = [qpsolvers_form(p) for p in insts]
         # peers, one at a time on the same QPs; proxsuite needs ~25 s per instance here (its
         # proximal iterations crawl with the 1e3-1e4 slack penalties), so it gets a subset
         n_prox = {20: 2}.get(N, 0) if not args.quick else 1
-        peer_ms, peer_x = {}, {}
+        peer_ms, peer_x, peer_cpu = {}, {}, {}
         for name in peers:
             sub = forms[:n_prox] if name.startswith("proxsuite") else forms
             if not sub:
                 continue
-            ts, xs = [], []
+            ts, xs, cs = [], [], []
             for F in sub:
+                CPU_S[0] = float("nan")  # proxsuite is timed inside run_proxsuite (wall only)
                 t, x = run_peer(name, F, reps=1 if (args.quick or name.startswith("proxsuite")) else 2)
                 ts.append(t)
                 xs.append(x)
+                cs.append(CPU_S[0])
             peer_ms[name] = 1e3 * statistics.median(ts)
+            peer_cpu[name] = 1e3 * statistics.median(cs)
             peer_x[name] = xs
         ref_name = "clarabel" if "clarabel" in peer_x else "piqp"
         ref = peer_x[ref_name]  # all instances; proxsuite agreement reported on its subset
         prox = peer_x.get("proxsuite_dense", [])
         osqp_ms[N] = peer_ms.get("osqp")
         piqp_ms[N] = peer_ms.get("piqp")
+        cpu_ms[("piqp", N)] = peer_cpu.get("piqp")
         peer_diff = {
             k: float(max(np.abs(x[: F["nz"]] - r[: F["nz"]]).max() for x, r, F in zip(v, prox, forms, strict=False)))
             for k, v in peer_x.items()
@@ -307,20 +318,24 @@ def bench(args):
             t0 = time.perf_counter()
             jax.block_until_ready(f1(p0))
             compile_s = time.perf_counter() - t0
-            ts, its, diff, dprox = [], [], 0.0, 0.0
+            ts, its, diff, dprox, cs = [], [], 0.0, 0.0, []
             for i, p in enumerate(insts):
                 t, sol = timeit(f1, to_problem(p, dtype, batched=False), reps=3 if args.quick else 5)
                 ts.append(t)
+                cs.append(CPU_S[0])
                 its.append(int(sol.iterations))
                 diff = max(diff, float(np.abs(primal(sol) - ref[i][: forms[i]["nz"]]).max()))
                 if i < len(prox) and prox[i] is not None:
                     dprox = max(dprox, float(np.abs(primal(sol) - prox[i][: forms[i]["nz"]]).max()))
             ours = 1e3 * statistics.median(ts)
             single_ms[(N, dname)] = ours
+            cpu_ms[(N, dname)] = 1e3 * statistics.median(cs)
             emit(rows, bench="mpc_qp", case=dict(mode="single", N=N, batch=1, dtype=dname, m=M, mT=MT, tol=tol,
                                                  products="fused"),
                  ours_ms=ours, compile_s=compile_s, peers_ms=peer_ms,
-                 ratio={k: v / ours for k, v in peer_ms.items()}, max_abs_diff=diff, diff_reference=ref_name,
+                 ratio={k: v / ours for k, v in peer_ms.items()}, ours_cpu_ms=1e3 * statistics.median(cs),
+                 peers_cpu_ms=peer_cpu, cpu_ratio={k: v / (1e3 * statistics.median(cs)) for k, v in peer_cpu.items()},
+                 max_abs_diff=diff, diff_reference=ref_name,
                  max_abs_diff_vs_proxsuite=dprox if prox else None, n_proxsuite=len(prox),
                  peer_diff_vs_proxsuite=peer_diff,
                  passes=float(np.mean(its)), us_per_pass=1e3 * ours / float(np.mean(its)))  # fmt: skip
@@ -336,17 +351,20 @@ def bench(args):
                 compile_s = time.perf_counter() - t0
                 t, sol = timeit(fb, P, reps=3 if nb <= 64 else args.reps_1024)
                 per = 1e3 * t / nb
+                per_cpu = 1e3 * CPU_S[0] / nb
                 diff = max(float(np.abs(primal(sol, i) - ref[i][: forms[i]["nz"]]).max()) for i in range(n_inst))
                 passes = int(np.max(np.asarray(sol.iterations)))
                 emit(rows, bench="mpc_qp", case=dict(mode="batch", N=N, batch=nb, dtype=dname, m=M, mT=MT, tol=tol,
                                                      **kw),
                      ours_ms=per, compile_s=compile_s, peers_ms=peer_ms,
-                     ratio={k: v / per for k, v in peer_ms.items()}, max_abs_diff=diff, passes=passes,
+                     ratio={k: v / per for k, v in peer_ms.items()}, ours_cpu_ms=per_cpu, peers_cpu_ms=peer_cpu,
+                     cpu_ratio={k: v / per_cpu for k, v in peer_cpu.items()}, max_abs_diff=diff, passes=passes,
                      passes_mean=float(np.mean(np.asarray(sol.iterations))), us_per_pass=1e3 * per / passes,
                      solved=float(np.mean(np.asarray(sol.status) & 1)),  # the SOLVED bit (kept for old results)
                      ok_fraction=float(np.mean(np.asarray(ok(sol.status)))))  # fmt: skip
                 if nb == 1024:
                     single_ms[(N, dname, "b1024")] = min(per, single_ms.get((N, dname, "b1024"), per))
+                    cpu_ms[(N, dname, "b1024")] = min(per_cpu, cpu_ms.get((N, dname, "b1024"), per_cpu))
     if jax.devices()[0].platform == "gpu":
         for N in Ns:
             for dtype in dtypes:
@@ -383,7 +401,18 @@ def bench(args):
         if (80, "float64") in single_ms and s40:
             r = single_ms[(80, "float64")] / s40
             tg["N80_over_N40_le_2.2"] = dict(ratio=r, met=bool(r <= 2.2))
-        emit(rows, bench="mpc_qp", case=dict(mode="targets"), targets=tg)
+        # the same targets in process CPU time (ours counts all of XLA's threads; PIQP runs on one), which a
+        # shared machine's load inflates far less than wall time
+        pc = cpu_ms.get(("piqp", 40))
+        if pc and cpu_ms.get((40, "float64")):
+            tg["cpu_single_N40_le_piqp"] = dict(value_ms=cpu_ms[(40, "float64")], piqp_ms=pc,
+                                                met=bool(cpu_ms[(40, "float64")] <= pc))
+        for dname, k in (("float64", 5), ("float32", 8)):
+            b = cpu_ms.get((40, dname, "b1024"))
+            if b is not None and pc:
+                tg[f"cpu_batch1024_{dname}_le_piqp_over_{k}"] = dict(value_ms=b, piqp_ms=pc, ratio=pc / b,
+                                                                     met=bool(b <= pc / k))
+        emit(rows, bench="mpc_qp", case=dict(mode="targets"), targets=tg, load_avg_1min=os.getloadavg()[0])
     return rows
 
 
