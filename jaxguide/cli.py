@@ -218,7 +218,8 @@ def _cmd_tune(args) -> int:
 
     pool = None if args.pool is None else ("auto" if args.pool == "auto" else [s for s in args.pool.split(",") if s])
     r = run_tune(args.method, args.objective, args.factors, args.budget, args.out, cases=args.cases,
-                 n_noise=args.n_noise, steps=args.steps, seed=args.seed, pool=pool, progress=not args.no_progress)
+                 n_noise=args.n_noise, steps=args.steps, seed=args.seed, pool=pool, progress=not args.no_progress,
+                 predict=args.predict)
     b = r["budget"]
     print(f"jaxguide tune: {r['method']}{' ' + r['array'] if 'array' in r else ''}, {b['rows']} rows x {b['cases']} "
           f"cases = {b['rollouts']} rollouts (budget {b['limit']}); case {args.cases}, {args.steps} MPC steps; "
@@ -281,6 +282,9 @@ def build_parser() -> argparse.ArgumentParser:
     tp.add_argument("--steps", type=int, default=100, help="MPC steps per rollout, default 100 (5 s)")
     tp.add_argument("--seed", type=int, default=0)
     tp.add_argument("--pool", default=None, help="Taguchi: comma-separated factors to pool, or 'auto'")
+    tp.add_argument("--predict", default="significant", choices=["significant", "all"],
+                    help="Taguchi: the factors summed in the predicted optimum: those significant at alpha = 0.05 "
+                         "(default) or every unpooled one")
     tp.add_argument("--no-progress", action="store_true")
     _add_compile_cache_flag(tp)
     tp.set_defaults(func=_cmd_tune)

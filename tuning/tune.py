@@ -6,7 +6,10 @@ the full factorial of the levels); check the budget, which counts rollouts (desi
 every row over every case in one sweep (:func:`tuning.sweep.sweep`); score each rollout with the
 weighted objective (smaller is better).  Taguchi: the S/N ratio (smaller-the-better) of each row over
 the noise cases, main effects, ANOVA (factors pooled as asked, or Taguchi's pooling-up when the
-design leaves fewer than 2 error df), the predicted optimum with its confidence interval, and a
+design leaves fewer than 2 error df), the predicted optimum with its confidence interval (by default from
+the factors significant at ``alpha`` only, as Taguchi practice has it: summing the best-level effects of
+factors that are noise, F ~ 1, biases the prediction upward by the largest of their noisy level means;
+``predict="all"`` sums every unpooled factor), and a
 confirmation run of the optimum over the same cases, reported against the interval.  Random / grid:
 the row of least mean objective (its rerun is the confirmation).
 
@@ -42,11 +45,14 @@ def _cases(name, base, factors, n_noise, steps, seed):
 
 def run_tune(method: str, objective: str, factors_path, budget: int, out_dir, *, cases: str = "high_bay",
              n_noise: int = 2, steps: int = 100, seed: int = 0, pool=None, alpha: float = 0.05,
-             chunk: int | None = None, memory_mb: float = 1024.0, progress: bool = True) -> dict:
+             chunk: int | None = None, memory_mb: float = 1024.0, progress: bool = True,
+             predict: str = "significant") -> dict:
     """Run a study (module docstring); returns results.json's content."""
     t_start = time.perf_counter()
     if method not in ("taguchi", "random", "grid"):
         raise ParameterError(f"tune: --method {method!r} is not one of taguchi, random, grid")
+    if predict not in ("significant", "all"):
+        raise ParameterError(f"tune: --predict {predict!r} is not one of significant, all")
     weights = objm.parse(objective)
     base, factors = fac.load_factors(factors_path)
     n_cases = n_noise
@@ -84,13 +90,14 @@ def run_tune(method: str, objective: str, factors_path, budget: int, out_dir, *,
         else:  # Taguchi's pooling-up when the design leaves fewer than 2 error df (saturated arrays)
             saturated = len(D) - 1 - sum(len(f.levels) - 1 for f in factors) < 2
             table = tg.anova(D, sn, names, pool="auto" if saturated else ())
-        pred = tg.optimum(table, maximize=True, alpha=alpha, r=1)
+        pred = tg.optimum(table, maximize=True, significant=alpha if predict == "significant" else None,
+                          alpha=alpha, r=1)
         best_vals = {f.name: f.levels[pred.levels.get(f.name, _best_level(D, sn, j))]
                      for j, f in enumerate(factors)}  # fmt: skip
         report.update({"array": name, "columns": cols.tolist(), "sn": sn.tolist(), "anova": table.as_rows(),
                        "response_table": {k: v.tolist() for k, v in tg.main_effects(D, sn, names).items()},
                        "prediction": {"sn": pred.value, "ci_mean": pred.ci_mean, "ci_confirm": pred.ci_confirm,
-                                      "n_eff": pred.n_eff, "alpha": alpha, "levels": pred.levels,
+                                      "n_eff": pred.n_eff, "alpha": alpha, "levels": pred.levels, "predict": predict,
                                       "factors_in_sum": list(pred.factors)}})  # fmt: skip
     else:
         i = int(np.argmin(y.mean(1)))
@@ -144,8 +151,12 @@ def _confirmation_text(r: dict) -> str:
                      f"{c['sn']:.3f} dB: {'within' if c['within_ci'] else 'OUTSIDE'} the interval; best design row "
                      f"{c['best_design_row_sn']:.3f} dB")  # fmt: skip
         if not c["within_ci"]:
-            lines.append("outside: the additive model misses interactions between the factors, or the pooled "
-                         "error underestimates the noise (few noise cases); see the ANOVA in results.json")
+            y = np.asarray(r["y"])  # [rows, cases]: where the confirmation set stands among the design rows
+            ranks = ", ".join(f"case {k}: {c['y'][k]:.4g} beats {int((y[:, k] > c['y'][k]).sum())} of {len(y)} rows"
+                              f" (their mean {y[:, k].mean():.4g})" for k in range(y.shape[1]))
+            lines.append("outside: the additive model misses interactions between the factors (or between factors "
+                         "and noise cases), or the pooled error underestimates the noise (few noise cases); "
+                         f"per case, smaller is better: {ranks}; see the ANOVA in results.json")
     return "\n".join(lines)
 
 

@@ -62,9 +62,18 @@ def test_run_tune_taguchi_on_a_stubbed_sweep_writes_every_output(monkeypatch, tm
     monkeypatch.setattr(tuning.tune, "_cases", lambda *a: ([_Case(0), _Case(1)], []))
     r = tuning.tune.run_tune("taguchi", "tracking", EXAMPLES / "factors_small.json", 18, tmp_path, progress=False)
     assert r["array"] == "L9" and r["budget"] == {"limit": 18, "rollouts": 18, "rows": 9, "cases": 2}
-    assert calls == [9, 1]  # the design, then the confirmation run
+    assert calls[:2] == [9, 1]  # the design, then the confirmation run
     assert r["prediction"]["levels"]["mu13"] == 1  # mu13 = 0.6 minimizes the stub
     assert r["confirmation"]["values"]["mu13"] == 0.6
+    # the predicted optimum sums the factors significant at alpha only (the default); "all" sums every one
+    sig = {row["source"] for row in r["anova"] if row.get("p") is not None and row["p"] < 0.05}
+    assert "mu13" in sig and set(r["prediction"]["factors_in_sum"]) == sig
+    r_all = tuning.tune.run_tune("taguchi", "tracking", EXAMPLES / "factors_small.json", 18, tmp_path / "all",
+                                 progress=False, predict="all")
+    unpooled = {row["source"] for row in r_all["anova"] if row.get("p") is not None}
+    assert set(r_all["prediction"]["factors_in_sum"]) == unpooled >= sig
+    with pytest.raises(jg.ParameterError, match="--predict"):
+        tuning.tune.run_tune("taguchi", "tracking", EXAMPLES / "factors_small.json", 18, tmp_path, predict="some")
     for f in ("results.json", "best_params.json", "confirmation.txt", "response_table.txt", "main_effects.png",
               "sn_ratios.png"):
         assert (tmp_path / f).exists(), f
