@@ -172,8 +172,10 @@ class Replanner:
         src, extra = (w, {}) if w is not None else (ds._d2, {"voxel": ds.grid.voxel, "origin": ds.grid.origin})
         return astar(src, self._start_pos(), self.goal_pos, self.params, throw=self.throw, **self.kw, **extra)
 
-    def update(self, world) -> Path:
-        """Install a new map (a World, e.g. ``world.update(...)``, or an O mask) and replan."""
+    def update(self, world, start=None) -> Path:
+        """Install a new map (a World, e.g. ``world.update(...)``, or an O mask) and replan; with
+        ``start`` float[3] (m) the UAV's new position too, in the same replan (what a mission does after
+        each flown chunk: one repair or one fresh search, not two)."""
         prev = self.world
         new = self.ds._world_of(world, prev)
         hit = None
@@ -185,7 +187,18 @@ class Replanner:
             hit = (d_new != d_old) & (np.minimum(d_new, d_old) <= self.ds.cap)
         self._bucket = bucket_of(hit)
         self._pending = new
+        if start is not None:
+            failed = guarded(self.throw, lambda: self.ds.set_anchor(start))
+            if failed is not None:
+                return failed
         return self._replan()
+
+    def set_danger(self, danger) -> Path:
+        """Replace Algorithm 3.3's danger set (bool[nx, ny, nz] or None) for both ways (the D* Lite state,
+        after absorbing a pending World, and later fresh searches); returns the repaired path."""
+        self.kw["danger"] = danger
+        self._absorb()
+        return self.ds.set_danger(danger)
 
     def add_obstacles(self, idx) -> Path:
         """Add O voxels int[K, 3] (occupied and explored) and replan."""

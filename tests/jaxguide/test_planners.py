@@ -786,3 +786,36 @@ def test_replanner_chooses_by_predicted_work():
     assert bucket_of(hit) == "50-75%"  # the hit nearest the goal decides
     hit[9] = True
     assert bucket_of(hit) == "75-100%"
+
+
+@pytest.mark.parametrize("force", ["repair", "fresh"])
+def test_replanner_update_with_start_and_set_danger(force):
+    """update(world, start) replans once for a new map and a moved UAV; set_danger reaches both ways."""
+    from jaxguide.planning import CostModel, Replanner
+
+    rng = np.random.default_rng(21)
+    p = maps.PRESETS["tactical"]
+    amap = maps.random_aisle_map(rng, "tactical")
+    O = amap.O.copy()
+    world = jaxguide.World.from_map(jaxguide.make_map(O, True, voxel=amap.voxel), p)
+    s, t = amap.world(amap.start), amap.world(amap.goal)
+    rp = Replanner(world, s, t, p, model=CostModel(force=force), throw=False)
+    first = rp.plan()
+    assert ok(first.status) and len(first) > 4
+    add = maps.change_near_path(rng, amap, O, first.indices, np.asarray(amap.start), amap.goal, p)
+    O[tuple(add.T)] = True
+    w2 = jaxguide.World.from_map(jaxguide.make_map(O, True, voxel=amap.voxel), p)
+    s2 = amap.world(np.asarray(first.indices[2]))
+    got = rp.update(w2, start=s2)
+    want = astar(w2, s2, t, p, throw=False)
+    assert ok(got.status) == ok(want.status)
+    assert got.cost == pytest.approx(want.cost, rel=1e-12)
+    assert [e["choice"] for e in rp.log] == ["initial", force]  # one replan for the map and the move
+    danger = np.zeros(O.shape, bool)
+    mid = np.asarray(want.indices[len(want) // 2])
+    danger[tuple(slice(max(c - 6, 0), c + 6) for c in mid)] = True
+    want_d = astar(w2, s2, t, p, danger=danger, throw=False)
+    assert want_d.cost > want.cost  # the danger set lies across the path
+    assert rp.set_danger(danger).cost == pytest.approx(want_d.cost, rel=1e-12)
+    rp.model.force = "fresh"  # a later fresh search keeps the danger set
+    assert rp.move_start(s2).cost == pytest.approx(want_d.cost, rel=1e-12)
