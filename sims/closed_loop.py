@@ -25,8 +25,13 @@ loop.  Done criteria: a non-finite state, |phi| or |theta| >= pi/2 - eps_att, u1
 DIVERGED | DONE and the member's plant and thrust state are frozen at the last good values, so no NaN
 reaches the state or the records), a controller status that is not ``ok`` (:func:`jaxguide.ok`) on
 n_infeas consecutive MPC steps (DONE), or the goal held for ``goal_hold`` seconds (DONE).  A single
-not-ok step is applied as the controller returned it (the MPC's elastic solution; its hover command on
-INVALID_INPUT) and counted.  The goal (the trajectory's last waypoint) is reached when ||r - goal|| <=
+not-ok step is counted and, with ``fallback="elastic"`` (the default), applied as the controller returned
+it (the MPC's elastic solution; its hover command on INVALID_INPUT); with ``fallback="hover"`` the loop
+applies its own hover command instead: lambda = 0 with the error-coordinate origin at the *hold point*
+(the position and yaw measured at the first step of the not-ok run), so that (3.17)'s pre-stabilizing
+Hurwitz law alone brings the UAV to rest there (linear and exponentially stable wherever the
+linearization is defined; no solver output is applied while the solver fails).  The goal (the
+trajectory's last waypoint) is reached when ||r - goal|| <=
 0.1 m and ||v|| <= 0.1 m/s (GOAL_REACHED; ``goal_time`` is the first such physics step's time).
 Rotor commands outside [0, T_max] are clamped and counted (CLAMPED).  Everything is differentiable
 w.r.t. the float leaves of ``params`` and of ``x0`` (autodiff through MJX; polytopes and world
@@ -53,6 +58,7 @@ from sims.references import reference_at
 GOAL_TOL_POS = 0.1  #: goal reached when ||r - goal|| <= this (m) ...
 GOAL_TOL_VEL = 0.1  #: ... and ||v|| <= this (m/s)
 CORRIDORS = ("bubble_bath", "box")
+FALLBACKS = ("elastic", "hover")
 _RAW_BITS = int(Status.DIVERGED | Status.DONE)
 
 
@@ -87,6 +93,7 @@ class LoopState:
         not_ok_run: int32 consecutive not-ok controller steps; n_not_ok: int32 total not-ok steps;
         n_infeas: int32 total PRIMAL_INFEASIBLE steps (among the not-ok ones).
         n_clamped: int32 physics steps with a clamped rotor command.
+        r_hold: f[3], psi_hold: f the hold point of the current not-ok run (``fallback="hover"``).
         goal_time: f first time (s) the goal criterion held (inf if never).
         thrust: f[4] the last rotor command applied (N, before clamping).
         n_sub: static physics steps per MPC step.
@@ -117,6 +124,8 @@ class LoopState:
     n_clamped: Any
     goal_time: Any
     thrust: Any
+    r_hold: Any
+    psi_hold: Any
     n_sub: int = 1
     mapped: tuple | None = None
 
@@ -264,6 +273,8 @@ class ClosedLoop:
             or "box" (the fixed box around the trajectory plus ``box_margin``).
         box_margin: margin (m) of the box, > 0.
         record_physics: also record the physics-rate states and commands.
+        fallback: what a not-ok controller step applies: "elastic" (the controller's output as returned)
+            or "hover" (lambda = 0 about the hold point; see the module docstring).
     """
 
     plant: Any
@@ -271,6 +282,7 @@ class ClosedLoop:
     corridors: str = "bubble_bath"
     box_margin: float = 1.0
     record_physics: bool = False
+    fallback: str = "elastic"
 
     def __post_init__(self):
         if self.controller is None:
@@ -279,6 +291,8 @@ class ClosedLoop:
             object.__setattr__(self, "controller", MPC())
         if self.corridors not in CORRIDORS:
             raise ParameterError(f"corridors must be one of {CORRIDORS}, got {self.corridors!r}")
+        if self.fallback not in FALLBACKS:
+            raise ParameterError(f"fallback must be one of {FALLBACKS}, got {self.fallback!r}")
         if not float(self.box_margin) > 0:
             raise ParameterError(f"box_margin = {self.box_margin} must be > 0 m")
         for name in ("init", "step"):
@@ -338,7 +352,8 @@ class ClosedLoop:
     def run(self, state: LoopState, n: int):
         """Advance by n MPC steps (n n_sub physics steps): ``(state, Records)``, jit-compiled once per
         (controller, corridors, record_physics, n, shapes); vmap and grad through it."""
-        kw = dict(controller=self.controller, corridors=self.corridors, record_physics=self.record_physics)
+        kw = dict(controller=self.controller, corridors=self.corridors, record_physics=self.record_physics,
+                  fallback=self.fallback)
         if state.mapped is None:
             return _run(self.plant, state, int(n), **kw)
         return _run_batch(self.plant, state, int(n), **kw)
@@ -346,7 +361,7 @@ class ClosedLoop:
 
 #: the LoopState fields with a batch axis in a batch (params too when they are stacked)
 _MAPPED = ("plant", "delta", "lam", "r_ref", "psi_ref", "psi_f", "ctrl", "s", "n_phys", "status", "done",
-           "not_ok_run", "n_not_ok", "n_infeas", "n_clamped", "goal_time", "thrust")
+           "not_ok_run", "n_not_ok", "n_infeas", "n_clamped", "goal_time", "thrust", "r_hold", "psi_hold")
 
 
 def _init_state(plant, controller, box_margin, params, x0, delta0, waypoints, length, world, goal_hold, n_sub,
@@ -364,7 +379,8 @@ def _init_state(plant, controller, box_margin, params, x0, delta0, waypoints, le
         r_ref=x0[0:3], psi_ref=x0[5], psi_f=x0[5], ctrl=controller.init(params, n_planes=n_p, dtype=dtype),
         s=jnp.int32(0), n_phys=jnp.int32(0), status=jnp.int32(0), done=jnp.asarray(False),
         not_ok_run=jnp.int32(0), n_not_ok=jnp.int32(0), n_infeas=jnp.int32(0), n_clamped=jnp.int32(0),
-        goal_time=z + jnp.inf, thrust=jnp.full(4, 0.25, dtype) * (v.m * v.g), n_sub=n_sub, mapped=mapped,
+        goal_time=z + jnp.inf, thrust=jnp.full(4, 0.25, dtype) * (v.m * v.g), r_hold=x0[0:3], psi_hold=x0[5],
+        n_sub=n_sub, mapped=mapped,
     )  # fmt: skip
 
 
@@ -443,7 +459,7 @@ def _physics_step(plant: quad.Plant, c: LoopState, dtype):
     return c, (x_s, T_s, tilt, any_clamp)
 
 
-def _mpc_step(plant: quad.Plant, controller, corridors: str, record_physics: bool, c: LoopState):
+def _mpc_step(plant: quad.Plant, controller, corridors: str, record_physics: bool, fallback: str, c: LoopState):
     params = c.params
     dtype = c.waypoints.dtype
     x = quad.plant_read(plant, c.plant).astype(dtype)
@@ -458,6 +474,15 @@ def _mpc_step(plant: quad.Plant, controller, corridors: str, record_physics: boo
     # is applied: its last finite outputs and controller state are kept
     finite = jnp.all(jnp.isfinite(lam)) & jnp.all(jnp.isfinite(r_ref)) & jnp.isfinite(psi_ref)
     active0 = ~c.done
+    not_ok0 = active0 & ~ok(cstatus)
+    # the hold point: where the not-ok run began (kept along the run)
+    r_hold = jnp.where(not_ok0 & (c.not_ok_run == 0), chi0[0:3], c.r_hold)
+    psi_hold = jnp.where(not_ok0 & (c.not_ok_run == 0), chi0[12], c.psi_hold)
+    if fallback == "hover":  # lambda = 0 about the hold point: the Hurwitz law of (3.17) alone
+        lam = jnp.where(not_ok0, jnp.zeros_like(lam), lam)
+        r_ref = jnp.where(not_ok0, r_hold.astype(r_ref.dtype), r_ref)
+        psi_ref = jnp.where(not_ok0, jnp.asarray(psi_hold, jnp.result_type(psi_ref)), psi_ref)
+        finite = jnp.all(jnp.isfinite(lam)) & jnp.all(jnp.isfinite(r_ref)) & jnp.isfinite(psi_ref)
     bad_ctrl = active0 & ~finite
     done = c.done | bad_ctrl
     active = ~done
@@ -477,7 +502,8 @@ def _mpc_step(plant: quad.Plant, controller, corridors: str, record_physics: boo
         status=(c.status | jnp.where(bad_ctrl, jnp.int32(_RAW_BITS), 0)
                 | jnp.where(stop, jnp.int32(int(Status.DONE)), 0)),
         done=done | stop, not_ok_run=not_ok_run, n_infeas=c.n_infeas + infeasible.astype(jnp.int32),
-        n_not_ok=c.n_not_ok + not_ok.astype(jnp.int32),
+        n_not_ok=c.n_not_ok + not_ok.astype(jnp.int32), r_hold=r_hold.astype(dtype),
+        psi_hold=jnp.asarray(psi_hold, dtype),
     )  # fmt: skip
     start = c
     c, (xs, Ts, tilts, clamps) = jax.lax.scan(lambda cc, _: _physics_step(plant, cc, dtype), c, None,
@@ -492,9 +518,9 @@ def _mpc_step(plant: quad.Plant, controller, corridors: str, record_physics: boo
     return c, rec
 
 
-@functools.partial(jax.jit, static_argnames=("n", "controller", "corridors", "record_physics"))
-def _run(plant, state: LoopState, n: int, *, controller, corridors: str, record_physics: bool):
-    step = functools.partial(_mpc_step, plant, controller, corridors, record_physics)
+@functools.partial(jax.jit, static_argnames=("n", "controller", "corridors", "record_physics", "fallback"))
+def _run(plant, state: LoopState, n: int, *, controller, corridors: str, record_physics: bool, fallback: str):
+    step = functools.partial(_mpc_step, plant, controller, corridors, record_physics, fallback)
     return jax.lax.scan(lambda c, _: step(c), state, None, length=n)
 
 
@@ -504,14 +530,15 @@ def _axes(state: LoopState, mapped):
                                          if f.name not in ("n_sub", "mapped")})
 
 
-@functools.partial(jax.jit, static_argnames=("n", "controller", "corridors", "record_physics"))
-def _run_batch(plant, state: LoopState, n: int, *, controller, corridors: str, record_physics: bool):
-    step = functools.partial(_mpc_step, plant, controller, corridors, record_physics)
+@functools.partial(jax.jit, static_argnames=("n", "controller", "corridors", "record_physics", "fallback"))
+def _run_batch(plant, state: LoopState, n: int, *, controller, corridors: str, record_physics: bool,
+               fallback: str):
+    step = functools.partial(_mpc_step, plant, controller, corridors, record_physics, fallback)
     axes = _axes(state, state.mapped)
     rec_axes = 0
     return jax.vmap(lambda c: jax.lax.scan(lambda cc, _: step(cc), c, None, length=n), in_axes=(axes,),
                     out_axes=(axes, rec_axes))(state)
 
 
-__all__ = ["CORRIDORS", "GOAL_TOL_POS", "GOAL_TOL_VEL", "ClosedLoop", "LoopState", "Records", "check_x0",
+__all__ = ["CORRIDORS", "FALLBACKS", "GOAL_TOL_POS", "GOAL_TOL_VEL", "ClosedLoop", "LoopState", "Records", "check_x0",
            "initial_state", "substeps"]

@@ -368,6 +368,44 @@ def test_consecutive_not_ok_steps_end_member(rigid_plant):
     assert [ok(int(x)) for x in st[:8]] == [False, False, True, False, False, False, False, False]
 
 
+class Wild(Linear):
+    """Holds the path's first waypoint, but four calls in five return a wild input (the kind an elastic
+    solution of an infeasible QP can carry: 300 m/s^4 on z, 50 rad/s^2 on yaw) with PRIMAL_INFEASIBLE;
+    the fifth is ok, which resets the not-ok run (so n_infeas = 5 never ends the member)."""
+
+    def step(self, state, chi0, reference, polytope, params):
+        out, _ = super().step(state, chi0, reference, polytope, params)
+        bad = state % 5 != 4
+        lam = jnp.where(bad, jnp.asarray([0.0, 0.0, 300.0, 50.0], chi0.dtype), out.lam0)
+        st = jnp.where(bad, jnp.int32(int(Status.SOLVED | Status.PRIMAL_INFEASIBLE)), jnp.int32(int(Status.SOLVED)))
+        return Command(lam, reference.waypoints[0], reference.psi_f, st, out.iterations), state + 1
+
+
+@pytest.mark.parametrize("fallback", ["elastic", "hover"])
+def test_not_ok_steps_hover_fallback_cannot_diverge(rigid_plant, fallback):
+    """fallback="hover": a not-ok step applies lambda = 0 about the hold point, not the controller's output,
+    so runs of failed solves leave the UAV at rest near where they began; the elastic default applies the
+    wild inputs and diverges (the mission's DIVERGED at the stair: vz 4.2 m/s, yaw rate 8 rad/s)."""
+    traj = _traj(GENTLE[:1])
+    loop = ClosedLoop(rigid_plant, Wild(), corridors="box", fallback=fallback)
+    carry = loop.reset(P, initial_state(P, traj), traj, goal_hold=math.inf)
+    xs = []
+    for _ in range(3):
+        carry, rec = loop.run(carry, CHUNK)
+        xs.append(np.asarray(rec.x))
+    x = np.concatenate(xs)
+    diverged = bool(int(carry.status) & int(Status.DIVERGED))
+    assert int(carry.n_not_ok) >= 40 and not bool(carry.done) or diverged
+    if fallback == "elastic":
+        assert diverged or np.abs(x[:, 6:9]).max() > 2.0 or np.abs(x[:, 11]).max() > 2.0
+    else:
+        assert not diverged and not bool(carry.done)
+        assert np.linalg.norm(x[:, 0:3] - np.asarray(GENTLE[0]), axis=1).max() < 0.05
+        assert np.abs(x[:, 6:12]).max() < 0.1  # at rest: velocities and body rates
+        with pytest.raises(ParameterError, match="fallback"):
+            ClosedLoop(rigid_plant, Wild(), corridors="box", fallback="brake")
+
+
 # ----------------------------------------------------------------------------------------------
 # gradients
 
