@@ -11,8 +11,9 @@ The loop (host Python: it is sequential; every numeric stage is its own jitted c
    MAPPED ends the mission (``MAPPED``); NO_REACHABLE_GOAL ends it (``NO_REACHABLE_GOAL``).  A goal
    whose voxel is already explored is skipped and its partition excluded (below).
 3. **plan**: Algorithm 3.3 (:class:`jaxguide.planning.safety.SafetyMonitor`: the danger cylinder while
-   the goal is in the blind cone and rays toward it meet unexplored voxels), then D* Lite
-   (:class:`jaxguide.planning.DStarLite`, ``throw=False``) from the UAV's voxel; a failed Path (status
+   the goal is in the blind cone and rays toward it meet unexplored voxels), then the replanning front
+   door :class:`jaxguide.planning.Replanner` (D* Lite's initial search, ``throw=False``; one
+   :class:`~jaxguide.planning.CostModel` shared by all goals) from the UAV's voxel; a failed Path (status
    not ok: unreachable, goal in O ...) excludes the partition and goes back to 2.
 4. **schedule** (:func:`jaxguide.schedule`) into a trajectory of fixed ``L_max`` rows (a longer path is
    cut to its first ``(L_max - 4)`` rows' arclength and replanned when that end is reached).  Only the
@@ -58,13 +59,11 @@ metrics (the timings apart).
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import math
 import os
 import pathlib
 import time
-from dataclasses import dataclass, field
 
 import jax
 import jax.numpy as jnp
@@ -73,9 +72,12 @@ import numpy as np
 from jaxguide.goals import node_boxes, select_goal
 from jaxguide.params import ParameterError, Params, clearance, preset, validate
 from jaxguide.status import Status, ok
-from jaxguide.voxels import VoxelMap, make_map, world_to_index
+from jaxguide.voxels import make_map, world_to_index
 from jaxguide.world import World
 from sims import camera, scenarios
+from sims.mission_paths import _blocked, _cut, _frontier, _goal_map, _heading, _wrap  # noqa: F401 (tests)
+from sims.mission_report import Mission, MissionMetrics, params_hash
+from sims.mission_report import version as _version
 
 __all__ = ["TIME_LIMIT", "MIN_GAIN", "END_STATUSES", "MissionError", "MissionMetrics", "Mission", "retarget",
            "run_mission", "start_pose", "params_hash"]
@@ -123,28 +125,6 @@ def retarget(state, traj, world, psi_f=None):
     )  # fmt: skip
 
 
-def _wrap(a):
-    return float(a - 2 * math.pi * math.floor((a + math.pi) / (2 * math.pi)))
-
-
-def _version() -> str:
-    from importlib.metadata import PackageNotFoundError, version
-
-    try:
-        return version("jaxguide")
-    except PackageNotFoundError:
-        return "unknown"
-
-
-def params_hash(params: Params) -> str:
-    """sha256 (16 hex) of the parameters' values (the leaves and the static fields)."""
-    leaves, tree = jax.tree_util.tree_flatten(params)
-    h = hashlib.sha256(str(tree).encode())
-    for x in leaves:
-        h.update(np.asarray(x, float).tobytes())
-    return h.hexdigest()[:16]
-
-
 def start_pose(sc: scenarios.Scenario, params: Params, seed: int = 0):
     """(r0 f[3] m, yaw rad) of a seed (see the module docstring); MissionError if r0 lacks clearance."""
     reach = camera.reachable_free(sc.map, sc.start, params)
@@ -160,136 +140,16 @@ def start_pose(sc: scenarios.Scenario, params: Params, seed: int = 0):
     return np.asarray(sc.map.origin, float) + j * np.asarray(sc.map.voxel, float), float(rng.uniform(-np.pi, np.pi))
 
 
-@dataclass(frozen=True)
-class MissionMetrics:
-    """What a mission did (SI units, angles in degrees).  ``to_json`` writes NaN / inf as null."""
-
-    status: str
-    scenario: str
-    preset: str
-    seed: int
-    params_hash: str
-    version: str
-    explored_of_observable: float  #: |explored & observable| / |observable|
-    explored_of_all: float  #: |explored| / all voxels
-    unobservable_share: float  #: 1 - |observable| / all voxels
-    observable_voxels: int
-    total_voxels: int
-    explored_voxels: int
-    mission_time_s: float
-    time_limit_s: float
-    distance_flown_m: float
-    mean_distance_to_O_m: float  #: to the true map's occupied voxel centres, physics rate
-    std_distance_to_O_m: float
-    mean_speed_mps: float
-    std_speed_mps: float
-    max_roll_deg: float
-    max_pitch_deg: float
-    roll_limit_deg: float
-    pitch_limit_deg: float
-    voxels_per_s: float
-    goal_points: int
-    goals_detected: int
-    goals_reached: int
-    excluded_partitions: int
-    replans: int
-    hover_fallbacks: int
-    not_ok_mpc_steps: int
-    mpc_steps: int
-    min_clearance_m: float  #: to the true occupied voxel boxes, physics rate
-    uav_radius_m: float
-    collision: bool
-    compile_time_s: float  #: first chunk's wall time minus a later chunk's (compile, approximately)
-    wall_time_s: float
-    cpu_time_s: float
-    real_time_factor: float  #: simulated time / (wall time - compile time)
-    load_average: list
-    stage_wall_s: dict  #: wall time (s) per stage: goals, planner, schedule, closed_loop (MPC + Bubble Bath +
-    #: MJX, compile included), camera, map_update (World.update + host field), collision_check, other_host (the rest:
-    #: set-up, observable voxels, frontier filters, eager JAX glue)
-
-    def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
-
-    def to_json(self, **kw) -> str:
-        clean = {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in self.to_dict().items()}
-        return json.dumps(clean, **kw)
-
-
-@dataclass
-class Mission:
-    """What :func:`run_mission` returns.
-
-    Attributes:
-        metrics: :class:`MissionMetrics`.
-        arrays: ``t`` f[T] (s), ``x`` f[T, 12] physics-rate states, ``explored`` bool[nx, ny, nz] (final),
-            ``observable`` bool[...], ``occupied`` bool[...], ``origin``, ``voxel``, ``goals`` f[G, 3],
-            ``goal_t`` f[G] (s, when chosen), ``explored_t`` f[C] and ``explored_n`` int[C] (per chunk),
-            ``d_O`` f[T] (m, distance to the true occupied centres).
-        events: list of dicts (time, kind, detail) in order.
-    """
-
-    metrics: MissionMetrics
-    arrays: dict
-    events: list = field(default_factory=list)
-
-    def deterministic(self) -> dict:
-        """The metrics without the timings (equal for equal seeds)."""
-        d = self.metrics.to_dict()
-        for k in ("compile_time_s", "wall_time_s", "cpu_time_s", "real_time_factor", "load_average", "stage_wall_s"):
-            d.pop(k)
-        return d
-
-
 # ----------------------------------------------------------------------------------------------
 # the loop
 
 
-def _goal_map(world: World, excluded) -> tuple[VoxelMap, np.ndarray]:
-    """The map goal selection sees: O unchanged, excluded boxes counted as explored (and d2)."""
-    hf = world.host_field()
-    m = world.map
-    exp = np.array(np.asarray(m.explored), bool)
-    for lo, hi in excluded:
-        exp[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]] = True
-    return make_map(np.asarray(hf.O), exp, origin=hf.origin, voxel=hf.voxel), hf.d2
-
-
-def _cut(path_w: np.ndarray, max_len_m: float) -> tuple[np.ndarray, bool]:
-    """The path's prefix of arclength <= max_len_m (and whether it was cut)."""
-    seg = np.linalg.norm(np.diff(path_w, axis=0), axis=1)
-    s = np.concatenate([[0.0], np.cumsum(seg)])
-    if s[-1] <= max_len_m:
-        return path_w, False
-    n = int(np.searchsorted(s, max_len_m, side="right"))
-    return path_w[:max(n, 2)], True
-
-
-def _frontier(path_w: np.ndarray, safe: np.ndarray, m: VoxelMap) -> tuple[np.ndarray, bool]:
-    """The path's prefix before its first waypoint (after the first) outside ``safe`` (and whether cut)."""
-    i = np.clip(np.asarray(world_to_index(m, path_w)), 0, np.array(safe.shape) - 1)
-    ok_ = safe[tuple(i.T)]
-    ok_[0] = True
-    bad = np.flatnonzero(~ok_)
-    if not len(bad):
-        return path_w, False
-    return path_w[: bad[0]], True
-
-
-def _heading(path_w: np.ndarray, r, ahead: float = 0.6):
-    """Yaw (rad) toward the first path point >= ``ahead`` m from r horizontally (None if none)."""
-    dh = np.linalg.norm(path_w[:, :2] - np.asarray(r)[:2], axis=1)
-    j = np.flatnonzero(dh >= ahead)
-    if not len(j):
-        return None
-    d = path_w[j[0]] - np.asarray(r)
-    return float(math.atan2(d[1], d[0]))
-
-
-def _blocked(d2: np.ndarray, m: VoxelMap, waypoints: np.ndarray, clear: float) -> bool:
-    i = np.asarray(world_to_index(m, waypoints))
-    i = np.clip(i, 0, np.array(d2.shape) - 1)
-    return bool((d2[tuple(i.T)] <= clear).any())
+def _choices(planners) -> dict:
+    out: dict = {}
+    for p in planners:
+        for e in p.log:
+            out[e["choice"]] = out.get(e["choice"], 0) + 1
+    return out
 
 
 def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: bool = False, seed: int = 0,
@@ -328,7 +188,7 @@ def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: b
     from tqdm.auto import tqdm
 
     from jaxguide.mpc import MPC
-    from jaxguide.planning import DStarLite
+    from jaxguide.planning import CostModel, Replanner
     from jaxguide.planning.safety import SafetyMonitor
     from jaxguide.trajectory import schedule
     from sims import quadcopter as quad
@@ -367,13 +227,15 @@ def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: b
     world = World.from_map(vm.replace(explored=np.asarray(explored)), params)
     explored = np.asarray(explored)
     plant = quad.mjx_plant(params.vehicle) if plant is None else plant
-    loop = ClosedLoop(plant, MPC() if controller is None else controller, corridors=corridors, record_physics=True)
+    loop = ClosedLoop(plant, MPC() if controller is None else controller, corridors=corridors, record_physics=True,
+                      fallback="hover")
     h = float(np.asarray(plant.h))
     dT = float(params.guidance.dT)
     clear = clearance(params)
     radius = float(params.vehicle.radius)
     rows_m = (L_max - 4) * float(params.guidance.n_t) * dT * float(params.guidance.nominal_speed)
     monitor = SafetyMonitor(params)
+    cost_model, planners = CostModel(), []
     prof = dict.fromkeys(("goals", "planner", "schedule", "closed_loop", "camera", "map_update",
                           "collision_check"), 0.0)
 
@@ -500,7 +362,8 @@ def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: b
             n_e0 = int(explored.sum())
             tp = time.perf_counter()
             bias = monitor(world, r, gp)
-            planner = DStarLite(world, r, gp, params, danger=bias.danger, throw=False)
+            planner = Replanner(world, r, gp, params, danger=bias.danger, throw=False, model=cost_model)
+            planners.append(planner)
             path = planner.plan()
             prof["planner"] += time.perf_counter() - tp
             n_looks = 0
@@ -567,11 +430,10 @@ def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: b
                     exclude(goal, f"not detected within {GOAL_TIMEOUT:g} s")
                     break
                 tp = time.perf_counter()
-                planner.update(world)
+                path = planner.update(world, start=r)  # the front door: D* Lite repair or a fresh A*
                 bias = monitor(world, r, gp)
-                if bias.active:
-                    planner.set_danger(bias.danger)
-                path = planner.move_start(r)
+                if bias.active and ok(path.status):
+                    path = planner.set_danger(bias.danger)
                 prof["planner"] += time.perf_counter() - tp
     finally:
         bar.close()
@@ -605,7 +467,8 @@ def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: b
         roll_limit_deg=float(np.degrees(veh.phi_max)), pitch_limit_deg=float(np.degrees(veh.theta_max)),
         voxels_per_s=float((exp_n[-1] - exp_n[0]) / t_sim) if t_sim > 0 else float("nan"),
         goal_points=len(goals), goals_detected=n_det, goals_reached=n_reach, excluded_partitions=len(excluded),
-        replans=n_replan, hover_fallbacks=n_hover, not_ok_mpc_steps=int(np.asarray(state.n_not_ok)),
+        replans=n_replan, replan_choices=_choices(planners), hover_fallbacks=n_hover,
+        not_ok_mpc_steps=int(np.asarray(state.n_not_ok)),
         mpc_steps=int(round(t_sim / dT)), min_clearance_m=f(d_box, np.min), uav_radius_m=float(veh.radius),
         collision=status == "COLLISION", compile_time_s=float(compile_s), wall_time_s=float(wall),
         cpu_time_s=float(cpu), real_time_factor=float(t_sim / max(wall - compile_s, 1e-9)),
