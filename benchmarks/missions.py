@@ -1,10 +1,11 @@
 """Coverage-mission benchmark (issue 16, item 8): seeds x presets on the small maps, one JSONL line each.
 
     python benchmarks/missions.py [--seeds 20] [--time-limit 180] [--out benchmarks/results/missions.jsonl]
+                                  [--scenarios two_story office random]
     python benchmarks/missions.py --quick        # one small mission of 20 s simulated
 
-Jobs: for each preset (tactical, reckless) and seed s in [0, seeds): the small two_story and the small
-office from the start pose of seed s (:func:`sims.mission.start_pose`; seed 0 is the scenario's r0), and the
+Jobs, seed-major: for each seed s in [0, seeds) and preset (tactical, reckless): the small two_story and the
+small office from the start pose of seed s (:func:`sims.mission.start_pose`; seed 0 is the scenario's r0), and the
 small random cube map of seed s (its own suggested start).  Each mission writes one line (the
 metrics, or ``{"crash": "..."}`` for an exception or a non-finite state) to the JSONL file; jobs already in
 the file are skipped (resumable).  The summary prints, per preset, the distribution (median, 10-90 %) of
@@ -17,6 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import pathlib
 import sys
 import time
@@ -26,12 +28,15 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 
-def jobs(seeds: int, presets=("tactical", "reckless")):
-    for preset in presets:
-        for s in range(seeds):
-            yield dict(preset=preset, scenario="two_story", seed=s)
-            yield dict(preset=preset, scenario="office", seed=s)
-            yield dict(preset=preset, scenario="random", seed=s)
+SCENARIOS = ("two_story", "office", "random")
+
+
+def jobs(seeds: int, presets=("tactical", "reckless"), scenarios=SCENARIOS):
+    """Seed-major order (seed 0 of every preset and scenario first), so a partial run covers both presets."""
+    for s in range(seeds):
+        for preset in presets:
+            for sc in scenarios:
+                yield dict(preset=preset, scenario=sc, seed=s)
 
 
 def key(j: dict) -> str:
@@ -83,11 +88,19 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", type=int, default=20)
     ap.add_argument("--time-limit", type=float, default=180.0)
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "missions.jsonl"))
+    ap.add_argument("--scenarios", nargs="+", choices=SCENARIOS, default=list(SCENARIOS))
     ap.add_argument("--quick", action="store_true", help="one small mission of 20 s simulated")
     a = ap.parse_args(argv)
     import jax
 
     jax.config.update("jax_enable_x64", True)
+    # the console script's persistent compile cache (a resumed run loads the loop instead of compiling it;
+    # JAXGUIDE_COMPILE_CACHE=0 turns it off, another value names the folder)
+    cache = os.environ.get("JAXGUIDE_COMPILE_CACHE", "").strip()
+    if cache.lower() not in ("0", "off", "false", "no"):
+        jax.config.update("jax_compilation_cache_dir",
+                          cache or str(pathlib.Path.home() / ".cache" / "jaxguide" / "jax"))
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
     if a.quick:
         d = run_one(dict(preset="tactical", scenario="two_story", seed=0), 20.0)
         print(json.dumps(d, indent=1, sort_keys=True))
@@ -100,7 +113,7 @@ def main(argv=None) -> int:
             if line.strip():
                 d = json.loads(line)
                 done[d["job"]] = d
-    for j in jobs(a.seeds):
+    for j in jobs(a.seeds, scenarios=tuple(a.scenarios)):
         if key(j) in done:
             continue
         d = run_one(j, a.time_limit)

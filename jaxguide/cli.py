@@ -7,9 +7,11 @@ Subcommands:
                plan (LPA*) and fly (MPC + Bubble Bath + MJX) a tactical path; write trajectory.npz,
                metrics.json and plots into DIR
   jaxguide mission [--scenario two_story|office|house|random] [--preset tactical|reckless] [--seed S]
-               [--map FILE [--prior-explored]] [--params FILE] [--out DIR] [--time-limit T] [--small] ...
-               the coverage mission (camera, growing map, Algorithm 3.1, D* Lite, MPC on MJX) until
+               [--map FILE [--prior-explored]] [--params FILE] [--out DIR] [--time-limit T] [--small]
+               [--profile] ...
+               the coverage mission (camera, growing map, Algorithm 3.1, the Replanner, MPC on MJX) until
                MAPPED, no reachable goal or the time limit; write metrics.json, mission.npz and plots
+               (--profile: every stage timed alone, profile.json, the dominant stage)
   jaxguide tune --method taguchi|random|grid --objective SPEC --factors FILE --budget N [--out DIR]
                a study of the factor file's parameters over a built-in case set (tuning.tune)
 
@@ -114,7 +116,8 @@ def _cmd_mission(args) -> int:
     print(f"jaxguide mission: scenario {sc.name!r}{' (small)' if args.small else ''}, preset {args.preset!r}, "
           f"seed {args.seed}, time limit {args.time_limit:g} s simulated")
     ms = run_mission(sc, args.preset, seed=args.seed, time_limit=args.time_limit, params=params,
-                     progress=not args.no_progress, out_dir=args.out, prior_explored=prior, animate=args.animate)
+                     progress=not args.no_progress, out_dir=args.out, prior_explored=prior, animate=args.animate,
+                     profile=args.profile)
     m = ms.metrics
     print(f"end: {m.status} at {m.mission_time_s:.2f} s; explored {100 * m.explored_of_observable:.2f}% of the "
           f"observable voxels ({100 * m.explored_of_all:.2f}% of all; unobservable {100 * m.unobservable_share:.2f}%)"
@@ -125,6 +128,10 @@ def _cmd_mission(args) -> int:
           f"{' COLLISION' if m.collision else ''}")
     print(f"wall {m.wall_time_s:.1f} s (compile ~{m.compile_time_s:.1f} s), cpu {m.cpu_time_s:.1f} s, real-time "
           f"factor {m.real_time_factor:.2f} (load {m.load_average})")
+    if ms.profile:
+        pr = ms.profile
+        print(f"profile (ms per simulated s): {pr['per_sim_s_ms']}; dominant {pr['dominant']}; predicted real-time "
+              f"factor {pr['predicted_real_time_factor']} (measured {m.real_time_factor:.2f}); wrote profile.json")
     print(f"wrote {args.out}/metrics.json, mission.npz, mission_top.png, mission_time.png")
     return 0 if not m.collision and m.status != "DIVERGED" else 1
 
@@ -265,6 +272,8 @@ def build_parser() -> argparse.ArgumentParser:
     mp.add_argument("--time-limit", type=float, default=300.0, help="simulated seconds (default 300)")
     mp.add_argument("--small", action="store_true", help="the scenario's small variant")
     mp.add_argument("--animate", action="store_true", help="also write mission_top.gif")
+    mp.add_argument("--profile", action="store_true",
+                    help="time every stage alone on the last chunk's inputs (profile.json; the dominant stage)")
     mp.add_argument("--no-progress", action="store_true")
     _add_compile_cache_flag(mp)
     mp.set_defaults(func=_cmd_mission)

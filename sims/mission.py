@@ -24,7 +24,8 @@ The loop (host Python: it is sequential; every numeric stage is its own jitted c
    space the camera has not seen is how a UAV whose camera looks forward meets a ceiling it never saw
    (a steep climb keeps the ceiling above the camera's +fov_v / 2); a frontier-cut trajectory is
    replanned every chunk, so it grows as the camera sees more.  When nothing ahead is seen, the UAV turns
-   toward the path (twice at most) and otherwise gives the goal up (its partition is excluded).  A new
+   toward the path (twice at most, when its heading is more than :data:`LOOK_TOL` off) and otherwise
+   gives the goal up (its partition is excluded).  A new
    trajectory whose first final yaw psi_f (3.12) is more than :data:`TURN_TOL` from the UAV's yaw starts
    with a **turn in place** (hover, psi_f stepped by :data:`TURN_STEP` per chunk): the MPC's yaw bound
    (3.34) |psi - psi_f| <= psi_max would otherwise make its QP infeasible.
@@ -34,11 +35,13 @@ The loop (host Python: it is sequential; every numeric stage is its own jitted c
 6. **camera** frames at ``cam_rate`` from the chunk's recorded MPC-step states, then one
    ``World.update`` per chunk (the map lags the camera by at most one chunk).
 7. **replan** when (a) the goal is detected (its voxel explored) or reached: back to 2; (b) the
-   remaining trajectory comes within the planner clearance of the new O ("blocked"): D* Lite
-   ``update(world)`` + ``move_start(r)`` (a repair, not a new search) and back to 4; (c) the closed loop
-   ended the flight because n_infeas consecutive MPC steps were not ok: **hover fallback**, a
-   one-waypoint trajectory at the current position for one chunk, then (b)'s repair; (d) the cut
-   trajectory's end is reached.
+   remaining trajectory comes within the planner clearance of the new O ("blocked"): the Replanner's
+   ``update(world, start=r)`` (one D* Lite repair or one fresh A*, whichever its cost model predicts
+   cheaper) and back to 4; (c) the closed loop ended the flight because n_infeas consecutive MPC steps
+   were not ok: **hover fallback**, a one-waypoint trajectory at the current position for one chunk, then
+   (b)'s replan; (d) the cut trajectory's end is reached.  Every not-ok MPC step, also a single one, is
+   flown with the closed loop's ``fallback="hover"``: lambda = 0 about the point where the not-ok run
+   began (the Hurwitz law of (3.17) alone), never the failed solve's elastic solution.
 
 Stop rules (``Mission.status``, a name, never an exception): ``MAPPED``; ``NO_REACHABLE_GOAL`` (no
 reachable qualifying partition remains, exclusions included); ``TIME_LIMIT`` (simulated time >=
@@ -75,7 +78,7 @@ from jaxguide.status import Status, ok
 from jaxguide.voxels import make_map, world_to_index
 from jaxguide.world import World
 from sims import camera, scenarios
-from sims.mission_paths import _blocked, _cut, _frontier, _goal_map, _heading, _wrap  # noqa: F401 (tests)
+from sims.mission_paths import _blocked, _cut, _frontier, _goal_map, _heading, _wrap, layer_distance  # noqa: F401
 from sims.mission_report import Mission, MissionMetrics, params_hash
 from sims.mission_report import version as _version
 
@@ -84,7 +87,11 @@ __all__ = ["TIME_LIMIT", "MIN_GAIN", "END_STATUSES", "MissionError", "MissionMet
 
 TIME_LIMIT = 300.0  #: default simulated time limit (s)
 SEEN_Z = 3  #: voxels above and below a path voxel that must be seen (0.6 m at 0.2 m: radius + margin)
-TURN_TOL = 0.5  #: rad: a new trajectory whose first psi_f is farther from the yaw starts with a turn in place
+#: rad: a new trajectory whose first psi_f is farther from the yaw starts with a turn in place (1 rad: a
+#: 45-degree grid heading is flown, not turned to; was 0.5 rad, which turned in place before ~60 of the
+#: replanned paths of a 230 s two_story mission, about 14% of its time)
+TURN_TOL = 1.0
+LOOK_TOL = 0.5  #: rad: when nothing ahead is seen, look along a path whose heading is farther from the yaw
 TURN_STEP = 1.0  #: rad of yaw per turn-in-place chunk (below psi_max = pi/2)
 GOAL_TIMEOUT = 90.0  #: s of flight toward one goal before its partition is excluded
 MIN_GAIN = 50  #: explored voxels a goal must add between its choice and its detection (else excluded)
@@ -156,7 +163,8 @@ def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: b
                 time_limit: float = TIME_LIMIT, params: Params | None = None, chunk: int = 20, L_max: int = 256,
                 min_gain: int = MIN_GAIN, max_goals: int = 200, progress: bool = True, out_dir=None,
                 plots: bool = True, observable_cache: bool = True, prior_explored=None,
-                animate: bool = False, controller=None, plant=None, corridors: str = "bubble_bath") -> Mission:
+                animate: bool = False, controller=None, plant=None, corridors: str = "bubble_bath",
+                profile: bool = False) -> Mission:
     """Fly the coverage mission (see the module docstring).
 
     Args:
@@ -178,6 +186,9 @@ def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: b
             :func:`sims.quadcopter.mjx_plant`, Bubble Bath corridors); tests pass
             ``jaxguide.control.Linear()``, :func:`sims.quadcopter.rigid_plant` and ``"box"`` for a cheap loop.
         animate: keep the explored set of every 5th chunk and write ``mission_top.gif`` (with out_dir).
+        profile: after the mission, time every stage alone on the inputs of the last flown chunk
+            (:func:`sims.mission_profile.profile_stages`): ``Mission.profile``, and ``profile.json`` plus a
+            ``profile`` entry in ``metrics.json`` (with out_dir).
 
     Returns:
         :class:`Mission`.
@@ -241,7 +252,13 @@ def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: b
 
     def traj_of(points):
         t0 = time.perf_counter()
-        tr = schedule(np.asarray(points, float), params, max_len=L_max)
+        pts = np.asarray(points, float)
+        if len(pts) <= L_max:  # padded to L_max rows: one compiled schedule, not one per path length
+            pad = np.repeat(pts[-1:], L_max, axis=0)
+            pad[: len(pts)] = pts
+            tr = schedule(pad, params, max_len=L_max, length=len(pts))
+        else:
+            tr = schedule(pts, params, max_len=L_max)
         prof["schedule"] += time.perf_counter() - t0
         return tr
 
@@ -256,6 +273,7 @@ def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: b
     n_det = n_reach = n_replan = n_hover = 0
     status = None
     chunk_wall: list = []
+    last_chunk: dict = {}
     t_sim = 0.0
     r, v = np.asarray(r0, float), np.zeros(3)
 
@@ -266,8 +284,11 @@ def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: b
         nonlocal t_sim, explored, world, status
         t0 = time.perf_counter()
         g0 = int(round(float(np.asarray(st.n_phys)) * h / dT))  # global MPC step: the camera's clock
+        st_in, world_in, explored_in = st, world, explored
         st, rec = loop.run(st, chunk)
         rec = jax.tree_util.tree_map(np.asarray, rec)
+        if profile:
+            last_chunk.update(state=st_in, world=world_in, explored=explored_in, xs=rec.x, r=rec.x[0, 0:3])
         chunk_wall.append(time.perf_counter() - t0)
         prof["closed_loop"] += chunk_wall[-1]
         t1 = time.perf_counter()
@@ -378,7 +399,7 @@ def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: b
                 if len(pw) < 2:  # nothing seen ahead: look along the path once, else give the goal up
                     head = _heading(pfull, r)
                     yaw = float(np.asarray(quad.plant_read(plant, state.plant))[5])
-                    if head is not None and abs(_wrap(head - yaw)) > TURN_TOL and n_looks < 2:
+                    if head is not None and abs(_wrap(head - yaw)) > LOOK_TOL and n_looks < 2:
                         n_looks += 1
                         state, r, v = turn_to(state, r, head)
                         replan = "repair"
@@ -447,6 +468,8 @@ def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: b
     else:
         d_c = d_box = np.zeros(0)
     speed = np.linalg.norm(x[:, 6:9], axis=1) if len(x) else np.zeros(0)
+    d_w = layer_distance(occ, sc.map.origin, sc.map.voxel, x[:, 0:3]) if len(x) else np.zeros(0)
+    d_w = d_w[np.isfinite(d_w)]
     compile_s = max(chunk_wall[0] - float(np.median(chunk_wall[1:])), 0.0) if len(chunk_wall) > 1 else (
         chunk_wall[0] if chunk_wall else 0.0)
     f = lambda a, fn: float(fn(a)) if len(a) else float("nan")  # noqa: E731
@@ -462,6 +485,7 @@ def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: b
         mission_time_s=float(t_sim), time_limit_s=float(time_limit),
         distance_flown_m=float(np.linalg.norm(np.diff(x[:, 0:3], axis=0), axis=1).sum()) if len(x) > 1 else 0.0,
         mean_distance_to_O_m=f(d_c, np.mean), std_distance_to_O_m=f(d_c, np.std),
+        mean_distance_to_walls_m=f(d_w, np.mean), std_distance_to_walls_m=f(d_w, np.std),
         mean_speed_mps=f(speed, np.mean), std_speed_mps=f(speed, np.std),
         max_roll_deg=f(np.degrees(np.abs(x[:, 3])), np.max), max_pitch_deg=f(np.degrees(np.abs(x[:, 4])), np.max),
         roll_limit_deg=float(np.degrees(veh.phi_max)), pitch_limit_deg=float(np.degrees(veh.theta_max)),
@@ -485,14 +509,31 @@ def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: b
         arrays["explored_hist"] = np.stack([np.unpackbits(b, count=n_all).reshape(shape).astype(bool)
                                             for _, b in hist])
         arrays["explored_hist_t"] = np.array([t for t, _ in hist])
-    if out_dir is not None:
-        out = pathlib.Path(out_dir)
+    out = None if out_dir is None else pathlib.Path(out_dir)
+
+    def write_metrics():
+        extra = {"profile": mission.profile} if mission.profile else {}
+        (out / "metrics.json").write_text(json.dumps({**json.loads(met.to_json()), "events": events, **extra},
+                                                     indent=2, sort_keys=True))
+
+    if out is not None:  # written before the profile, which takes minutes (its compiles)
         out.mkdir(parents=True, exist_ok=True)
-        (out / "metrics.json").write_text(json.dumps({**json.loads(met.to_json()), "events": events}, indent=2,
-                                                     sort_keys=True))
+        write_metrics()
         np.savez_compressed(out / "mission.npz", **{k: v for k, v in arrays.items() if k != "explored_hist"})
         if plots:
             from sims import plots as plotmod
 
             plotmod.mission_plots(arrays, out, animate=animate)
+    if profile and last_chunk:
+        from sims.mission_profile import profile_stages
+
+        ms_plan = [e["ms"] for p in planners for e in p.log if e["choice"] in ("repair", "fresh")]
+        mission.profile = profile_stages(
+            loop, last_chunk["state"], last_chunk["xs"], last_chunk["world"], last_chunk["explored"], occ,
+            goals[-1] if goals else last_chunk["r"], last_chunk["r"], params, chunk=chunk, planner_ms=ms_plan,
+            n_replans=n_replan + len(goals), n_goals=len(goals) + len(excluded), sim_s=t_sim)
+        mission.profile["measured_real_time_factor"] = met.real_time_factor
+        if out is not None:
+            write_metrics()
+            (out / "profile.json").write_text(json.dumps(mission.profile, indent=2, sort_keys=True))
     return mission

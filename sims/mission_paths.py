@@ -60,3 +60,24 @@ def _blocked(d2: np.ndarray, m: VoxelMap, waypoints: np.ndarray, clear: float) -
     i = np.asarray(world_to_index(m, waypoints))
     i = np.clip(i, 0, np.array(d2.shape) - 1)
     return bool((d2[tuple(i.T)] <= clear).any())
+
+
+def layer_distance(occupied: np.ndarray, origin, voxel, pos: np.ndarray) -> np.ndarray:
+    """f[T]: distance (m) from each position f[T, 3] to the nearest occupied voxel centre in its own
+    horizontal voxel layer (walls, furniture, stair steps: floors and ceilings are not in a position's
+    layer).  One 2-D Euclidean transform per visited layer; inf where the layer holds no occupied voxel."""
+    from scipy import ndimage
+
+    occ = np.asarray(occupied, bool)
+    vox = np.asarray(voxel, float)
+    idx = np.clip(np.round((np.asarray(pos, float) - np.asarray(origin, float)) / vox).astype(int), 0,
+                  np.array(occ.shape) - 1)
+    out = np.full(len(idx), np.inf)
+    for k in np.unique(idx[:, 2]):
+        layer = occ[:, :, k]
+        if not layer.any():
+            continue
+        dt = ndimage.distance_transform_edt(~layer, sampling=vox[:2])
+        m = idx[:, 2] == k
+        out[m] = dt[idx[m, 0], idx[m, 1]]
+    return out

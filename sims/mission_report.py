@@ -58,6 +58,9 @@ class MissionMetrics:
     distance_flown_m: float
     mean_distance_to_O_m: float  #: to the true map's occupied voxel centres, physics rate
     std_distance_to_O_m: float
+    mean_distance_to_walls_m: float  #: to the true occupied centres in the UAV's own horizontal layer (no floor
+    #: or ceiling), physics rate: how close the UAV flies to walls and furniture
+    std_distance_to_walls_m: float
     mean_speed_mps: float
     std_speed_mps: float
     max_roll_deg: float
@@ -105,11 +108,38 @@ class Mission:
             ``goal_t`` f[G] (s, when chosen), ``explored_t`` f[C] and ``explored_n`` int[C] (per chunk),
             ``d_O`` f[T] (m, distance to the true occupied centres).
         events: list of dicts (time, kind, detail) in order.
+        profile: :func:`sims.mission_profile.profile_stages`'s dict (with ``profile=True``), else {}.
     """
 
     metrics: MissionMetrics
     arrays: dict
     events: list = field(default_factory=list)
+    profile: dict = field(default_factory=dict)  #: the stage profile (``run_mission(profile=True)``), else {}
+
+    def segments(self) -> list[dict]:
+        """Per goal (in order): when it was chosen and ended, how (detected, excluded and why, or the
+        mission's end), the explored voxels gained, and the replans, turns in place and hover fallbacks
+        spent on it: where a mission's time went."""
+        out: list[dict] = []
+        for e in self.events:
+            if e["kind"] == "goal":
+                if out and out[-1]["end"] is None:
+                    out[-1].update(end=e["t"], how="next goal")
+                out.append(dict(goal=e["point"], partition=e["partition"], start=e["t"], end=None, how=None,
+                                gain=None, replans=0, turns=0, hover_fallbacks=0))
+            elif out and out[-1]["end"] is None:
+                seg = out[-1]
+                if e["kind"] in ("replan", "turn", "hover_fallback"):
+                    seg[{"replan": "replans", "turn": "turns", "hover_fallback": "hover_fallbacks"}[e["kind"]]] += 1
+                elif e["kind"] == "detected":
+                    seg.update(end=e["t"], how="detected", gain=e["gain"])
+                elif e["kind"] == "exclude" and e["partition"] == seg["partition"]:
+                    seg.update(end=e["t"], how=f"excluded: {e['why']}")
+        if out and out[-1]["end"] is None:
+            out[-1].update(end=self.metrics.mission_time_s, how=self.metrics.status)
+        for seg in out:
+            seg["duration_s"] = round(seg["end"] - seg["start"], 3)
+        return out
 
     def deterministic(self) -> dict:
         """The metrics without the timings (equal for equal seeds)."""

@@ -89,6 +89,17 @@ def test_goal_map_exclusion_and_helpers():
     assert mission._heading(np.array([[0.0, 0, 1], [0.0, 0.0, 2.0]]), (0.0, 0.0, 1.0)) is None
 
 
+def test_layer_distance_ignores_floor_and_ceiling():
+    m = _box_map((30, 25, 20))  # walls at x = 0 and 5.8 m, y = 0 and 4.8 m, floor z = 0, ceiling z = 3.8 m
+    occ = np.asarray(m.occupied)
+    pos = np.array([[3.0, 2.4, 0.4], [1.0, 2.4, 1.0], [3.0, 2.4, 3.8]])
+    d = mission.layer_distance(occ, m.origin, m.voxel, pos)
+    np.testing.assert_allclose(d[:2], [2.4, 1.0])  # the nearest wall, although the floor is 0.4 m below
+    assert d[2] == 0.0  # in the ceiling's own layer
+    empty = np.zeros_like(occ)
+    assert np.isinf(mission.layer_distance(empty, m.origin, m.voxel, pos)).all()
+
+
 def test_start_pose_seed_and_errors():
     sc = scenarios.two_story(small=True)
     r0, yaw = mission.start_pose(sc, jg.TACTICAL, 0)
@@ -121,6 +132,20 @@ def test_params_hash_and_metrics_json():
                   stage_wall_s={}, mean_distance_to_O_m=float("nan"), voxels_per_s=float("inf"))
     d = json.loads(mission.MissionMetrics(**fields).to_json())
     assert d["mean_distance_to_O_m"] is None and d["voxels_per_s"] is None and d["status"] == "MAPPED"
+
+
+def test_segments_from_events():
+    ev = [dict(t=0.0, kind="goal", point=[1, 1, 1], partition=3), dict(t=1.0, kind="turn"),
+          dict(t=2.0, kind="replan"), dict(t=3.0, kind="replan"), dict(t=5.0, kind="detected", reached=False, gain=900),
+          dict(t=5.0, kind="goal", point=[2, 2, 2], partition=7), dict(t=6.0, kind="hover_fallback"),
+          dict(t=9.0, kind="exclude", partition=7, why="not detected within 90 s"),
+          dict(t=9.0, kind="goal", point=[3, 3, 3], partition=8)]
+    fields = {f: 0.0 for f in mission.MissionMetrics.__dataclass_fields__}
+    fields.update(status="TIME_LIMIT", mission_time_s=12.0)
+    seg = mission.Mission(mission.MissionMetrics(**fields), {}, ev).segments()
+    assert [(s["partition"], s["how"], s["duration_s"]) for s in seg] == [
+        (3, "detected", 5.0), (7, "excluded: not detected within 90 s", 4.0), (8, "TIME_LIMIT", 3.0)]
+    assert (seg[0]["replans"], seg[0]["turns"], seg[0]["gain"], seg[1]["hover_fallbacks"]) == (2, 1, 900, 1)
 
 
 def test_load_map_variants_and_errors(tmp_path):
@@ -208,8 +233,15 @@ def test_mission_loop_on_a_tiny_map_cheap_controller(tmp_path):
 
     kw = dict(params=P, time_limit=25.0, progress=False, chunk=10, L_max=64, controller=Linear(),
               plant=quad.rigid_plant(P.vehicle), corridors="box", observable_cache=False)
-    a = mission.run_mission(_tiny_scenario(), out_dir=tmp_path, **kw)
+    a = mission.run_mission(_tiny_scenario(), out_dir=tmp_path, profile=True, **kw)
     m = a.metrics
+    pr = a.profile  # every stage timed alone on the last chunk's inputs
+    stages = {"corridors", "mpc", "physics", "camera", "map_update", "planner", "goals"}
+    assert set(pr["ms_per_call"]) == stages and pr["dominant"] in stages
+    assert all(v >= 0 and math.isfinite(v) for v in pr["per_sim_s_ms"].values())
+    assert pr["predicted_real_time_factor"] > 0
+    assert json.loads((tmp_path / "profile.json").read_text())["dominant"] == pr["dominant"]
+    assert json.loads((tmp_path / "metrics.json").read_text())["profile"]["dominant"] == pr["dominant"]
     assert m.status in mission.END_STATUSES and m.status not in ("COLLISION", "DIVERGED")
     assert m.goal_points >= 1 and m.explored_voxels > 0
     assert np.all(np.diff(a.arrays["explored_n"]) >= 0)  # explored only grows
