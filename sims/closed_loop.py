@@ -30,7 +30,12 @@ it (the MPC's elastic solution; its hover command on INVALID_INPUT); with ``fall
 applies its own hover command instead: lambda = 0 with the error-coordinate origin at the *hold point*
 (the position and yaw measured at the first step of the not-ok run), so that (3.17)'s pre-stabilizing
 Hurwitz law alone brings the UAV to rest there (linear and exponentially stable wherever the
-linearization is defined; no solver output is applied while the solver fails).  The goal (the
+linearization is defined; no solver output is applied while the solver fails).  With ``yaw_margin``
+(rad) the final yaw psi_f (3.12) handed to the controller is kept within psi_max - yaw_margin of the
+measured yaw (a yaw reference governor): a path whose heading turns by more than psi_max between
+segments (a stair climbed up, then left backward: psi_f jumps by pi) would otherwise put the measured
+state outside the yaw bound (3.34), an infeasible QP at every step until the yaw catches up; governed,
+psi_f approaches the path's heading at the pace the yaw follows.  The goal (the
 trajectory's last waypoint) is reached when ||r - goal|| <=
 0.1 m and ||v|| <= 0.1 m/s (GOAL_REACHED; ``goal_time`` is the first such physics step's time).
 Rotor commands outside [0, T_max] are clamped and counted (CLAMPED).  Everything is differentiable
@@ -275,6 +280,8 @@ class ClosedLoop:
         record_physics: also record the physics-rate states and commands.
         fallback: what a not-ok controller step applies: "elastic" (the controller's output as returned)
             or "hover" (lambda = 0 about the hold point; see the module docstring).
+        yaw_margin: None (psi_f as (3.12) gives it) or a margin in [0, psi_max) rad: psi_f is kept within
+            psi_max - yaw_margin of the measured yaw (the yaw governor; see the module docstring).
     """
 
     plant: Any
@@ -283,6 +290,7 @@ class ClosedLoop:
     box_margin: float = 1.0
     record_physics: bool = False
     fallback: str = "elastic"
+    yaw_margin: float | None = None
 
     def __post_init__(self):
         if self.controller is None:
@@ -291,6 +299,8 @@ class ClosedLoop:
             object.__setattr__(self, "controller", MPC())
         if self.corridors not in CORRIDORS:
             raise ParameterError(f"corridors must be one of {CORRIDORS}, got {self.corridors!r}")
+        if self.yaw_margin is not None and not 0.0 <= float(self.yaw_margin) < math.pi / 2:
+            raise ParameterError(f"yaw_margin = {self.yaw_margin!r} must be None or a float in [0, pi/2) rad")
         if self.fallback not in FALLBACKS:
             raise ParameterError(f"fallback must be one of {FALLBACKS}, got {self.fallback!r}")
         if not float(self.box_margin) > 0:
@@ -353,7 +363,7 @@ class ClosedLoop:
         """Advance by n MPC steps (n n_sub physics steps): ``(state, Records)``, jit-compiled once per
         (controller, corridors, record_physics, n, shapes); vmap and grad through it."""
         kw = dict(controller=self.controller, corridors=self.corridors, record_physics=self.record_physics,
-                  fallback=self.fallback)
+                  fallback=self.fallback, yaw_margin=self.yaw_margin)
         if state.mapped is None:
             return _run(self.plant, state, int(n), **kw)
         return _run_batch(self.plant, state, int(n), **kw)
@@ -459,13 +469,19 @@ def _physics_step(plant: quad.Plant, c: LoopState, dtype):
     return c, (x_s, T_s, tilt, any_clamp)
 
 
-def _mpc_step(plant: quad.Plant, controller, corridors: str, record_physics: bool, fallback: str, c: LoopState):
+def _mpc_step(plant: quad.Plant, controller, corridors: str, record_physics: bool, fallback: str, yaw_margin,
+              c: LoopState):
     params = c.params
     dtype = c.waypoints.dtype
     x = quad.plant_read(plant, c.plant).astype(dtype)
     t0 = c.n_phys.astype(dtype) * plant.h.astype(dtype)
     chi0 = linearization.chi_of_state(jnp.concatenate([x, c.delta]), params.vehicle)
     ref, k, _ = reference_at(c.waypoints, c.length, c.world, c.s, c.psi_f, params)
+    if yaw_margin is not None:  # the yaw governor: psi_f within psi_max - yaw_margin of the measured yaw
+        lim = jnp.maximum(params.guidance.psi_max - yaw_margin, 0.0)
+        d = ref.psi_f - x[5]
+        d = d - 2 * jnp.pi * jnp.floor((d + jnp.pi) / (2 * jnp.pi))
+        ref = dataclasses.replace(ref, psi_f=(x[5] + jnp.clip(d, -lim, lim)).astype(ref.psi_f.dtype))
     poly = _polytope(corridors, c, chi0)
     out, ctrl = controller.step(c.ctrl, chi0, ref, poly, params)
     lam, r_ref, psi_ref = out.lam0, out.r_ref, out.psi_ref
@@ -518,9 +534,11 @@ def _mpc_step(plant: quad.Plant, controller, corridors: str, record_physics: boo
     return c, rec
 
 
-@functools.partial(jax.jit, static_argnames=("n", "controller", "corridors", "record_physics", "fallback"))
-def _run(plant, state: LoopState, n: int, *, controller, corridors: str, record_physics: bool, fallback: str):
-    step = functools.partial(_mpc_step, plant, controller, corridors, record_physics, fallback)
+@functools.partial(jax.jit, static_argnames=("n", "controller", "corridors", "record_physics", "fallback",
+                                             "yaw_margin"))
+def _run(plant, state: LoopState, n: int, *, controller, corridors: str, record_physics: bool, fallback: str,
+         yaw_margin):
+    step = functools.partial(_mpc_step, plant, controller, corridors, record_physics, fallback, yaw_margin)
     return jax.lax.scan(lambda c, _: step(c), state, None, length=n)
 
 
@@ -530,10 +548,11 @@ def _axes(state: LoopState, mapped):
                                          if f.name not in ("n_sub", "mapped")})
 
 
-@functools.partial(jax.jit, static_argnames=("n", "controller", "corridors", "record_physics", "fallback"))
+@functools.partial(jax.jit, static_argnames=("n", "controller", "corridors", "record_physics", "fallback",
+                                             "yaw_margin"))
 def _run_batch(plant, state: LoopState, n: int, *, controller, corridors: str, record_physics: bool,
-               fallback: str):
-    step = functools.partial(_mpc_step, plant, controller, corridors, record_physics, fallback)
+               fallback: str, yaw_margin):
+    step = functools.partial(_mpc_step, plant, controller, corridors, record_physics, fallback, yaw_margin)
     axes = _axes(state, state.mapped)
     rec_axes = 0
     return jax.vmap(lambda c: jax.lax.scan(lambda cc, _: step(cc), c, None, length=n), in_axes=(axes,),

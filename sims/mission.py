@@ -41,7 +41,8 @@ The loop (host Python: it is sequential; every numeric stage is its own jitted c
    were not ok: **hover fallback**, a one-waypoint trajectory at the current position for one chunk, then
    (b)'s replan; (d) the cut trajectory's end is reached.  Every not-ok MPC step, also a single one, is
    flown with the closed loop's ``fallback="hover"``: lambda = 0 about the point where the not-ok run
-   began (the Hurwitz law of (3.17) alone), never the failed solve's elastic solution.
+   began (the Hurwitz law of (3.17) alone), never the failed solve's elastic solution; and psi_f is
+   governed (``yaw_margin`` = :data:`YAW_MARGIN`): within psi_max - YAW_MARGIN of the measured yaw.
 
 Stop rules (``Mission.status``, a name, never an exception): ``MAPPED``; ``NO_REACHABLE_GOAL`` (no
 reachable qualifying partition remains, exclusions included); ``TIME_LIMIT`` (simulated time >=
@@ -91,6 +92,9 @@ SEEN_Z = 3  #: voxels above and below a path voxel that must be seen (0.6 m at 0
 #: 45-degree grid heading is flown, not turned to; was 0.5 rad, which turned in place before ~60 of the
 #: replanned paths of a 230 s two_story mission, about 14% of its time)
 TURN_TOL = 1.0
+#: rad: the closed loop's yaw governor keeps psi_f within psi_max - YAW_MARGIN of the measured yaw (a stair
+#: climbed, then left backward, turns psi_f by pi between two segments: an infeasible yaw bound (3.34))
+YAW_MARGIN = 0.35
 LOOK_TOL = 0.5  #: rad: when nothing ahead is seen, look along a path whose heading is farther from the yaw
 TURN_STEP = 1.0  #: rad of yaw per turn-in-place chunk (below psi_max = pi/2)
 GOAL_TIMEOUT = 90.0  #: s of flight toward one goal before its partition is excluded
@@ -239,7 +243,7 @@ def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: b
     explored = np.asarray(explored)
     plant = quad.mjx_plant(params.vehicle) if plant is None else plant
     loop = ClosedLoop(plant, MPC() if controller is None else controller, corridors=corridors, record_physics=True,
-                      fallback="hover")
+                      fallback="hover", yaw_margin=YAW_MARGIN)
     h = float(np.asarray(plant.h))
     dT = float(params.guidance.dT)
     clear = clearance(params)
@@ -433,7 +437,8 @@ def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: b
                     elif bool(np.asarray(state.done)):  # n_infeas not-ok MPC steps: hover, then repair
                         n_hover += 1
                         log("hover_fallback")
-                        state = retarget(state, hover(r), world)
+                        yaw = float(np.asarray(quad.plant_read(plant, state.plant))[5])
+                        state = retarget(state, hover(r), world, psi_f=yaw)  # hold the measured yaw
                         state, rec = fly_chunk(state)
                         r, v = np.asarray(rec.x[-1])[0:3], np.asarray(rec.x[-1])[6:9]
                         replan = "repair"
