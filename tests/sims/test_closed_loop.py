@@ -406,6 +406,63 @@ def test_not_ok_steps_hover_fallback_cannot_diverge(rigid_plant, fallback):
             ClosedLoop(rigid_plant, Wild(), corridors="box", fallback="brake")
 
 
+#: a stair as the mission flew it at 188 s (two_story, tactical, 300 s run that DIVERGED at 225 s): up along
+#: +x +y, straight up, then back along -x: psi_f (3.12) turns from ~0 to pi between two segments
+STAIR = np.array([[15.4, 7.8, 2.6], [15.5155, 7.9155, 2.7155], [15.6, 8.0, 2.8536], [15.6, 8.0, 3.0536],
+                  [15.6, 8.0, 3.2536], [15.5621, 8.0, 3.4379], [15.4207, 8.0, 3.5793], [15.4, 8.0, 3.6]])
+#: the recorded plant state and thrust state at the start of that chunk (yaw 0.125 rad)
+STAIR_X0 = np.array([15.551, 7.9408, 2.6785, 0.0078, -0.0102, 0.125, -0.0531, -0.0523, -0.0995, -0.0385, 0.0504,
+                     -0.3755])
+STAIR_D0 = np.array([12.4007, 1.2666])
+
+
+def _wrap(a):
+    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
+
+
+@pytest.mark.parametrize("yaw_margin", [None, 0.35])
+def test_yaw_governor_keeps_psi_f_within_the_yaw_bound(rigid_plant, yaw_margin):
+    """On the recorded stair the path's psi_f jumps by pi; governed, the psi_f handed to the controller stays
+    within psi_max - yaw_margin of the measured yaw at every step (the yaw bound (3.34) stays feasible)."""
+    loop = ClosedLoop(rigid_plant, Linear(), corridors="box", yaw_margin=yaw_margin)
+    carry = loop.reset(P, STAIR_X0, _traj(STAIR), delta0=STAIR_D0, goal_hold=math.inf)
+    off = []
+    for _ in range(4):
+        carry, rec = loop.run(carry, CHUNK)
+        off.append(np.abs(_wrap(np.asarray(rec.psi_f) - np.asarray(rec.x)[:, 5])))
+    off = np.concatenate(off)
+    psi_max = float(P.guidance.psi_max)
+    if yaw_margin is None:
+        assert off.max() > psi_max  # the ungoverned reference leaves the yaw bound (what made the QP infeasible)
+    else:
+        assert off.max() <= psi_max - yaw_margin + 1e-9
+        assert abs(_wrap(float(np.asarray(rec.x)[-1, 5]) - math.pi)) < 0.3  # and the yaw still gets to the heading
+    with pytest.raises(ParameterError, match="yaw_margin"):
+        ClosedLoop(rigid_plant, Linear(), corridors="box", yaw_margin=2.0)
+
+
+@pytest.mark.slow  # the MPC's compile (twice)
+@pytest.mark.parametrize("fix", [False, True])
+def test_stair_heading_reversal_with_the_mpc(rigid_plant, fix):
+    """The recorded stair with the MPC: ungoverned psi_f with the elastic fallback gives a run of infeasible
+    steps whose elastic yaw inputs spin the UAV and throw it upward (the mission's DIVERGED); governed, with
+    the hover fallback, the stair is flown without a failed step."""
+    loop = ClosedLoop(rigid_plant, jg.MPC(), corridors="box", fallback="hover" if fix else "elastic",
+                      yaw_margin=0.35 if fix else None)
+    carry = loop.reset(P, STAIR_X0, _traj(STAIR), delta0=STAIR_D0, goal_hold=math.inf)
+    xs = []
+    for _ in range(4):
+        carry, rec = loop.run(carry, CHUNK)
+        xs.append(np.asarray(rec.x))
+    x = np.concatenate(xs)
+    wild = np.abs(x[:, 8]).max() > 1.0 or np.abs(x[:, 11]).max() > 3.0 or bool(int(carry.status) & int(Status.DIVERGED))
+    if not fix:
+        assert int(carry.n_not_ok) >= 5 and wild
+    else:
+        assert int(carry.n_not_ok) == 0 and not wild
+        assert np.linalg.norm(x[-1, 0:3] - STAIR[-1]) < 0.3
+
+
 # ----------------------------------------------------------------------------------------------
 # gradients
 
