@@ -43,6 +43,16 @@ def key(j: dict) -> str:
     return f"{j['preset']}/{j['scenario']}/{j['seed']}"
 
 
+def _commit() -> str:
+    import subprocess
+
+    try:
+        return subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                              timeout=10).stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
 def run_one(j: dict, time_limit: float) -> dict:
     from sims import scenarios
     from sims.mission import run_mission
@@ -60,7 +70,7 @@ def run_one(j: dict, time_limit: float) -> dict:
             d["crash"] = "non-finite state" if not finite else "diverged"
     except Exception as e:  # noqa: BLE001 - a crash is a result here
         d = {"crash": f"{type(e).__name__}: {e}", "traceback": traceback.format_exc(limit=3)}
-    d.update(job=key(j), **j, wall_s=time.perf_counter() - t0)
+    d.update(job=key(j), **j, wall_s=time.perf_counter() - t0, commit=_commit())
     return d
 
 

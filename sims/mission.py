@@ -52,7 +52,10 @@ occupied voxel box, checked at physics rate after every chunk: the mission stops
 explored for goal selection only: ``select_goal`` sees explored | excluded boxes, with O unchanged) when
 its goal voxel was explored before the flight to it started, when the planner fails, or when its goal
 was detected while the explored count grew by fewer than :data:`MIN_GAIN` voxels since the goal was
-chosen (``min_gain``).
+chosen (``min_gain``); and, *temporarily*, when its goal stalled (no seen path ahead, or not detected
+within :data:`GOAL_TIMEOUT`): such an exclusion lapses once :data:`REVISIT_SHARE` of all voxels has been
+explored since, and all of them lapse when MAPPED would otherwise end a mission whose map grew since the
+last such re-admission (a stalled second-floor goal is retried once the camera may have seen the stairs).
 
 Seeds: ``seed=0`` starts at the scenario's r0 with yaw 0; another seed draws the start voxel from the
 free space reachable from r0 (with the planner clearance) and a yaw in [-pi, pi) from
@@ -99,6 +102,10 @@ LOOK_TOL = 0.5  #: rad: when nothing ahead is seen, look along a path whose head
 TURN_STEP = 1.0  #: rad of yaw per turn-in-place chunk (below psi_max = pi/2)
 GOAL_TIMEOUT = 90.0  #: s of flight toward one goal before its partition is excluded
 MIN_GAIN = 50  #: explored voxels a goal must add between its choice and its detection (else excluded)
+#: a stalled goal's exclusion (no seen path ahead, timeout) lapses once this share of all voxels has been
+#: explored since (the camera may have seen the way by then), and all lapse when MAPPED would end a mission
+#: whose map grew since the last such re-admission
+REVISIT_SHARE = 0.02
 END_STATUSES = ("MAPPED", "NO_REACHABLE_GOAL", "TIME_LIMIT", "COLLISION", "DIVERGED")
 
 
@@ -273,7 +280,8 @@ def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: b
     xs_all, t_all, exp_t, exp_n = [], [], [0.0], [int(explored.sum())]
     goals, goal_t = [], []
     hist: list = []
-    excluded: list = []
+    excluded: list = []  # (lo, hi, temporary, explored count when excluded)
+    n_readmit = -1
     n_det = n_reach = n_replan = n_hover = 0
     status = None
     chunk_wall: list = []
@@ -353,10 +361,17 @@ def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: b
             r, v = np.asarray(rec.x[-1])[0:3], np.asarray(rec.x[-1])[6:9]
         return st, r, v
 
-    def exclude(goal, why):
+    def exclude(goal, why, temporary=False):
         lo, hi, _ = node_boxes(goal.part.counts.shape, goal.part.counts.depth)
-        excluded.append((np.asarray(lo[goal.partition]), np.asarray(hi[goal.partition])))
-        log("exclude", partition=int(goal.partition), why=why)
+        excluded.append((np.asarray(lo[goal.partition]), np.asarray(hi[goal.partition]), temporary,
+                         int(explored.sum())))
+        log("exclude", partition=int(goal.partition), why=why, temporary=temporary)
+
+    revisit = max(1, int(REVISIT_SHARE * explored.size))
+
+    def active_exclusions():
+        n = int(explored.sum())
+        return [(lo, hi) for lo, hi, temp, n0 in excluded if not temp or n - n0 < revisit]
 
     bar = tqdm(total=float(time_limit), desc=f"mission {sc.name} ({preset_name})", unit="s sim",
                disable=not progress, bar_format="{l_bar}{bar}| {n:.1f}/{total:.0f} s sim [{elapsed}] {postfix}")
@@ -368,10 +383,17 @@ def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: b
                 log("max_goals")
                 break
             tg = time.perf_counter()
-            gm, d2 = _goal_map(world, excluded)
+            gm, d2 = _goal_map(world, active_exclusions())
             goal = select_goal(gm, r, v, params, d2=d2)
             prof["goals"] += time.perf_counter() - tg
             if goal.status & int(Status.MAPPED):
+                waiting = [i for i, e in enumerate(excluded) if e[2] and int(explored.sum()) - e[3] < revisit]
+                if waiting and int(explored.sum()) > n_readmit:  # the map grew since: try the stalled ones again
+                    n_readmit = int(explored.sum())
+                    for i in waiting:
+                        excluded[i] = (*excluded[i][:3], -revisit)
+                    log("readmit", partitions=len(waiting))
+                    continue
                 status = "MAPPED"
                 break
             if not ok(goal.status):
@@ -408,7 +430,7 @@ def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: b
                         state, r, v = turn_to(state, r, head)
                         replan = "repair"
                     else:
-                        exclude(goal, "no seen path ahead (unexplored space the camera cannot see)")
+                        exclude(goal, "no seen path ahead (unexplored space the camera cannot see)", True)
                         break
                 else:
                     replan = None
@@ -453,7 +475,7 @@ def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: b
                 n_replan += 1
                 log("replan")
                 if t_sim - goal_t[-1] > GOAL_TIMEOUT:
-                    exclude(goal, f"not detected within {GOAL_TIMEOUT:g} s")
+                    exclude(goal, f"not detected within {GOAL_TIMEOUT:g} s", True)
                     break
                 tp = time.perf_counter()
                 path = planner.update(world, start=r)  # the front door: D* Lite repair or a fresh A*
