@@ -172,7 +172,8 @@ def _choices(planners) -> dict:
 
 def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: bool = False, seed: int = 0,
                 time_limit: float = TIME_LIMIT, params: Params | None = None, chunk: int = 20, L_max: int = 256,
-                min_gain: int = MIN_GAIN, max_goals: int = 200, progress: bool = True, out_dir=None,
+                min_gain: int = MIN_GAIN, goal_timeout: float = GOAL_TIMEOUT, max_goals: int = 200,
+                progress: bool = True, out_dir=None,
                 plots: bool = True, observable_cache: bool = True, prior_explored=None,
                 animate: bool = False, controller=None, plant=None, corridors: str = "bubble_bath",
                 profile: bool = False) -> Mission:
@@ -189,6 +190,7 @@ def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: b
         chunk: MPC steps per jitted closed-loop chunk (>= the camera period).
         L_max: trajectory rows (static; 256 rows = 51 m at 0.2 m per row).
         min_gain: see :data:`MIN_GAIN`.
+        goal_timeout: see :data:`GOAL_TIMEOUT` (s).
         max_goals: stop choosing goals after this many (a guard; ends as ``NO_REACHABLE_GOAL``).
         progress: show a tqdm bar (simulated time, explored %, goals).
         out_dir: write ``metrics.json``, ``mission.npz`` and plots there (None: nothing).
@@ -474,8 +476,8 @@ def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: b
                     break
                 n_replan += 1
                 log("replan")
-                if t_sim - goal_t[-1] > GOAL_TIMEOUT:
-                    exclude(goal, f"not detected within {GOAL_TIMEOUT:g} s", True)
+                if t_sim - goal_t[-1] > goal_timeout:
+                    exclude(goal, f"not detected within {goal_timeout:g} s", True)
                     break
                 tp = time.perf_counter()
                 path = planner.update(world, start=r)  # the front door: D* Lite repair or a fresh A*
