@@ -11,8 +11,9 @@ The loop (host Python: it is sequential; every numeric stage is its own jitted c
    MAPPED ends the mission (``MAPPED``); NO_REACHABLE_GOAL ends it (``NO_REACHABLE_GOAL``).  A goal
    whose voxel is already explored is skipped and its partition excluded (below).
 3. **plan**: Algorithm 3.3 (:class:`jaxguide.planning.safety.SafetyMonitor`: the danger cylinder while
-   the goal is in the blind cone and rays toward it meet unexplored voxels), then D* Lite
-   (:class:`jaxguide.planning.DStarLite`, ``throw=False``) from the UAV's voxel; a failed Path (status
+   the goal is in the blind cone and rays toward it meet unexplored voxels), then the replanning front
+   door :class:`jaxguide.planning.Replanner` (D* Lite's initial search, ``throw=False``; one
+   :class:`~jaxguide.planning.CostModel` shared by all goals) from the UAV's voxel; a failed Path (status
    not ok: unreachable, goal in O ...) excludes the partition and goes back to 2.
 4. **schedule** (:func:`jaxguide.schedule`) into a trajectory of fixed ``L_max`` rows (a longer path is
    cut to its first ``(L_max - 4)`` rows' arclength and replanned when that end is reached).  Only the
@@ -23,7 +24,8 @@ The loop (host Python: it is sequential; every numeric stage is its own jitted c
    space the camera has not seen is how a UAV whose camera looks forward meets a ceiling it never saw
    (a steep climb keeps the ceiling above the camera's +fov_v / 2); a frontier-cut trajectory is
    replanned every chunk, so it grows as the camera sees more.  When nothing ahead is seen, the UAV turns
-   toward the path (twice at most) and otherwise gives the goal up (its partition is excluded).  A new
+   toward the path (twice at most, when its heading is more than :data:`LOOK_TOL` off) and otherwise
+   gives the goal up (its partition is excluded).  A new
    trajectory whose first final yaw psi_f (3.12) is more than :data:`TURN_TOL` from the UAV's yaw starts
    with a **turn in place** (hover, psi_f stepped by :data:`TURN_STEP` per chunk): the MPC's yaw bound
    (3.34) |psi - psi_f| <= psi_max would otherwise make its QP infeasible.
@@ -33,11 +35,14 @@ The loop (host Python: it is sequential; every numeric stage is its own jitted c
 6. **camera** frames at ``cam_rate`` from the chunk's recorded MPC-step states, then one
    ``World.update`` per chunk (the map lags the camera by at most one chunk).
 7. **replan** when (a) the goal is detected (its voxel explored) or reached: back to 2; (b) the
-   remaining trajectory comes within the planner clearance of the new O ("blocked"): D* Lite
-   ``update(world)`` + ``move_start(r)`` (a repair, not a new search) and back to 4; (c) the closed loop
-   ended the flight because n_infeas consecutive MPC steps were not ok: **hover fallback**, a
-   one-waypoint trajectory at the current position for one chunk, then (b)'s repair; (d) the cut
-   trajectory's end is reached.
+   remaining trajectory comes within the planner clearance of the new O ("blocked"): the Replanner's
+   ``update(world, start=r)`` (one D* Lite repair or one fresh A*, whichever its cost model predicts
+   cheaper) and back to 4; (c) the closed loop ended the flight because n_infeas consecutive MPC steps
+   were not ok: **hover fallback**, a one-waypoint trajectory at the current position for one chunk, then
+   (b)'s replan; (d) the cut trajectory's end is reached.  Every not-ok MPC step, also a single one, is
+   flown with the closed loop's ``fallback="hover"``: lambda = 0 about the point where the not-ok run
+   began (the Hurwitz law of (3.17) alone), never the failed solve's elastic solution; and psi_f is
+   governed (``yaw_margin`` = :data:`YAW_MARGIN`): within psi_max - YAW_MARGIN of the measured yaw.
 
 Stop rules (``Mission.status``, a name, never an exception): ``MAPPED``; ``NO_REACHABLE_GOAL`` (no
 reachable qualifying partition remains, exclusions included); ``TIME_LIMIT`` (simulated time >=
@@ -47,7 +52,10 @@ occupied voxel box, checked at physics rate after every chunk: the mission stops
 explored for goal selection only: ``select_goal`` sees explored | excluded boxes, with O unchanged) when
 its goal voxel was explored before the flight to it started, when the planner fails, or when its goal
 was detected while the explored count grew by fewer than :data:`MIN_GAIN` voxels since the goal was
-chosen (``min_gain``).
+chosen (``min_gain``); and, *temporarily*, when its goal stalled (no seen path ahead, or not detected
+within :data:`GOAL_TIMEOUT`): such an exclusion lapses once :data:`REVISIT_SHARE` of all voxels has been
+explored since, and all of them lapse when MAPPED would otherwise end a mission whose map grew since the
+last such re-admission (a stalled second-floor goal is retried once the camera may have seen the stairs).
 
 Seeds: ``seed=0`` starts at the scenario's r0 with yaw 0; another seed draws the start voxel from the
 free space reachable from r0 (with the planner clearance) and a yaw in [-pi, pi) from
@@ -58,13 +66,11 @@ metrics (the timings apart).
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import math
 import os
 import pathlib
 import time
-from dataclasses import dataclass, field
 
 import jax
 import jax.numpy as jnp
@@ -73,19 +79,33 @@ import numpy as np
 from jaxguide.goals import node_boxes, select_goal
 from jaxguide.params import ParameterError, Params, clearance, preset, validate
 from jaxguide.status import Status, ok
-from jaxguide.voxels import VoxelMap, make_map, world_to_index
+from jaxguide.voxels import make_map, world_to_index
 from jaxguide.world import World
 from sims import camera, scenarios
+from sims.mission_paths import _blocked, _cut, _frontier, _goal_map, _heading, _wrap, layer_distance  # noqa: F401
+from sims.mission_report import Mission, MissionMetrics, params_hash
+from sims.mission_report import version as _version
 
 __all__ = ["TIME_LIMIT", "MIN_GAIN", "END_STATUSES", "MissionError", "MissionMetrics", "Mission", "retarget",
            "run_mission", "start_pose", "params_hash"]
 
 TIME_LIMIT = 300.0  #: default simulated time limit (s)
 SEEN_Z = 3  #: voxels above and below a path voxel that must be seen (0.6 m at 0.2 m: radius + margin)
-TURN_TOL = 0.5  #: rad: a new trajectory whose first psi_f is farther from the yaw starts with a turn in place
+#: rad: a new trajectory whose first psi_f is farther from the yaw starts with a turn in place (1 rad: a
+#: 45-degree grid heading is flown, not turned to; was 0.5 rad, which turned in place before ~60 of the
+#: replanned paths of a 230 s two_story mission, about 14% of its time)
+TURN_TOL = 1.0
+#: rad: the closed loop's yaw governor keeps psi_f within psi_max - YAW_MARGIN of the measured yaw (a stair
+#: climbed, then left backward, turns psi_f by pi between two segments: an infeasible yaw bound (3.34))
+YAW_MARGIN = 0.35
+LOOK_TOL = 0.5  #: rad: when nothing ahead is seen, look along a path whose heading is farther from the yaw
 TURN_STEP = 1.0  #: rad of yaw per turn-in-place chunk (below psi_max = pi/2)
 GOAL_TIMEOUT = 90.0  #: s of flight toward one goal before its partition is excluded
 MIN_GAIN = 50  #: explored voxels a goal must add between its choice and its detection (else excluded)
+#: a stalled goal's exclusion (no seen path ahead, timeout) lapses once this share of all voxels has been
+#: explored since (the camera may have seen the way by then), and all lapse when MAPPED would end a mission
+#: whose map grew since the last such re-admission
+REVISIT_SHARE = 0.02
 END_STATUSES = ("MAPPED", "NO_REACHABLE_GOAL", "TIME_LIMIT", "COLLISION", "DIVERGED")
 
 
@@ -123,28 +143,6 @@ def retarget(state, traj, world, psi_f=None):
     )  # fmt: skip
 
 
-def _wrap(a):
-    return float(a - 2 * math.pi * math.floor((a + math.pi) / (2 * math.pi)))
-
-
-def _version() -> str:
-    from importlib.metadata import PackageNotFoundError, version
-
-    try:
-        return version("jaxguide")
-    except PackageNotFoundError:
-        return "unknown"
-
-
-def params_hash(params: Params) -> str:
-    """sha256 (16 hex) of the parameters' values (the leaves and the static fields)."""
-    leaves, tree = jax.tree_util.tree_flatten(params)
-    h = hashlib.sha256(str(tree).encode())
-    for x in leaves:
-        h.update(np.asarray(x, float).tobytes())
-    return h.hexdigest()[:16]
-
-
 def start_pose(sc: scenarios.Scenario, params: Params, seed: int = 0):
     """(r0 f[3] m, yaw rad) of a seed (see the module docstring); MissionError if r0 lacks clearance."""
     reach = camera.reachable_free(sc.map, sc.start, params)
@@ -160,143 +158,25 @@ def start_pose(sc: scenarios.Scenario, params: Params, seed: int = 0):
     return np.asarray(sc.map.origin, float) + j * np.asarray(sc.map.voxel, float), float(rng.uniform(-np.pi, np.pi))
 
 
-@dataclass(frozen=True)
-class MissionMetrics:
-    """What a mission did (SI units, angles in degrees).  ``to_json`` writes NaN / inf as null."""
-
-    status: str
-    scenario: str
-    preset: str
-    seed: int
-    params_hash: str
-    version: str
-    explored_of_observable: float  #: |explored & observable| / |observable|
-    explored_of_all: float  #: |explored| / all voxels
-    unobservable_share: float  #: 1 - |observable| / all voxels
-    observable_voxels: int
-    total_voxels: int
-    explored_voxels: int
-    mission_time_s: float
-    time_limit_s: float
-    distance_flown_m: float
-    mean_distance_to_O_m: float  #: to the true map's occupied voxel centres, physics rate
-    std_distance_to_O_m: float
-    mean_speed_mps: float
-    std_speed_mps: float
-    max_roll_deg: float
-    max_pitch_deg: float
-    roll_limit_deg: float
-    pitch_limit_deg: float
-    voxels_per_s: float
-    goal_points: int
-    goals_detected: int
-    goals_reached: int
-    excluded_partitions: int
-    replans: int
-    hover_fallbacks: int
-    not_ok_mpc_steps: int
-    mpc_steps: int
-    min_clearance_m: float  #: to the true occupied voxel boxes, physics rate
-    uav_radius_m: float
-    collision: bool
-    compile_time_s: float  #: first chunk's wall time minus a later chunk's (compile, approximately)
-    wall_time_s: float
-    cpu_time_s: float
-    real_time_factor: float  #: simulated time / (wall time - compile time)
-    load_average: list
-    stage_wall_s: dict  #: wall time (s) per stage: goals, planner, schedule, closed_loop (MPC + Bubble Bath +
-    #: MJX, compile included), camera, map_update (World.update + host field), collision_check, other_host (the rest:
-    #: set-up, observable voxels, frontier filters, eager JAX glue)
-
-    def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
-
-    def to_json(self, **kw) -> str:
-        clean = {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in self.to_dict().items()}
-        return json.dumps(clean, **kw)
-
-
-@dataclass
-class Mission:
-    """What :func:`run_mission` returns.
-
-    Attributes:
-        metrics: :class:`MissionMetrics`.
-        arrays: ``t`` f[T] (s), ``x`` f[T, 12] physics-rate states, ``explored`` bool[nx, ny, nz] (final),
-            ``observable`` bool[...], ``occupied`` bool[...], ``origin``, ``voxel``, ``goals`` f[G, 3],
-            ``goal_t`` f[G] (s, when chosen), ``explored_t`` f[C] and ``explored_n`` int[C] (per chunk),
-            ``d_O`` f[T] (m, distance to the true occupied centres).
-        events: list of dicts (time, kind, detail) in order.
-    """
-
-    metrics: MissionMetrics
-    arrays: dict
-    events: list = field(default_factory=list)
-
-    def deterministic(self) -> dict:
-        """The metrics without the timings (equal for equal seeds)."""
-        d = self.metrics.to_dict()
-        for k in ("compile_time_s", "wall_time_s", "cpu_time_s", "real_time_factor", "load_average", "stage_wall_s"):
-            d.pop(k)
-        return d
-
-
 # ----------------------------------------------------------------------------------------------
 # the loop
 
 
-def _goal_map(world: World, excluded) -> tuple[VoxelMap, np.ndarray]:
-    """The map goal selection sees: O unchanged, excluded boxes counted as explored (and d2)."""
-    hf = world.host_field()
-    m = world.map
-    exp = np.array(np.asarray(m.explored), bool)
-    for lo, hi in excluded:
-        exp[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]] = True
-    return make_map(np.asarray(hf.O), exp, origin=hf.origin, voxel=hf.voxel), hf.d2
-
-
-def _cut(path_w: np.ndarray, max_len_m: float) -> tuple[np.ndarray, bool]:
-    """The path's prefix of arclength <= max_len_m (and whether it was cut)."""
-    seg = np.linalg.norm(np.diff(path_w, axis=0), axis=1)
-    s = np.concatenate([[0.0], np.cumsum(seg)])
-    if s[-1] <= max_len_m:
-        return path_w, False
-    n = int(np.searchsorted(s, max_len_m, side="right"))
-    return path_w[:max(n, 2)], True
-
-
-def _frontier(path_w: np.ndarray, safe: np.ndarray, m: VoxelMap) -> tuple[np.ndarray, bool]:
-    """The path's prefix before its first waypoint (after the first) outside ``safe`` (and whether cut)."""
-    i = np.clip(np.asarray(world_to_index(m, path_w)), 0, np.array(safe.shape) - 1)
-    ok_ = safe[tuple(i.T)]
-    ok_[0] = True
-    bad = np.flatnonzero(~ok_)
-    if not len(bad):
-        return path_w, False
-    return path_w[: bad[0]], True
-
-
-def _heading(path_w: np.ndarray, r, ahead: float = 0.6):
-    """Yaw (rad) toward the first path point >= ``ahead`` m from r horizontally (None if none)."""
-    dh = np.linalg.norm(path_w[:, :2] - np.asarray(r)[:2], axis=1)
-    j = np.flatnonzero(dh >= ahead)
-    if not len(j):
-        return None
-    d = path_w[j[0]] - np.asarray(r)
-    return float(math.atan2(d[1], d[0]))
-
-
-def _blocked(d2: np.ndarray, m: VoxelMap, waypoints: np.ndarray, clear: float) -> bool:
-    i = np.asarray(world_to_index(m, waypoints))
-    i = np.clip(i, 0, np.array(d2.shape) - 1)
-    return bool((d2[tuple(i.T)] <= clear).any())
+def _choices(planners) -> dict:
+    out: dict = {}
+    for p in planners:
+        for e in p.log:
+            out[e["choice"]] = out.get(e["choice"], 0) + 1
+    return out
 
 
 def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: bool = False, seed: int = 0,
                 time_limit: float = TIME_LIMIT, params: Params | None = None, chunk: int = 20, L_max: int = 256,
-                min_gain: int = MIN_GAIN, max_goals: int = 200, progress: bool = True, out_dir=None,
+                min_gain: int = MIN_GAIN, goal_timeout: float = GOAL_TIMEOUT, max_goals: int = 200,
+                progress: bool = True, out_dir=None,
                 plots: bool = True, observable_cache: bool = True, prior_explored=None,
-                animate: bool = False, controller=None, plant=None, corridors: str = "bubble_bath") -> Mission:
+                animate: bool = False, controller=None, plant=None, corridors: str = "bubble_bath",
+                profile: bool = False) -> Mission:
     """Fly the coverage mission (see the module docstring).
 
     Args:
@@ -310,6 +190,7 @@ def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: b
         chunk: MPC steps per jitted closed-loop chunk (>= the camera period).
         L_max: trajectory rows (static; 256 rows = 51 m at 0.2 m per row).
         min_gain: see :data:`MIN_GAIN`.
+        goal_timeout: see :data:`GOAL_TIMEOUT` (s).
         max_goals: stop choosing goals after this many (a guard; ends as ``NO_REACHABLE_GOAL``).
         progress: show a tqdm bar (simulated time, explored %, goals).
         out_dir: write ``metrics.json``, ``mission.npz`` and plots there (None: nothing).
@@ -318,6 +199,9 @@ def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: b
             :func:`sims.quadcopter.mjx_plant`, Bubble Bath corridors); tests pass
             ``jaxguide.control.Linear()``, :func:`sims.quadcopter.rigid_plant` and ``"box"`` for a cheap loop.
         animate: keep the explored set of every 5th chunk and write ``mission_top.gif`` (with out_dir).
+        profile: after the mission, time every stage alone on the inputs of the last flown chunk
+            (:func:`sims.mission_profile.profile_stages`): ``Mission.profile``, and ``profile.json`` plus a
+            ``profile`` entry in ``metrics.json`` (with out_dir).
 
     Returns:
         :class:`Mission`.
@@ -328,7 +212,7 @@ def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: b
     from tqdm.auto import tqdm
 
     from jaxguide.mpc import MPC
-    from jaxguide.planning import DStarLite
+    from jaxguide.planning import CostModel, Replanner
     from jaxguide.planning.safety import SafetyMonitor
     from jaxguide.trajectory import schedule
     from sims import quadcopter as quad
@@ -367,19 +251,27 @@ def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: b
     world = World.from_map(vm.replace(explored=np.asarray(explored)), params)
     explored = np.asarray(explored)
     plant = quad.mjx_plant(params.vehicle) if plant is None else plant
-    loop = ClosedLoop(plant, MPC() if controller is None else controller, corridors=corridors, record_physics=True)
+    loop = ClosedLoop(plant, MPC() if controller is None else controller, corridors=corridors, record_physics=True,
+                      fallback="hover", yaw_margin=YAW_MARGIN)
     h = float(np.asarray(plant.h))
     dT = float(params.guidance.dT)
     clear = clearance(params)
     radius = float(params.vehicle.radius)
     rows_m = (L_max - 4) * float(params.guidance.n_t) * dT * float(params.guidance.nominal_speed)
     monitor = SafetyMonitor(params)
+    cost_model, planners = CostModel(), []
     prof = dict.fromkeys(("goals", "planner", "schedule", "closed_loop", "camera", "map_update",
                           "collision_check"), 0.0)
 
     def traj_of(points):
         t0 = time.perf_counter()
-        tr = schedule(np.asarray(points, float), params, max_len=L_max)
+        pts = np.asarray(points, float)
+        if len(pts) <= L_max:  # padded to L_max rows: one compiled schedule, not one per path length
+            pad = np.repeat(pts[-1:], L_max, axis=0)
+            pad[: len(pts)] = pts
+            tr = schedule(pad, params, max_len=L_max, length=len(pts))
+        else:
+            tr = schedule(pts, params, max_len=L_max)
         prof["schedule"] += time.perf_counter() - t0
         return tr
 
@@ -390,10 +282,12 @@ def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: b
     xs_all, t_all, exp_t, exp_n = [], [], [0.0], [int(explored.sum())]
     goals, goal_t = [], []
     hist: list = []
-    excluded: list = []
+    excluded: list = []  # (lo, hi, temporary, explored count when excluded)
+    n_readmit = -1
     n_det = n_reach = n_replan = n_hover = 0
     status = None
     chunk_wall: list = []
+    last_chunk: dict = {}
     t_sim = 0.0
     r, v = np.asarray(r0, float), np.zeros(3)
 
@@ -404,8 +298,11 @@ def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: b
         nonlocal t_sim, explored, world, status
         t0 = time.perf_counter()
         g0 = int(round(float(np.asarray(st.n_phys)) * h / dT))  # global MPC step: the camera's clock
+        st_in, world_in, explored_in = st, world, explored
         st, rec = loop.run(st, chunk)
         rec = jax.tree_util.tree_map(np.asarray, rec)
+        if profile:
+            last_chunk.update(state=st_in, world=world_in, explored=explored_in, xs=rec.x, r=rec.x[0, 0:3])
         chunk_wall.append(time.perf_counter() - t0)
         prof["closed_loop"] += chunk_wall[-1]
         t1 = time.perf_counter()
@@ -466,10 +363,17 @@ def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: b
             r, v = np.asarray(rec.x[-1])[0:3], np.asarray(rec.x[-1])[6:9]
         return st, r, v
 
-    def exclude(goal, why):
+    def exclude(goal, why, temporary=False):
         lo, hi, _ = node_boxes(goal.part.counts.shape, goal.part.counts.depth)
-        excluded.append((np.asarray(lo[goal.partition]), np.asarray(hi[goal.partition])))
-        log("exclude", partition=int(goal.partition), why=why)
+        excluded.append((np.asarray(lo[goal.partition]), np.asarray(hi[goal.partition]), temporary,
+                         int(explored.sum())))
+        log("exclude", partition=int(goal.partition), why=why, temporary=temporary)
+
+    revisit = max(1, int(REVISIT_SHARE * explored.size))
+
+    def active_exclusions():
+        n = int(explored.sum())
+        return [(lo, hi) for lo, hi, temp, n0 in excluded if not temp or n - n0 < revisit]
 
     bar = tqdm(total=float(time_limit), desc=f"mission {sc.name} ({preset_name})", unit="s sim",
                disable=not progress, bar_format="{l_bar}{bar}| {n:.1f}/{total:.0f} s sim [{elapsed}] {postfix}")
@@ -481,10 +385,17 @@ def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: b
                 log("max_goals")
                 break
             tg = time.perf_counter()
-            gm, d2 = _goal_map(world, excluded)
+            gm, d2 = _goal_map(world, active_exclusions())
             goal = select_goal(gm, r, v, params, d2=d2)
             prof["goals"] += time.perf_counter() - tg
             if goal.status & int(Status.MAPPED):
+                waiting = [i for i, e in enumerate(excluded) if e[2] and int(explored.sum()) - e[3] < revisit]
+                if waiting and int(explored.sum()) > n_readmit:  # the map grew since: try the stalled ones again
+                    n_readmit = int(explored.sum())
+                    for i in waiting:
+                        excluded[i] = (*excluded[i][:3], -revisit)
+                    log("readmit", partitions=len(waiting))
+                    continue
                 status = "MAPPED"
                 break
             if not ok(goal.status):
@@ -500,7 +411,8 @@ def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: b
             n_e0 = int(explored.sum())
             tp = time.perf_counter()
             bias = monitor(world, r, gp)
-            planner = DStarLite(world, r, gp, params, danger=bias.danger, throw=False)
+            planner = Replanner(world, r, gp, params, danger=bias.danger, throw=False, model=cost_model)
+            planners.append(planner)
             path = planner.plan()
             prof["planner"] += time.perf_counter() - tp
             n_looks = 0
@@ -515,12 +427,12 @@ def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: b
                 if len(pw) < 2:  # nothing seen ahead: look along the path once, else give the goal up
                     head = _heading(pfull, r)
                     yaw = float(np.asarray(quad.plant_read(plant, state.plant))[5])
-                    if head is not None and abs(_wrap(head - yaw)) > TURN_TOL and n_looks < 2:
+                    if head is not None and abs(_wrap(head - yaw)) > LOOK_TOL and n_looks < 2:
                         n_looks += 1
                         state, r, v = turn_to(state, r, head)
                         replan = "repair"
                     else:
-                        exclude(goal, "no seen path ahead (unexplored space the camera cannot see)")
+                        exclude(goal, "no seen path ahead (unexplored space the camera cannot see)", True)
                         break
                 else:
                     replan = None
@@ -549,7 +461,8 @@ def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: b
                     elif bool(np.asarray(state.done)):  # n_infeas not-ok MPC steps: hover, then repair
                         n_hover += 1
                         log("hover_fallback")
-                        state = retarget(state, hover(r), world)
+                        yaw = float(np.asarray(quad.plant_read(plant, state.plant))[5])
+                        state = retarget(state, hover(r), world, psi_f=yaw)  # hold the measured yaw
                         state, rec = fly_chunk(state)
                         r, v = np.asarray(rec.x[-1])[0:3], np.asarray(rec.x[-1])[6:9]
                         replan = "repair"
@@ -563,15 +476,14 @@ def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: b
                     break
                 n_replan += 1
                 log("replan")
-                if t_sim - goal_t[-1] > GOAL_TIMEOUT:
-                    exclude(goal, f"not detected within {GOAL_TIMEOUT:g} s")
+                if t_sim - goal_t[-1] > goal_timeout:
+                    exclude(goal, f"not detected within {goal_timeout:g} s", True)
                     break
                 tp = time.perf_counter()
-                planner.update(world)
+                path = planner.update(world, start=r)  # the front door: D* Lite repair or a fresh A*
                 bias = monitor(world, r, gp)
-                if bias.active:
-                    planner.set_danger(bias.danger)
-                path = planner.move_start(r)
+                if bias.active and ok(path.status):
+                    path = planner.set_danger(bias.danger)
                 prof["planner"] += time.perf_counter() - tp
     finally:
         bar.close()
@@ -585,6 +497,8 @@ def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: b
     else:
         d_c = d_box = np.zeros(0)
     speed = np.linalg.norm(x[:, 6:9], axis=1) if len(x) else np.zeros(0)
+    d_w = layer_distance(occ, sc.map.origin, sc.map.voxel, x[:, 0:3]) if len(x) else np.zeros(0)
+    d_w = d_w[np.isfinite(d_w)]
     compile_s = max(chunk_wall[0] - float(np.median(chunk_wall[1:])), 0.0) if len(chunk_wall) > 1 else (
         chunk_wall[0] if chunk_wall else 0.0)
     f = lambda a, fn: float(fn(a)) if len(a) else float("nan")  # noqa: E731
@@ -600,12 +514,14 @@ def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: b
         mission_time_s=float(t_sim), time_limit_s=float(time_limit),
         distance_flown_m=float(np.linalg.norm(np.diff(x[:, 0:3], axis=0), axis=1).sum()) if len(x) > 1 else 0.0,
         mean_distance_to_O_m=f(d_c, np.mean), std_distance_to_O_m=f(d_c, np.std),
+        mean_distance_to_walls_m=f(d_w, np.mean), std_distance_to_walls_m=f(d_w, np.std),
         mean_speed_mps=f(speed, np.mean), std_speed_mps=f(speed, np.std),
         max_roll_deg=f(np.degrees(np.abs(x[:, 3])), np.max), max_pitch_deg=f(np.degrees(np.abs(x[:, 4])), np.max),
         roll_limit_deg=float(np.degrees(veh.phi_max)), pitch_limit_deg=float(np.degrees(veh.theta_max)),
         voxels_per_s=float((exp_n[-1] - exp_n[0]) / t_sim) if t_sim > 0 else float("nan"),
         goal_points=len(goals), goals_detected=n_det, goals_reached=n_reach, excluded_partitions=len(excluded),
-        replans=n_replan, hover_fallbacks=n_hover, not_ok_mpc_steps=int(np.asarray(state.n_not_ok)),
+        replans=n_replan, replan_choices=_choices(planners), hover_fallbacks=n_hover,
+        not_ok_mpc_steps=int(np.asarray(state.n_not_ok)),
         mpc_steps=int(round(t_sim / dT)), min_clearance_m=f(d_box, np.min), uav_radius_m=float(veh.radius),
         collision=status == "COLLISION", compile_time_s=float(compile_s), wall_time_s=float(wall),
         cpu_time_s=float(cpu), real_time_factor=float(t_sim / max(wall - compile_s, 1e-9)),
@@ -622,14 +538,31 @@ def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: b
         arrays["explored_hist"] = np.stack([np.unpackbits(b, count=n_all).reshape(shape).astype(bool)
                                             for _, b in hist])
         arrays["explored_hist_t"] = np.array([t for t, _ in hist])
-    if out_dir is not None:
-        out = pathlib.Path(out_dir)
+    out = None if out_dir is None else pathlib.Path(out_dir)
+
+    def write_metrics():
+        extra = {"profile": mission.profile} if mission.profile else {}
+        (out / "metrics.json").write_text(json.dumps({**json.loads(met.to_json()), "events": events, **extra},
+                                                     indent=2, sort_keys=True))
+
+    if out is not None:  # written before the profile, which takes minutes (its compiles)
         out.mkdir(parents=True, exist_ok=True)
-        (out / "metrics.json").write_text(json.dumps({**json.loads(met.to_json()), "events": events}, indent=2,
-                                                     sort_keys=True))
+        write_metrics()
         np.savez_compressed(out / "mission.npz", **{k: v for k, v in arrays.items() if k != "explored_hist"})
         if plots:
             from sims import plots as plotmod
 
             plotmod.mission_plots(arrays, out, animate=animate)
+    if profile and last_chunk:
+        from sims.mission_profile import profile_stages
+
+        ms_plan = [e["ms"] for p in planners for e in p.log if e["choice"] in ("repair", "fresh")]
+        mission.profile = profile_stages(
+            loop, last_chunk["state"], last_chunk["xs"], last_chunk["world"], last_chunk["explored"], occ,
+            goals[-1] if goals else last_chunk["r"], last_chunk["r"], params, chunk=chunk, planner_ms=ms_plan,
+            n_replans=n_replan + len(goals), n_goals=len(goals) + len(excluded), sim_s=t_sim)
+        mission.profile["measured_real_time_factor"] = met.real_time_factor
+        if out is not None:
+            write_metrics()
+            (out / "profile.json").write_text(json.dumps(mission.profile, indent=2, sort_keys=True))
     return mission
