@@ -18,9 +18,10 @@ the nearest O voxel centre and that voxel's index, in JAX, by three separable 1-
 
 Pass x is linear (nearest O to the left and to the right by a running max / min).  Passes y and
 z evaluate the 1-D lower envelope as a dense min-plus product over the line (O(n^2) per line
-instead of the sequential O(n) parabola scan): on a CPU, XLA fuses it into one vectorised
-reduction, which is much faster than a scanned, data-dependent envelope construction, and it is
-exact all the same.  Ties in the argmin go to the smallest index along the pass.
+instead of the sequential O(n) parabola scan), reduced over the line in blocks of 16 so that XLA
+fuses each block into one vectorised loop; on isotropic voxels the value and its argmin come from
+one integer min over packed keys.  This is faster than a scanned, data-dependent envelope
+construction and exact all the same.  Ties in the argmin go to the smallest index along the pass.
 
 ``ray_cast`` is the Amanatides & Woo voxel traversal, batched over rays with ``vmap`` and driven by
 a ``lax.scan`` of static length ``max_steps``.
@@ -224,16 +225,35 @@ class DistanceField(NamedTuple):
     has_O: Any
 
 
-_IBIG = 1 << 29  # "infinite" squared index distance of the integer path (sums stay < 2^31)
+#: in-line block of the min-plus reductions: XLA's CPU backend splits a reduction longer than 32
+#: into a reduce-window and a reduce that it does not fuse with the broadcast sum (materialising
+#: the [lines, n, n] tensor, ~30x slower); blocks of 16 stay one fused, vectorised loop each
+_BLOCK = 16
+
+
+def _int_inf(shape) -> int:
+    """Sentinel squared voxel distance of the integer path: above every finite one on the grid."""
+    return sum((int(s) - 1) ** 2 for s in shape) + 1
 
 
 def _pass_x(O, vx, dtype, integer):
-    """Exact 1-D nearest O along axis 0: (squared distance, nearest i')."""
+    """Exact 1-D nearest O along axis 0: (squared distance, nearest i').
+
+    The nearest O at or before / at or after each i comes from two ``lax.scan`` sweeps along x
+    with a carry of one [ny, nz] slab (about 10x faster on a CPU than ``cummax`` / ``cummin``).
+    """
     nx = O.shape[0]
-    i = jnp.arange(nx, dtype=jnp.int32)[:, None, None]
     big = jnp.int32(1 << 30)
-    left = jax.lax.cummax(jnp.where(O, i, -big), axis=0)  # nearest O at or before i
-    right = jax.lax.cummin(jnp.where(O, i, big), axis=0, reverse=True)  # at or after i
+    ii = jnp.arange(nx, dtype=jnp.int32)
+
+    def sweep(c, x):
+        o, k = x
+        c = jnp.where(o, k, c)
+        return c, c
+
+    _, left = jax.lax.scan(sweep, jnp.full(O.shape[1:], -big, jnp.int32), (O, ii))
+    _, right = jax.lax.scan(sweep, jnp.full(O.shape[1:], big, jnp.int32), (O, ii), reverse=True)
+    i = ii[:, None, None]
     dl = i - left
     dr = right - i
     # ties go to the smaller index (left)
@@ -241,33 +261,77 @@ def _pass_x(O, vx, dtype, integer):
     nearest = jnp.where(use_left, left, right)
     any_o = (left >= 0) | (right < big)
     if integer:
-        dist = jnp.where(use_left, dl, dr)
-        return jnp.where(any_o, dist * dist, _IBIG), nearest
+        dist = jnp.where(any_o, jnp.where(use_left, dl, dr), 0)
+        return jnp.where(any_o, dist * dist, _int_inf(O.shape)), nearest
     dist = jnp.where(use_left, dl, dr).astype(dtype) * vx
     return jnp.where(any_o, dist * dist, jnp.inf).astype(dtype), nearest
 
 
-def _min_plus(g, v, axis, integer):
+def _blocks(gm, w, pad_value):
+    """gm [n_in, ...] and w [n_in, n_out] padded to whole blocks: ([nb, B, ...], [nb, B, 1.., n_out], idx)."""
+    n_in, n_out = w.shape
+    nb = -(-n_in // _BLOCK)
+    pad = nb * _BLOCK - n_in
+    if pad:
+        gm = jnp.concatenate([gm, jnp.full((pad,) + gm.shape[1:], pad_value, gm.dtype)])
+        w = np.concatenate([w, np.zeros((pad, n_out), w.dtype)])
+    lead = (1,) * (gm.ndim - 1)
+    gb = gm.reshape((nb, _BLOCK) + gm.shape[1:])
+    wb = jnp.asarray(w, gm.dtype).reshape((nb, _BLOCK) + lead + (n_out,))
+    idx = jnp.arange(nb * _BLOCK, dtype=jnp.int32).reshape((nb, _BLOCK) + lead + (1,))
+    return gb, wb, idx
+
+
+def _min_plus(g, v, axis, integer, inf=None):
     """Lower envelope along ``axis``: min_{j'} g[.., j', ..] + ((j - j') v)^2 and its argmin j'.
 
-    With ``integer`` the squared distances are int32 voxel counts (isotropic voxels, v = 1):
-    exact, and twice as many lanes per SIMD instruction as float64.
+    Ties go to the smallest j'.  The reduction over j' runs in blocks of :data:`_BLOCK` rows inside a
+    ``lax.scan`` (a block is one fused loop whose inner dimension is the contiguous output axis; the
+    scan keeps XLA from fusing the running minimum into the next pass, where it would be
+    recomputed per read).  With ``integer`` the squared distances are exact int voxel counts
+    (isotropic voxels, v = 1, ``inf`` the sentinel of :func:`_int_inf`) and the value and its
+    argmin come out of one min over packed keys (value << bits(n - 1) | j'), int32 where they fit.
+    In floats the sums (>= 0 or +inf) are compared as their IEEE bit patterns, which order as
+    integers (XLA vectorises an integer min, not the NaN-propagating float min), and each block
+    also finds its first j' attaining the minimum (the sum is recomputed bit-identically, so the
+    equality is exact).
     """
-    g = jnp.moveaxis(g, axis, -1)  # [..., n_in]
-    n = g.shape[-1]
-    j = jnp.arange(n, dtype=jnp.int32)
+    n = g.shape[axis]
+    gm = jnp.moveaxis(g, axis, 0)  # [n_in, ...]
+    j = np.arange(n, dtype=np.int64)
+    dj2 = (j[:, None] - j[None, :]) ** 2  # [n_in, n_out]
+    out_shape = gm.shape[1:] + (n,)
     if integer:
-        w = (j[:, None] - j[None, :]) ** 2
+        b = int(n - 1).bit_length()
+        top = ((inf + int(dj2.max())) << b) | (n - 1)
+        kdt = jnp.int32 if top < 2**30 else jnp.int64
+        big = int(jnp.iinfo(kdt).max) // 2
+        gb, wb, _ = _blocks(gm.astype(kdt) << b, (dj2 << b) | j[:, None], big)
+
+        def body(c, x):
+            return jnp.minimum(c, jnp.min(x[0][..., None] + x[1], axis=0)), None
+
+        key, _ = jax.lax.scan(body, jnp.full(out_shape, big, kdt), (gb, wb))
+        arg = (key & ((1 << b) - 1)).astype(jnp.int32)
+        best = jnp.minimum(key >> b, inf).astype(jnp.int32)
     else:
-        w = ((j[:, None] - j[None, :]).astype(g.dtype) * v) ** 2  # [n_out, n_in]
-    tot = g[..., None, :] + w  # [..., n_out, n_in], fused into the one reduction below
-    # a single argmin pass (a separate min would make XLA materialize tot); the value is then
-    # recomputed from the argmin in O(N)
-    arg = jnp.argmin(tot, axis=-1).astype(jnp.int32)
-    d = j - arg
-    best = jnp.take_along_axis(g, arg, axis=-1) + (d * d if integer else (d.astype(g.dtype) * v) ** 2)
-    if integer:
-        best = jnp.minimum(best, _IBIG)
+        idt = jnp.int64 if jnp.dtype(g.dtype).itemsize == 8 else jnp.int32
+        w = np.abs(j[:, None] - j[None, :]).astype(np.float64)
+        gb, wb, idx = _blocks(gm, w, jnp.inf)
+        wb = (wb * v) ** 2
+
+        def body(c, x):
+            cv, ca = c
+            gx, wx, ix = x
+            tot = jax.lax.bitcast_convert_type(gx[..., None] + wx, idt)
+            bv = jnp.min(tot, axis=0)
+            ba = jnp.min(jnp.where(tot == bv, ix, jnp.int32(2**30)), axis=0)
+            better = bv < cv  # earlier blocks keep ties
+            return (jnp.where(better, bv, cv), jnp.where(better, ba, ca)), None
+
+        init = (jnp.full(out_shape, jnp.iinfo(idt).max, idt), jnp.zeros(out_shape, jnp.int32))
+        (bits, arg), _ = jax.lax.scan(body, init, (gb, wb, idx))
+        best = jax.lax.bitcast_convert_type(bits, g.dtype)
     return jnp.moveaxis(best, -1, axis), jnp.moveaxis(arg, -1, axis)
 
 
@@ -277,10 +341,11 @@ def _distance_transform(m: VoxelMap, integer: bool) -> DistanceField:
     vox = jnp.asarray(m.voxel)
     dtype = jnp.result_type(vox.dtype, jnp.float32)
     vox = vox.astype(dtype)
+    inf = _int_inf(O.shape) if integer else None
     g1, ix = _pass_x(O, vox[0], dtype, integer)  # ix[i, j, k]: nearest i' on row (., j, k)
-    g2, jy = _min_plus(g1, vox[1], 1, integer)  # jy[i, j, k]: best j'
+    g2, jy = _min_plus(g1, vox[1], 1, integer, inf)  # jy[i, j, k]: best j'
     ix2 = jnp.take_along_axis(ix, jy, axis=1)  # nearest i' of (i, jy, k)
-    g3, kz = _min_plus(g2, vox[2], 2, integer)  # kz[i, j, k]: best k'
+    g3, kz = _min_plus(g2, vox[2], 2, integer, inf)  # kz[i, j, k]: best k'
     ix3 = jnp.take_along_axis(ix2, kz, axis=2)
     jy3 = jnp.take_along_axis(jy, kz, axis=2)
     has_O = jnp.any(O)
@@ -303,7 +368,7 @@ def distance_transform(m: VoxelMap) -> DistanceField:
         ``m.voxel`` (float64 under x64).  Equals ``scipy.ndimage.distance_transform_edt(~O,
         sampling=voxel, return_indices=True)`` up to rounding (indices equal where the nearest O
         voxel is unique).  With concrete isotropic voxels the passes run on exact int32 squared
-        voxel counts (about 2x faster); under an outer jit / vmap (traced voxel) in floats.
+        voxel counts (3-4x faster than floats); under an outer jit / vmap (traced voxel) in floats.
 
     Raises:
         ValueError: a malformed concrete map (:func:`check_map`: e.g. a NaN or non-positive voxel).

@@ -150,6 +150,79 @@ def test_distance_transform_property(seed, p):
     _check_dt(m, V.distance_transform(m))
 
 
+def _brute_sq(O):
+    """Exact squared voxel-count distance from every voxel to the nearest O voxel (int64, brute force)."""
+    grid = np.stack(np.meshgrid(*[np.arange(s) for s in O.shape], indexing="ij"), -1).reshape(-1, 1, 3)
+    return np.min(np.sum((grid - np.argwhere(O)[None]) ** 2, axis=-1), axis=1).reshape(O.shape)
+
+
+# axis lengths around the min-plus block (16): 1-wide axes, one block, a padded second block
+_AXES = st.sampled_from([1, 2, 15, 16, 17, 33])
+
+
+def _check_both_paths(occ, iso):
+    m = V.make_map(occ, True, voxel=0.25 if iso else (0.3, 0.2, 0.45))
+    _check_dt(m, V.distance_transform(m))
+    _check_dt(m, V._distance_transform(m, False))
+    if iso:
+        b = V._distance_transform(m, True)
+        _check_dt(m, b)
+        # the integer path's squared voxel counts are exact: d = sqrt(n) * voxel with n the brute-force count
+        n = np.rint((np.asarray(b.d2) / 0.25) ** 2).astype(np.int64)
+        np.testing.assert_array_equal(n, _brute_sq(occ))
+        np.testing.assert_allclose(np.asarray(b.d2), np.sqrt(_brute_sq(occ)) * 0.25, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("iso", [True, False], ids=["isotropic", "anisotropic"])
+@pytest.mark.parametrize("shape,p", [((1, 1, 1), 1.0), ((1, 17, 1), 1.0), ((16, 1, 33), 0.02), ((17, 2, 16), 0.3),
+                                     ((2, 33, 15), 0.0)])
+def test_distance_transform_blocks_and_degenerate_shapes(shape, p, iso):
+    """One voxel, everything occupied, a lone obstacle, 1-wide axes, lengths off the block size (16)."""
+    rng = np.random.default_rng(7)
+    occ = rng.random(shape) < p
+    occ.flat[rng.integers(occ.size)] = True
+    _check_both_paths(occ, iso)
+
+
+@pytest.mark.slow
+@settings(max_examples=60, deadline=None)
+@given(st.tuples(_AXES, _AXES, _AXES), st.sampled_from([0.0, 0.02, 0.3, 1.0]), st.integers(0, 2**31 - 1),
+       st.booleans())
+def test_distance_transform_blocks_property(shape, p, seed, iso):
+    rng = np.random.default_rng(seed)
+    occ = rng.random(shape) < p
+    occ.flat[rng.integers(occ.size)] = True
+    _check_both_paths(occ, iso)
+
+
+@pytest.mark.parametrize("shape", [(2, 1100, 1), (1, 1, 1100)], ids=["y", "z"])
+def test_distance_transform_wide_axes_use_int64_keys(shape):
+    """(inf + (n - 1)^2) << bits(n - 1) >= 2^30 here, so the packed keys are int64: still exact."""
+    inf = V._int_inf(shape)
+    n = max(shape[1:])
+    assert ((inf + (n - 1) ** 2) << int(n - 1).bit_length()) >= 2**30
+    occ = np.zeros(shape, bool)
+    occ.flat[[3, occ.size // 2, occ.size - 5]] = True
+    m = V.make_map(occ, True, voxel=0.2)
+    res = V.distance_transform(m)
+    _check_dt(m, res)
+    n2 = np.rint((np.asarray(res.d2) / 0.2) ** 2).astype(np.int64)
+    np.testing.assert_array_equal(n2, _brute_sq(occ))
+
+
+@pytest.mark.parametrize("integer", [True, False])
+def test_distance_transform_ties_go_to_the_smaller_index_of_each_pass(integer):
+    occ = np.zeros((5, 5, 5), bool)
+    occ[[0, 4], 2, 2] = True  # equidistant along x from (2, 2, 2)
+    occ[2, [0, 4], 0] = True  # equidistant along y from (2, 2, 0)
+    m = V.make_map(occ, True, voxel=0.5)
+    nearest = np.asarray(V._distance_transform(m, integer).nearest)
+    assert nearest[2, 2, 2].tolist() == [0, 2, 2]
+    assert nearest[2, 2, 0].tolist() == [2, 0, 0]
+    # all four obstacles at sqrt(5) voxels: pass z takes k' = 0 over k' = 2, pass y had taken j' = 0
+    assert nearest[2, 2, 1].tolist() == [2, 0, 0]
+
+
 # ----------------------------------------------------------------------------------------------
 # ray casting
 
