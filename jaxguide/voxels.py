@@ -282,6 +282,23 @@ def _blocks(gm, w, pad_value):
     return gb, wb, idx
 
 
+def _scan_min_first(gb, wb, idx, key, kdt):
+    """Blockwise min over j' of key(gb + wb) and the first j' attaining it (scan over the blocks)."""
+
+    def body(c, x):
+        cv, ca = c
+        gx, wx, ix = x
+        tot = key(gx[..., None] + wx)
+        bv = jnp.min(tot, axis=0)
+        ba = jnp.min(jnp.where(tot == bv, ix, jnp.int32(2**30)), axis=0)
+        better = bv < cv  # earlier blocks keep ties
+        return (jnp.where(better, bv, cv), jnp.where(better, ba, ca)), None
+
+    shape = gb.shape[2:] + wb.shape[-1:]
+    init = (jnp.full(shape, jnp.iinfo(kdt).max, kdt), jnp.zeros(shape, jnp.int32))
+    return jax.lax.scan(body, init, (gb, wb, idx))[0]
+
+
 def _min_plus(g, v, axis, integer, inf=None):
     """Lower envelope along ``axis``: min_{j'} g[.., j', ..] + ((j - j') v)^2 and its argmin j'.
 
@@ -304,33 +321,25 @@ def _min_plus(g, v, axis, integer, inf=None):
     if integer:
         b = int(n - 1).bit_length()
         top = ((inf + int(dj2.max())) << b) | (n - 1)
-        kdt = jnp.int32 if top < 2**30 else jnp.int64
-        big = int(jnp.iinfo(kdt).max) // 2
-        gb, wb, _ = _blocks(gm.astype(kdt) << b, (dj2 << b) | j[:, None], big)
+        if top < 2**30 or jax.config.jax_enable_x64:
+            kdt = jnp.int32 if top < 2**30 else jnp.int64
+            big = int(jnp.iinfo(kdt).max) // 2
+            gb, wb, _ = _blocks(gm.astype(kdt) << b, (dj2 << b) | j[:, None], big)
 
-        def body(c, x):
-            return jnp.minimum(c, jnp.min(x[0][..., None] + x[1], axis=0)), None
+            def body(c, x):
+                return jnp.minimum(c, jnp.min(x[0][..., None] + x[1], axis=0)), None
 
-        key, _ = jax.lax.scan(body, jnp.full(out_shape, big, kdt), (gb, wb))
-        arg = (key & ((1 << b) - 1)).astype(jnp.int32)
-        best = jnp.minimum(key >> b, inf).astype(jnp.int32)
+            key, _ = jax.lax.scan(body, jnp.full(out_shape, big, kdt), (gb, wb))
+            arg = (key & ((1 << b) - 1)).astype(jnp.int32)
+            best = jnp.minimum(key >> b, inf).astype(jnp.int32)
+        else:  # packed keys would need int64, which x64 mode off does not give: plain int32 sums
+            gb, wb, idx = _blocks(gm.astype(jnp.int32), dj2.astype(np.int32), 2**30)
+            best, arg = _scan_min_first(gb, wb, idx, lambda t: t, jnp.int32)
+            best = jnp.minimum(best, inf)
     else:
         idt = jnp.int64 if jnp.dtype(g.dtype).itemsize == 8 else jnp.int32
-        w = np.abs(j[:, None] - j[None, :]).astype(np.float64)
-        gb, wb, idx = _blocks(gm, w, jnp.inf)
-        wb = (wb * v) ** 2
-
-        def body(c, x):
-            cv, ca = c
-            gx, wx, ix = x
-            tot = jax.lax.bitcast_convert_type(gx[..., None] + wx, idt)
-            bv = jnp.min(tot, axis=0)
-            ba = jnp.min(jnp.where(tot == bv, ix, jnp.int32(2**30)), axis=0)
-            better = bv < cv  # earlier blocks keep ties
-            return (jnp.where(better, bv, cv), jnp.where(better, ba, ca)), None
-
-        init = (jnp.full(out_shape, jnp.iinfo(idt).max, idt), jnp.zeros(out_shape, jnp.int32))
-        (bits, arg), _ = jax.lax.scan(body, init, (gb, wb, idx))
+        gb, wb, idx = _blocks(gm, np.abs(j[:, None] - j[None, :]).astype(np.float64), jnp.inf)
+        bits, arg = _scan_min_first(gb, (wb * v) ** 2, idx, lambda t: jax.lax.bitcast_convert_type(t, idt), idt)
         best = jax.lax.bitcast_convert_type(bits, g.dtype)
     return jnp.moveaxis(best, -1, axis), jnp.moveaxis(arg, -1, axis)
 

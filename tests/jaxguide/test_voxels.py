@@ -210,6 +210,20 @@ def test_distance_transform_wide_axes_use_int64_keys(shape):
     np.testing.assert_array_equal(n2, _brute_sq(occ))
 
 
+def test_distance_transform_wide_axis_without_x64_stays_int32():
+    """With x64 off the packed keys cannot be int64: the int32 two-reduction fallback is exact too."""
+    occ = np.zeros((2, 1100, 1), bool)
+    occ.flat[[3, occ.size // 2, occ.size - 5]] = True
+    with jax.enable_x64(False):
+        m = V.make_map(occ, True, voxel=np.float32(0.25))
+        res = V.distance_transform(m)
+        nearest = np.asarray(res.nearest)
+    assert res.d2.dtype == jnp.float32
+    np.testing.assert_array_equal(np.rint((np.asarray(res.d2, np.float64) / 0.25) ** 2).astype(np.int64),
+                                  _brute_sq(occ))
+    assert occ[nearest[..., 0], nearest[..., 1], nearest[..., 2]].all()
+
+
 @pytest.mark.parametrize("integer", [True, False])
 def test_distance_transform_ties_go_to_the_smaller_index_of_each_pass(integer):
     occ = np.zeros((5, 5, 5), bool)
