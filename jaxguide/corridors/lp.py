@@ -242,6 +242,23 @@ def _vertex_walk(c, Wt, wmask, lo, hi, q, polished, act, pivots: int | None = No
     return jnp.where(certified & better, v, q)
 
 
+def _smallest3(x):
+    """Indices int32[3] of the 3 smallest entries of x f[M] (M >= 3), ties to the lower index.
+
+    The order and tie rule of ``lax.top_k(-x, 3)`` (equal on every input without NaN), as three
+    masked min passes: XLA's CPU TopK costs ~30x more at M ~ 500 (it dominated Bubble Bath).
+    """
+    ar = jnp.arange(x.shape[0], dtype=jnp.int32)
+    chosen = jnp.zeros(x.shape, bool)
+    out = []
+    for _ in range(3):
+        y = jnp.where(chosen, jnp.inf, x)
+        j = jnp.argmax(~chosen & (y == jnp.min(y))).astype(jnp.int32)  # first unchosen minimum
+        out.append(j)
+        chosen = chosen | (ar == j)
+    return jnp.stack(out)
+
+
 def _polish(c, Wt, wmask, lo, hi, q):
     """The exact vertex behind an approximate optimum q, when the KKT conditions confirm it.
 
@@ -260,7 +277,7 @@ def _polish(c, Wt, wmask, lo, hi, q):
     nrm = jnp.sqrt(jnp.sum(G * G, axis=0))
     nrm = jnp.where(nrm > 0, nrm, 1.0)
     slack = jnp.where(m, (q @ G - h) / nrm, jnp.inf)
-    _, act = jax.lax.top_k(-slack, 3)
+    act = _smallest3(slack)
     Ai = _inv3(G[:, act].T)  # the active rows' matrix A [3, 3], inverted in closed form
     qs = Ai @ h[act]
     z = Ai.T @ c.astype(dtype)

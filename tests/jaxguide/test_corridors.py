@@ -26,7 +26,7 @@ from jaxguide.corridors import (
     pyramid_cell,
     sfc,
 )
-from jaxguide.corridors.lp import lp_active
+from jaxguide.corridors.lp import _smallest3, lp_active
 from jaxguide.pyramids import alpha_max, pyramid_axes
 from jaxguide.reference.corridors_numpy import bubble_bath_np, cell_np
 from jaxguide.voxels import VoxelMap
@@ -362,6 +362,20 @@ def test_lp_active_matches_highs(seed, n):
         np.testing.assert_allclose(np.asarray(q), res.x, rtol=1e-7)
     else:  # not converged: must be flagged with a violated row, never silently wrong
         assert np.min(Wt.T[mask] @ np.asarray(q)) < 1 - 1e-9
+
+
+_smallest3_jit = jax.jit(_smallest3)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.sampled_from([0.0, -1.5, 2.0, 1e-300, np.inf, 3.0]) | st.floats(-5, 5), min_size=3, max_size=40))
+def test_smallest3_is_top_k_of_the_negation(x):
+    """The polish's replacement for lax.top_k(-x, 3): same indices and order, ties (and infs) included."""
+    x = np.asarray(x, float)
+    want = np.asarray(jax.lax.top_k(-jnp.asarray(x), 3)[1])
+    np.testing.assert_array_equal(np.asarray(_smallest3_jit(jnp.asarray(x))), want)
+    # and the stable-sort definition: the first 3 of argsort(x, stable)
+    np.testing.assert_array_equal(want, np.argsort(x, kind="stable")[:3])
 
 
 # ----------------------------------------------------------------------------------------------
