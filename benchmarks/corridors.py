@@ -11,7 +11,10 @@ length).  Output, one JSON line per case on stdout:
   algorithm next to the chapter's Table 3.1 (MATLAB, i7 4.5 GHz);
 - ``case.kind == "K_H"``: Bubble Bath time per waypoint against K_H (full run);
 - ``case.kind == "volumes"``: polytope volumes (mean, min, max, std over all waypoints, m^3,
-  exact with scipy HalfspaceIntersection + ConvexHull), count of unbounded sets, status counts.
+  exact with scipy HalfspaceIntersection + ConvexHull), count of unbounded sets, status counts;
+- ``case.kind == "safety"``: Bubble Bath's obstacle voxel boxes within rho that meet the polytope
+  grown by the UAV radius (f_q + R |F_q|), checked exactly (:func:`box_safety`), split by whether
+  the box's centre is in O_c (must be 0), in H but not O_c (3.33 leaves those out), or not in H.
 
 ``--quick`` uses the small house (2 paths) and a smaller horizon radius; the full run writes
 ``benchmarks/results/corridors.jsonl`` and PNG plots there.  SFC's segment is the horizon's:
@@ -57,6 +60,45 @@ CHUNK = 64
 
 def machine():
     return f"{os.cpu_count()}-core {platform.machine()}, jax {jax.__version__}, {jax.default_backend()}"
+
+
+def box_safety(m, params, rs, vs, F, f, mask, pts, h_mask, oc_mask):
+    """Exact check: no obstacle voxel box within rho of r meets the polytope grown by the UAV radius.
+
+    For each pose, the boxes of O whose nearest point lies within rho = max(min(|v|, v_cap), v_bar)
+    n_t nu_s dT of r (ahead or not) are tested against {x : F_q x <= f_q + R |F_q|}.  A box with a
+    plane q on which min over the box of F_q x exceeds f_q + R |F_q| is certified disjoint; every
+    other box gets an exact feasibility LP (HiGHS).  Returns counts [boxes checked, boxes sent to
+    the LP, boxes that intersect, of those: centre in O_c, in H but not O_c, not in H].  By design
+    (3.33) only O_c is excluded with the margin: the O_c count must be 0.
+    """
+    from scipy.optimize import linprog
+
+    g = params.guidance
+    R = float(params.vehicle.radius)
+    O = np.asarray(m.occupied, bool) & np.asarray(m.explored, bool)
+    vox = np.asarray(m.voxel, float)
+    cen = np.asarray(m.origin, float) + np.argwhere(O) * vox
+    horizon = float(g.n_t * g.nu_s * g.dT)
+    n = np.zeros(6, int)
+    for r, v, Fk, fk, mk, pk, hk, ok in zip(rs, vs, F, f, mask, pts, h_mask, oc_mask, strict=True):
+        rho = max(min(float(np.linalg.norm(v)), float(g.v_cap)), float(g.v_bar)) * horizon
+        near = np.clip(r, cen - vox / 2, cen + vox / 2)
+        sel = np.linalg.norm(near - r, axis=1) <= rho
+        lo, hi = cen[sel] - vox / 2, cen[sel] + vox / 2
+        Fq, fq = Fk[mk], fk[mk] + R * np.linalg.norm(Fk[mk], axis=1)
+        # min over a box of F_q x: the corner chosen by the signs of F_q
+        mins = np.where(Fq[None] > 0, lo[:, None], hi[:, None])
+        sep = np.any(np.sum(Fq[None] * mins, axis=2) > fq[None] + 1e-12, axis=1)
+        n[0] += len(lo)
+        for a, b in zip(lo[~sep], hi[~sep], strict=True):
+            n[1] += 1
+            res = linprog(np.zeros(3), A_ub=Fq, b_ub=fq, bounds=list(zip(a, b, strict=True)), method="highs")
+            if res.status == 0:
+                at = np.all(np.abs(pk - (a + b) / 2) < 1e-6, axis=1)
+                n[2] += 1
+                n[3 if np.any(at & ok) else 4 if np.any(at & hk) else 5] += 1
+    return n
 
 
 def tangents(path, speed):
@@ -234,6 +276,19 @@ def main(argv=None):
                       "start_outside": n_out, "below_clearance": n_below, "truncated": n_trunc}
     emit({"bench": "corridors", "case": {"kind": "volumes", "stride": stride}, "ours_ms": None,
           "peers_ms": {}, "ratio": {}, "volumes_m3": vols})
+
+    # safety of Bubble Bath's polytopes, exactly (every pose of every path, or every 4th with --quick)
+    tot = np.zeros(6, int)
+    for path, out in zip(paths, results["bubble_bath"], strict=True):
+        arrs = [np.asarray(x)[::stride] for x in (out.F, out.f, out.plane_mask, out.info.points, out.info.h_mask,
+                                                  out.info.oc_mask)]
+        tot += box_safety(m, params, path[::stride], tangents(path, speed)[::stride], *arrs)
+    emit({"bench": "corridors", "case": {"kind": "safety", "stride": stride, "checker": "separating plane, else "
+                                         "scipy linprog (HiGHS) per box"},
+          "ours_ms": None, "peers_ms": {}, "ratio": {}, "boxes_within_rho": int(tot[0]), "boxes_lp": int(tot[1]),
+          "boxes_intersecting_grown_polytope": int(tot[2]), "of_which_in_O_c": int(tot[3]),
+          "of_which_in_H_not_O_c": int(tot[4]), "of_which_not_in_H": int(tot[5]),
+          "truncated": vols["bubble_bath"]["truncated"]})
 
     if not args.quick:
         out_dir = Path(__file__).resolve().parent / "results"
