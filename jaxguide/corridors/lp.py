@@ -172,8 +172,8 @@ def lp_active(c, Wt, wmask, lo, hi, init: int = 4, rounds: int = 2, iters: int =
         return (q, rows, rmask), None
 
     (q, _, _), _ = jax.lax.scan(one_round, (q, rows, rmask), jnp.arange(rounds))
-    q, polished, act = _polish(c, Wt, wmask, lo, hi, q)
-    q = _vertex_walk(c, Wt, wmask, lo, hi, q, polished, act)
+    q, polished, act, vertex = _polish(c, Wt, wmask, lo, hi, q)
+    q = _vertex_walk(c, Wt, wmask, lo, hi, q, polished, act, vertex)
     converged = jnp.min(margins(q)) >= -1e-9
     return q, converged
 
@@ -188,15 +188,19 @@ def _inv3(A):
     return cols / jnp.dot(a0, jnp.cross(a1, a2))
 
 
-def _vertex_walk(c, Wt, wmask, lo, hi, q, polished, act, pivots: int | None = None):
+def _vertex_walk(c, Wt, wmask, lo, hi, q, polished, act, vertex=None, pivots: int | None = None):
     """Primal simplex over every row; its optimum replaces q if KKT-verified and better (or q infeasible).
 
-    It starts at the polished vertex when :func:`_polish` certified one (then it stops at once) and
-    otherwise at the vertex q = hi, feasible whenever every valid row has Wt^T hi >= 1 (Bubble Bath's
-    upper bounds are chosen so).  Each pivot (Bland's rule: the lowest-indexed negative multiplier
-    leaves the active set, the lowest blocking row enters) keeps two active rows and moves along
-    the edge that frees the third until a row blocks.  A ``while_loop`` of at most ``pivots`` steps
-    (under vmap: until every member is optimal).  q is kept whenever the walk cannot certify a vertex.
+    It starts at the polished vertex when :func:`_polish` certified one (then it stops at once),
+    else at the polish's candidate vertex ``vertex`` (f[3] or NaN) when that is feasible though not
+    optimal (a degenerate vertex or a near miss: a pivot or two from the optimum), and otherwise at
+    the vertex q = hi, feasible whenever every valid row has Wt^T hi >= 1 (Bubble Bath's upper
+    bounds are chosen so).  Under vmap the loop runs until its slowest member is optimal, so the
+    near start saves the whole batch the ~10 pivots from hi.  Each pivot (Bland's rule: the
+    lowest-indexed negative multiplier leaves the active set, the lowest blocking row enters) keeps
+    two active rows and moves along the edge that frees the third until a row blocks.  A
+    ``while_loop`` of at most ``pivots`` steps (under vmap: until every member is optimal).  q is
+    kept whenever the walk cannot certify a vertex.
     """
     pivots = _PIVOTS if pivots is None else pivots
     dtype = Wt.dtype
@@ -211,9 +215,12 @@ def _vertex_walk(c, Wt, wmask, lo, hi, q, polished, act, pivots: int | None = No
     c = c.astype(dtype)
     B_hi = jnp.array([K + 3, K + 4, K + 5], jnp.int32)  # the upper bounds: q = hi
     hi_ok = jnp.all(jnp.where(m, hi.astype(dtype) @ G - h >= -tol * (1.0 + jnp.abs(h)), True))
-    B0 = jnp.where(polished, act, B_hi)
-    v0 = jnp.where(polished, q, hi.astype(dtype))
-    start_ok = polished | hi_ok
+    vertex = jnp.full(3, jnp.nan, dtype) if vertex is None else jnp.asarray(vertex, dtype)
+    polished = jnp.asarray(polished, bool)
+    near = ~polished & jnp.all(jnp.isfinite(vertex))
+    B0 = jnp.where(polished | near, act, B_hi)
+    v0 = jnp.where(polished, q, jnp.where(near, vertex, hi.astype(dtype)))
+    start_ok = polished | near | hi_ok
 
     def step(st):
         k, B, v, done = st
@@ -271,6 +278,9 @@ def _polish(c, Wt, wmask, lo, hi, q):
     (of Wt^T q >= 1 and the bounds) with the smallest scaled slack at q are taken as the active set,
     the vertex q* solves them exactly and its multipliers z solve A^T z = c.  q* replaces q only if
     it is feasible for every row and z >= 0 (then it is optimal); otherwise q is kept.
+
+    Returns:
+        (q, ok, act int32[3], vertex f[3]): vertex = q* when it is feasible (optimal or not), else NaN.
     """
     dtype = Wt.dtype
     eye = jnp.eye(3, dtype=dtype)
@@ -288,4 +298,5 @@ def _polish(c, Wt, wmask, lo, hi, q):
     feasible = jnp.all(jnp.where(m, (qs @ G - h) / nrm >= -1e-12 * (1.0 + jnp.max(jnp.abs(qs))), True))
     ok = jnp.all(jnp.isfinite(qs)) & jnp.all(jnp.isfinite(z)) & jnp.all(z >= -1e-12 * scale) & feasible
     ok = ok & (c @ qs <= c @ q + 1e-12 * jnp.abs(c @ q))  # never worse than the interior point's answer
-    return jnp.where(ok, qs, q), ok, act.astype(jnp.int32)
+    vertex = jnp.where(feasible & jnp.all(jnp.isfinite(qs)), qs, jnp.nan)  # a feasible start for the walk
+    return jnp.where(ok, qs, q), ok, act.astype(jnp.int32), vertex

@@ -26,7 +26,7 @@ from jaxguide.corridors import (
     pyramid_cell,
     sfc,
 )
-from jaxguide.corridors.lp import _smallest3, lp_active
+from jaxguide.corridors.lp import _smallest3, _vertex_walk, lp_active
 from jaxguide.pyramids import alpha_max, pyramid_axes
 from jaxguide.reference.corridors_numpy import bubble_bath_np, cell_np
 from jaxguide.voxels import VoxelMap
@@ -362,6 +362,30 @@ def test_lp_active_matches_highs(seed, n):
         np.testing.assert_allclose(np.asarray(q), res.x, rtol=1e-7)
     else:  # not converged: must be flagged with a violated row, never silently wrong
         assert np.min(Wt.T[mask] @ np.asarray(q)) < 1 - 1e-9
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_vertex_walk_from_a_near_vertex_reaches_the_optimum(seed):
+    """The walk's near start (an unpolished but feasible vertex) pivots to HiGHS's optimum."""
+    rng = np.random.default_rng(seed)
+    K = 32
+    pts = rng.normal(size=(K, 3))
+    pts *= rng.uniform(0.35, 3.0, (K, 1)) / np.linalg.norm(pts, axis=1, keepdims=True)
+    Wt, mask = (pts**2).T, np.ones(K, bool)
+    lo, hi, c = np.full(3, 1 / 25), np.full(3, 1 / 0.09), np.array([1.002, 1.001, 1.0])
+    x = linprog(c, A_ub=-Wt.T, b_ub=-np.ones(K), bounds=list(zip(lo, hi, strict=True)), method="highs").x
+    # a feasible, non-optimal vertex: q1, q2 at their upper bounds, q0 as small as the rows allow
+    need = (1.0 - Wt[1:].T @ hi[1:]) / Wt[0]
+    j = int(np.argmax(need))
+    v = np.array([max(need[j], lo[0]), hi[1], hi[2]])
+    act = np.array([j if need[j] > lo[0] else K, K + 4, K + 5], np.int32)
+    assert np.all(Wt.T @ v >= 1 - 1e-9) and v[0] <= hi[0] and c @ v > c @ x + 1e-6
+
+    def walk(start, pivots):
+        return np.asarray(_vertex_walk(c, Wt, mask, lo, hi, hi, jnp.bool_(False), act, start, pivots=pivots))
+
+    P = next(p for p in range(13) if np.allclose(walk(v, p), x, rtol=1e-9))  # the near start gets there
+    assert not np.allclose(walk(None, P), x, rtol=1e-9)  # from hi, P pivots are one short: the start is used
 
 
 _smallest3_jit = jax.jit(_smallest3)
