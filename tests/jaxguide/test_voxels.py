@@ -185,9 +185,9 @@ def test_distance_transform_blocks_and_degenerate_shapes(shape, p, iso):
 
 
 @pytest.mark.slow
-@settings(max_examples=60, deadline=None)
-@given(st.tuples(_AXES, _AXES, _AXES), st.sampled_from([0.0, 0.02, 0.3, 1.0]), st.integers(0, 2**31 - 1),
-       st.booleans())
+@settings(max_examples=25, deadline=None)
+@given(st.tuples(_AXES, _AXES, _AXES).filter(lambda s: s[0] * s[1] * s[2] <= 2000),  # _check_dt is O(N |O|)
+       st.sampled_from([0.0, 0.02, 0.3, 1.0]), st.integers(0, 2**31 - 1), st.booleans())
 def test_distance_transform_blocks_property(shape, p, seed, iso):
     rng = np.random.default_rng(seed)
     occ = rng.random(shape) < p
