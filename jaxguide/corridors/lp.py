@@ -117,7 +117,7 @@ def lp_ipm(c, Gt, h, mask, iters: int = 14):
     return jnp.stack([x0, x1, x2]), gap
 
 
-def lp_active(c, Wt, wmask, lo, hi, init: int = 4, rounds: int = 3, iters: int = 12, per_round: int = 3):
+def lp_active(c, Wt, wmask, lo, hi, init: int = 4, rounds: int = 2, iters: int = 12, per_round: int = 3):
     """min c^T q s.t. Wt^T q >= 1 (columns where ``wmask``), lo <= q <= hi: an active-set LP.
 
     A 3-unknown LP has at most 3 binding rows.  The working set starts with the first ``init``
@@ -128,6 +128,9 @@ def lp_active(c, Wt, wmask, lo, hi, init: int = 4, rounds: int = 3, iters: int =
     (structure of arrays: the margin pass over K vectorizes).  The fixed-length interior point can
     stop short of the optimum, so its answer is then replaced by an exact vertex certified by the
     KKT conditions over every row (:func:`_polish`, :func:`_vertex_walk`), when one is found.
+    Two rounds (three before) give the same polytopes on the 2,306 house-path poses (Q to 1e-15
+    relative, f and status identical) and every one of 2,000 random LPs converged; each round is
+    a 12-iteration interior point, ~13% of a Bubble Bath call.
 
     Returns:
         (q f[3], converged bool): converged iff min over valid rows of Wt^T q - 1 >= -1e-9.
@@ -169,8 +172,8 @@ def lp_active(c, Wt, wmask, lo, hi, init: int = 4, rounds: int = 3, iters: int =
         return (q, rows, rmask), None
 
     (q, _, _), _ = jax.lax.scan(one_round, (q, rows, rmask), jnp.arange(rounds))
-    q, polished, act = _polish(c, Wt, wmask, lo, hi, q)
-    q = _vertex_walk(c, Wt, wmask, lo, hi, q, polished, act)
+    q, polished, act, vertex = _polish(c, Wt, wmask, lo, hi, q)
+    q = _vertex_walk(c, Wt, wmask, lo, hi, q, polished, act, vertex)
     converged = jnp.min(margins(q)) >= -1e-9
     return q, converged
 
@@ -185,15 +188,19 @@ def _inv3(A):
     return cols / jnp.dot(a0, jnp.cross(a1, a2))
 
 
-def _vertex_walk(c, Wt, wmask, lo, hi, q, polished, act, pivots: int | None = None):
+def _vertex_walk(c, Wt, wmask, lo, hi, q, polished, act, vertex=None, pivots: int | None = None):
     """Primal simplex over every row; its optimum replaces q if KKT-verified and better (or q infeasible).
 
-    It starts at the polished vertex when :func:`_polish` certified one (then it stops at once) and
-    otherwise at the vertex q = hi, feasible whenever every valid row has Wt^T hi >= 1 (Bubble Bath's
-    upper bounds are chosen so).  Each pivot (Bland's rule: the lowest-indexed negative multiplier
-    leaves the active set, the lowest blocking row enters) keeps two active rows and moves along
-    the edge that frees the third until a row blocks.  A ``while_loop`` of at most ``pivots`` steps
-    (under vmap: until every member is optimal).  q is kept whenever the walk cannot certify a vertex.
+    It starts at the polished vertex when :func:`_polish` certified one (then it stops at once),
+    else at the polish's candidate vertex ``vertex`` (f[3] or NaN) when that is feasible though not
+    optimal (a degenerate vertex or a near miss: a pivot or two from the optimum), and otherwise at
+    the vertex q = hi, feasible whenever every valid row has Wt^T hi >= 1 (Bubble Bath's upper
+    bounds are chosen so).  Under vmap the loop runs until its slowest member is optimal, so the
+    near start saves the whole batch the ~10 pivots from hi.  Each pivot (Bland's rule: the
+    lowest-indexed negative multiplier leaves the active set, the lowest blocking row enters) keeps
+    two active rows and moves along the edge that frees the third until a row blocks.  A
+    ``while_loop`` of at most ``pivots`` steps (under vmap: until every member is optimal).  q is
+    kept whenever the walk cannot certify a vertex.
     """
     pivots = _PIVOTS if pivots is None else pivots
     dtype = Wt.dtype
@@ -208,9 +215,12 @@ def _vertex_walk(c, Wt, wmask, lo, hi, q, polished, act, pivots: int | None = No
     c = c.astype(dtype)
     B_hi = jnp.array([K + 3, K + 4, K + 5], jnp.int32)  # the upper bounds: q = hi
     hi_ok = jnp.all(jnp.where(m, hi.astype(dtype) @ G - h >= -tol * (1.0 + jnp.abs(h)), True))
-    B0 = jnp.where(polished, act, B_hi)
-    v0 = jnp.where(polished, q, hi.astype(dtype))
-    start_ok = polished | hi_ok
+    vertex = jnp.full(3, jnp.nan, dtype) if vertex is None else jnp.asarray(vertex, dtype)
+    polished = jnp.asarray(polished, bool)
+    near = ~polished & jnp.all(jnp.isfinite(vertex))
+    B0 = jnp.where(polished | near, act, B_hi)
+    v0 = jnp.where(polished, q, jnp.where(near, vertex, hi.astype(dtype)))
+    start_ok = polished | near | hi_ok
 
     def step(st):
         k, B, v, done = st
@@ -242,6 +252,23 @@ def _vertex_walk(c, Wt, wmask, lo, hi, q, polished, act, pivots: int | None = No
     return jnp.where(certified & better, v, q)
 
 
+def _smallest3(x):
+    """Indices int32[3] of the 3 smallest entries of x f[M] (M >= 3), ties to the lower index.
+
+    The order and tie rule of ``lax.top_k(-x, 3)`` (equal on every input without NaN), as three
+    masked min passes: XLA's CPU TopK costs ~30x more at M ~ 500 (it dominated Bubble Bath).
+    """
+    ar = jnp.arange(x.shape[0], dtype=jnp.int32)
+    chosen = jnp.zeros(x.shape, bool)
+    out = []
+    for _ in range(3):
+        y = jnp.where(chosen, jnp.inf, x)
+        j = jnp.argmax(~chosen & (y == jnp.min(y))).astype(jnp.int32)  # first unchosen minimum
+        out.append(j)
+        chosen = chosen | (ar == j)
+    return jnp.stack(out)
+
+
 def _polish(c, Wt, wmask, lo, hi, q):
     """The exact vertex behind an approximate optimum q, when the KKT conditions confirm it.
 
@@ -251,6 +278,9 @@ def _polish(c, Wt, wmask, lo, hi, q):
     (of Wt^T q >= 1 and the bounds) with the smallest scaled slack at q are taken as the active set,
     the vertex q* solves them exactly and its multipliers z solve A^T z = c.  q* replaces q only if
     it is feasible for every row and z >= 0 (then it is optimal); otherwise q is kept.
+
+    Returns:
+        (q, ok, act int32[3], vertex f[3]): vertex = q* when it is feasible (optimal or not), else NaN.
     """
     dtype = Wt.dtype
     eye = jnp.eye(3, dtype=dtype)
@@ -260,7 +290,7 @@ def _polish(c, Wt, wmask, lo, hi, q):
     nrm = jnp.sqrt(jnp.sum(G * G, axis=0))
     nrm = jnp.where(nrm > 0, nrm, 1.0)
     slack = jnp.where(m, (q @ G - h) / nrm, jnp.inf)
-    _, act = jax.lax.top_k(-slack, 3)
+    act = _smallest3(slack)
     Ai = _inv3(G[:, act].T)  # the active rows' matrix A [3, 3], inverted in closed form
     qs = Ai @ h[act]
     z = Ai.T @ c.astype(dtype)
@@ -268,4 +298,5 @@ def _polish(c, Wt, wmask, lo, hi, q):
     feasible = jnp.all(jnp.where(m, (qs @ G - h) / nrm >= -1e-12 * (1.0 + jnp.max(jnp.abs(qs))), True))
     ok = jnp.all(jnp.isfinite(qs)) & jnp.all(jnp.isfinite(z)) & jnp.all(z >= -1e-12 * scale) & feasible
     ok = ok & (c @ qs <= c @ q + 1e-12 * jnp.abs(c @ q))  # never worse than the interior point's answer
-    return jnp.where(ok, qs, q), ok, act.astype(jnp.int32)
+    vertex = jnp.where(feasible & jnp.all(jnp.isfinite(qs)), qs, jnp.nan)  # a feasible start for the walk
+    return jnp.where(ok, qs, q), ok, act.astype(jnp.int32), vertex
