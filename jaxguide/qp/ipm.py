@@ -533,9 +533,12 @@ def _escalate(prob, cfg, it, k, conv, brk, ok, thr, warm_floor):
         r, it, k, conv, brk, fac = st
         fac = fac * _ESCALATE_FACTOR
         p = _with_hard_penalty(prob, fac)
-        # warm from the elastic solution (its slacks and duals): ~half the iterations of a cold start
-        ms, mT = p.row_mask, p.maskT
-        warm = _WarmView(it.x, it.u, ms * it.rs.t, mT * it.rT.t, ms * it.rs.z, mT * it.rT.z, it.y)
+        # warm from the elastic solution's primal (x, u) and y only; the rows restart from their default
+        # interior point there.  Its slacks and duals are not kept: a hard row's slack t > 0 with z at the
+        # old w leaves v = w_new - z ~ w_new, a complementarity t v ~ 1e5-1e6 that made the raised solve
+        # stall at max_iter (a feasible MPC instance whose multiplier 2.9e6 needs w = 1e8 was reported
+        # PRIMAL_INFEASIBLE; test_mpc.py::test_escalation_restarts_the_rows)
+        warm = _WarmView(it.x, it.u, None, None, None, None, it.y)
         # (not compacted: rare, and each compacted loop is one more compiled copy of the iteration)
         it, k2, conv, brk2 = _run_while(p, cfg._replace(compact=False), _initial_iterate(p, warm, warm_floor), ok)
         return r + 1, it, k + k2, conv, brk | brk2, fac

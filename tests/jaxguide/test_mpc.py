@@ -394,15 +394,30 @@ def test_random_instances_float64(default_set, default_results):
     assert all(_finite(o) for o in outs)
 
 
+def test_escalation_restarts_the_rows(step64):
+    """A feasible instance whose hard-row multiplier (2.9e6) needs the penalty raised twice (w = 1e4 -> 1e8):
+    the second raised solve, warm-started from the first one's slacks and duals, stalled at max_iter and the
+    step reported SOLVED|PRIMAL_INFEASIBLE with a 0.8 error (instance 22 of the slow float64 set)."""
+    rng = np.random.default_rng(777)
+    inst = [random_instance(rng, i=k % N_T) for k in range(23)][22]
+    out = run_batch(step64, [inst])[0]
+    r = solve_ref(inst, FAST)
+    assert r["status"] & Status.PENALTY_SATURATED, describe(r["status"])
+    st = int(out.status)
+    assert ok(st) and st & Status.PENALTY_SATURATED, describe(st)
+    ez, eJ, viol = compare(out, r)
+    assert ez <= 1e-6 and eJ <= 1e-8 and viol <= 1e-8, (ez, eJ, viol)
+
+
 @pytest.mark.slow
 def test_random_instances_float64_many(step64):
     rng = np.random.default_rng(777)
     insts = [random_instance(rng, i=k % N_T) for k in range(224)]
     outs = run_batch(step64, insts)
-    # proxsuite (its sparse solver takes ~10-40 s per instance on the shared 2-core machine, and a reference
-    # re-solve with a raised penalty repeats it) on every 16th instance, Clarabel on the others (the two agree to
-    # ~1e-11 where both run: test_reference_solvers_agree); every fourth made this test run for over an hour
-    _check_against_reference(outs, insts, ["proxsuite" if k % 16 == 0 else FAST for k in range(len(insts))])
+    # Clarabel is the truth here (as in the QP fuzz tests); proxsuite agrees with it to ~1e-11 where both run
+    # (test_reference_solvers_agree), but its sparse solver at eps 1e-10 took over 6 CPU minutes on the first
+    # instance of this set, so proxsuite on every 16th instance kept this test from finishing in 77 minutes
+    _check_against_reference(outs, insts, [FAST] * len(insts))
 
 
 @pytest.mark.slow  # its own compilation (~40-90 s on the shared 2-core machine)
