@@ -10,7 +10,7 @@ Subcommands:
                [--map FILE [--prior-explored]] [--params FILE] [--out DIR] [--time-limit T] [--small] ...
                the coverage mission (camera, growing map, Algorithm 3.1, D* Lite, MPC on MJX) until
                MAPPED, no reachable goal or the time limit; write metrics.json, mission.npz and plots
-  jaxguide tune --method taguchi|random|grid --objective SPEC --factors FILE --budget N [--out DIR]
+  jaxguide tune --method taguchi|random|grid|gradient --objective SPEC --factors FILE --budget N [--out DIR]
                a study of the factor file's parameters over a built-in case set (tuning.tune)
 
 A bad argument (or a library error: ParameterError, PlanningError, MPCInputError, FlightError, an
@@ -224,8 +224,9 @@ def _cmd_tune(args) -> int:
           f"cases = {b['rollouts']} rollouts (budget {b['limit']}); case {args.cases}, {args.steps} MPC steps; "
           f"{r['sweep']['compiles']} compile(s), sweep {r['sweep']['wall_s']:.1f} s, total {r['wall_s']:.1f} s")
     print(open(os.path.join(args.out, "confirmation.txt")).read().rstrip())
-    print(f"wrote {args.out}/results.json, best_params.json, confirmation.txt"
-          + (", response_table.txt, main_effects.png, sn_ratios.png" if r["method"] == "taguchi" else ""))
+    extra = {"taguchi": ", response_table.txt, main_effects.png, sn_ratios.png",
+             "gradient": ", gradient_loss.png, checkpoint.pkl"}.get(r["method"], "")
+    print(f"wrote {args.out}/results.json, best_params.json, confirmation.txt{extra}")
     return 0
 
 
@@ -268,8 +269,10 @@ def build_parser() -> argparse.ArgumentParser:
     mp.add_argument("--no-progress", action="store_true")
     _add_compile_cache_flag(mp)
     mp.set_defaults(func=_cmd_mission)
-    tp = sub.add_parser("tune", help="a Taguchi, random or grid study of the parameters in a factor file")
-    tp.add_argument("--method", choices=["taguchi", "random", "grid"], default="taguchi")
+    tp = sub.add_parser("tune", help="a Taguchi, random, grid or gradient study of the parameters in a factor file")
+    tp.add_argument("--method", choices=["taguchi", "random", "grid", "gradient"], default="taguchi",
+                    help="taguchi (default), random, grid, or gradient (optax through the MPC and MJX: every factor "
+                         "differentiable, tuning.gradient)")
     tp.add_argument("--objective", default="exposure+tracking",
                     help="weighted sum of objectives, e.g. 'exposure+0.5*tracking' (tuning.objectives; smaller is "
                          "better)")

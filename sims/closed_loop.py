@@ -52,7 +52,7 @@ from sims.references import reference_at
 
 GOAL_TOL_POS = 0.1  #: goal reached when ||r - goal|| <= this (m) ...
 GOAL_TOL_VEL = 0.1  #: ... and ||v|| <= this (m/s)
-CORRIDORS = ("bubble_bath", "box")
+CORRIDORS = ("bubble_bath", "box", "recorded")
 _RAW_BITS = int(Status.DIVERGED | Status.DONE)
 
 
@@ -89,6 +89,8 @@ class LoopState:
         n_clamped: int32 physics steps with a clamped rotor command.
         goal_time: f first time (s) the goal criterion held (inf if never).
         thrust: f[4] the last rotor command applied (N, before clamping).
+        recorded: ``corridors="recorded"`` only: the polytopes of an earlier run (``Records.poly``, leading
+            axis n steps), step s uses row min(s, n - 1); else None.
         n_sub: static physics steps per MPC step.
         mapped: static; None for one member, else the names of the fields with a leading batch axis
             (a batch from :meth:`ClosedLoop.reset` with x0 [B, 12]: the world and the trajectory are shared).
@@ -117,6 +119,7 @@ class LoopState:
     n_clamped: Any
     goal_time: Any
     thrust: Any
+    recorded: Any = None
     n_sub: int = 1
     mapped: tuple | None = None
 
@@ -136,7 +139,8 @@ class Records(NamedTuple):
     of the interval; thrust_min, thrust_max: f[n, 4] over the interval (before clamping); max_tilt:
     f[n] max(|phi|, |theta|) over the interval (rad); n_clamped: int32[n] physics steps with clamping;
     phys_x: f[n, n_sub, 12] and phys_thrust: f[n, n_sub, 4] physics-rate states (after each step) and
-    commands, only with ``record_physics`` (else None).
+    commands, only with ``record_physics`` (else None); poly: the step's polytope (``Polytope`` with F
+    f[n, n_p, 3], f f[n, n_p], plane_mask, status; info dropped), only with ``record_polytopes`` (else None).
     """
 
     t: Any
@@ -161,6 +165,7 @@ class Records(NamedTuple):
     n_clamped: Any
     phys_x: Any = None
     phys_thrust: Any = None
+    poly: Any = None
 
 
 # ----------------------------------------------------------------------------------------------
@@ -260,10 +265,13 @@ class ClosedLoop:
     Attributes:
         plant: ``sims.quadcopter.Plant`` (MJX or rigid body; shared by a batch).
         controller: a controller (``init``/``step``, see :mod:`jaxguide.control`); default ``jaxguide.MPC()``.
-        corridors: "bubble_bath" (a Bubble Bath polytope on the world at every MPC step; needs a world)
-            or "box" (the fixed box around the trajectory plus ``box_margin``).
+        corridors: "bubble_bath" (a Bubble Bath polytope on the world at every MPC step; needs a world),
+            "box" (the fixed box around the trajectory plus ``box_margin``) or "recorded" (the polytopes of an
+            earlier run held fixed, ``reset(..., polytopes=records.poly)``: finite differences and gradients
+            then see no polytope switching).
         box_margin: margin (m) of the box, > 0.
         record_physics: also record the physics-rate states and commands.
+        record_polytopes: also record each step's polytope (``Records.poly``).
     """
 
     plant: Any
@@ -271,6 +279,7 @@ class ClosedLoop:
     corridors: str = "bubble_bath"
     box_margin: float = 1.0
     record_physics: bool = False
+    record_polytopes: bool = False
 
     def __post_init__(self):
         if self.controller is None:
@@ -287,7 +296,7 @@ class ClosedLoop:
                                 f"{type(self.controller).__name__}")
 
     def reset(self, params: Params, x0, traj, world=None, *, delta0=None, goal_hold: float = 2.0,
-              params_axis: int | None = 0) -> LoopState:
+              params_axis: int | None = 0, polytopes=None) -> LoopState:
         """The loop state at time 0 (the API boundary: shapes and ranges raise here).
 
         Args:
@@ -302,6 +311,8 @@ class ClosedLoop:
             goal_hold: seconds to hold the goal before done, > 0 (inf: never done on the goal).
             params_axis: for a batch, 0 when every leaf of ``params`` has a leading axis B (a parameter
                 sweep: stack presets with ``jax.tree_util.tree_map``), None when they are shared.
+            polytopes: ``corridors="recorded"`` only (and needed there): ``Records.poly`` of an earlier run of the
+                same batch (leading axes [B,] n).
         """
         if np.ndim(x0) == 2 and params_axis == 0:  # a sweep: every member (concrete ones) is checked
             B = np.shape(x0)[0]
@@ -317,6 +328,9 @@ class ClosedLoop:
         if self.corridors == "bubble_bath" and world is None:
             raise ParameterError("corridors='bubble_bath' needs a world (jaxguide.World); pass world= or use "
                                  "ClosedLoop(..., corridors='box')")
+        if (self.corridors == "recorded") != (polytopes is not None):
+            raise ParameterError("polytopes= is needed with corridors='recorded' and only there (Records.poly of a "
+                                 "run with record_polytopes=True)")
         if not isinstance(goal_hold, jax.core.Tracer) and not float(goal_hold) > 0:
             raise ParameterError(f"goal_hold = {goal_hold} must be > 0 s")
         check_x0(x0)
@@ -325,20 +339,23 @@ class ClosedLoop:
         x0 = jnp.asarray(x0, waypoints.dtype)
         static = dict(controller=self.controller, box_margin=float(self.box_margin), n_sub=n_sub)
         if x0.ndim == 1:  # one jitted program (cached on disk by the CLI), not hundreds of eager ops
-            return _reset(self.plant, params, x0, delta0, waypoints, length, world, goal_hold, mapped=None,
-                          params_axis=None, d_axis=None, **static)
+            st = _reset(self.plant, params, x0, delta0, waypoints, length, world, goal_hold, mapped=None,
+                        params_axis=None, d_axis=None, **static)
+            return st if polytopes is None else dataclasses.replace(st, recorded=polytopes)
         if x0.ndim != 2:
             raise ParameterError(f"x0 must have shape [12] or [B, 12], got {x0.shape}")
         if params_axis not in (0, None):
             raise ParameterError(f"params_axis must be 0 or None, got {params_axis!r}")
         mapped = _MAPPED + (("params",) if params_axis == 0 else ())
-        return _reset(self.plant, params, x0, delta0, waypoints, length, world, goal_hold, mapped=mapped,
-                      params_axis=params_axis, d_axis=None if delta0 is None else 0, **static)
+        st = _reset(self.plant, params, x0, delta0, waypoints, length, world, goal_hold, mapped=mapped,
+                    params_axis=params_axis, d_axis=None if delta0 is None else 0, **static)
+        return st if polytopes is None else dataclasses.replace(st, recorded=polytopes, mapped=mapped + ("recorded",))
 
     def run(self, state: LoopState, n: int):
         """Advance by n MPC steps (n n_sub physics steps): ``(state, Records)``, jit-compiled once per
         (controller, corridors, record_physics, n, shapes); vmap and grad through it."""
-        kw = dict(controller=self.controller, corridors=self.corridors, record_physics=self.record_physics)
+        kw = dict(controller=self.controller, corridors=self.corridors,
+                  record_physics=(self.record_physics, self.record_polytopes))
         if state.mapped is None:
             return _run(self.plant, state, int(n), **kw)
         return _run_batch(self.plant, state, int(n), **kw)
@@ -393,6 +410,10 @@ def _polytope(corridors, c: LoopState, chi0):
     if corridors == "box":
         P = c.box
         return jax.tree_util.tree_map(jax.lax.stop_gradient, P)
+    if corridors == "recorded":
+        n = c.recorded.F.shape[0]
+        row = jnp.minimum(c.s, n - 1)
+        return jax.tree_util.tree_map(lambda a: jax.lax.stop_gradient(a[row]), c.recorded)
     from jaxguide.corridors import bubble_bath
 
     world = jax.tree_util.tree_map(jax.lax.stop_gradient, c.world)
@@ -443,7 +464,8 @@ def _physics_step(plant: quad.Plant, c: LoopState, dtype):
     return c, (x_s, T_s, tilt, any_clamp)
 
 
-def _mpc_step(plant: quad.Plant, controller, corridors: str, record_physics: bool, c: LoopState):
+def _mpc_step(plant: quad.Plant, controller, corridors: str, record_physics, c: LoopState):
+    record_physics, record_poly = record_physics if isinstance(record_physics, tuple) else (record_physics, False)
     params = c.params
     dtype = c.waypoints.dtype
     x = quad.plant_read(plant, c.plant).astype(dtype)
@@ -488,12 +510,13 @@ def _mpc_step(plant: quad.Plant, controller, corridors: str, record_physics: boo
         done=c.done, thrust=Ts[-1], thrust_min=jnp.min(Ts, axis=0), thrust_max=jnp.max(Ts, axis=0),
         max_tilt=jnp.max(tilts), n_clamped=jnp.sum(clamps.astype(jnp.int32)),
         phys_x=xs if record_physics else None, phys_thrust=Ts if record_physics else None,
+        poly=dataclasses.replace(poly, info=None) if record_poly else None,
     )  # fmt: skip
     return c, rec
 
 
 @functools.partial(jax.jit, static_argnames=("n", "controller", "corridors", "record_physics"))
-def _run(plant, state: LoopState, n: int, *, controller, corridors: str, record_physics: bool):
+def _run(plant, state: LoopState, n: int, *, controller, corridors: str, record_physics):
     step = functools.partial(_mpc_step, plant, controller, corridors, record_physics)
     return jax.lax.scan(lambda c, _: step(c), state, None, length=n)
 
@@ -505,7 +528,7 @@ def _axes(state: LoopState, mapped):
 
 
 @functools.partial(jax.jit, static_argnames=("n", "controller", "corridors", "record_physics"))
-def _run_batch(plant, state: LoopState, n: int, *, controller, corridors: str, record_physics: bool):
+def _run_batch(plant, state: LoopState, n: int, *, controller, corridors: str, record_physics):
     step = functools.partial(_mpc_step, plant, controller, corridors, record_physics)
     axes = _axes(state, state.mapped)
     rec_axes = 0

@@ -3,12 +3,12 @@
 Each :class:`Objective` has a host function ``fn(records, metrics, case, params) -> float`` over one
 member's NumPy records (:class:`sims.closed_loop.Records`, leading axis MPC steps) and its
 :class:`sims.metrics.Metrics`; ``differentiable`` says whether a JAX version (``jax_fn(records,
-traj_waypoints, params)``, traced, for gradient tuning through the closed loop) exists:
+traj_waypoints, params, world=None)``, traced, for gradient tuning through the closed loop) exists:
 
 =================  ====  ==================================================================  ==============
 name               unit  definition                                                          differentiable
 =================  ====  ==================================================================  ==============
-exposure           m     time-weighted mean distance to the nearest O voxel centre           no (world lookup, host)
+exposure           m     time-weighted mean distance to the nearest O voxel centre           yes (site of r's voxel)
 tracking           m     RMS distance from r to the trajectory polyline (active steps)       yes
 time_to_goal       s     first time at the goal (metrics), else simulated time + penalty s   no (discrete event)
 effort             N^2   mean squared deviation of the rotor commands from hover m g / 4     yes
@@ -72,7 +72,33 @@ def tracking(rec, m, case, params):
     return float(np.sqrt(np.mean(_polyline_distance(r, _traj_rows(case)) ** 2))) if len(r) else 0.0
 
 
-def tracking_jax(rec, waypoints, params):
+def exposure_jax(rec, waypoints, params, world=None):
+    """JAX exposure: mean over active steps of the distance (m) from rec.x[:, :3] to the nearest O voxel centre.
+
+    The centre is the distance field's nearest site of the voxel holding r (``world.field.nearest``, an index:
+    under stop_gradient), the distance to it differentiable in r.  It equals the host value (a KD-tree over
+    every O centre) when r's nearest site is its voxel centre's, and is within a voxel half-diagonal of it
+    otherwise.  Needs ``world`` (a :class:`jaxguide.World` with O not empty).
+    """
+    import jax
+    import jax.numpy as jnp
+
+    if world is None:
+        raise ValueError("exposure_jax needs the world (jaxguide.World) of the rollout")
+    r = rec.x[:, 0:3]
+    org = jnp.asarray(world.map.origin, r.dtype)
+    vox = jnp.asarray(world.map.voxel, r.dtype)
+    near = world.field.nearest
+    hi = jnp.asarray(near.shape[:3], jnp.int32) - 1
+    ijk = jnp.clip(jnp.round(jax.lax.stop_gradient((r - org) / vox)).astype(jnp.int32), 0, hi)
+    site = near[ijk[:, 0], ijk[:, 1], ijk[:, 2]]
+    c = jax.lax.stop_gradient(org + site.astype(r.dtype) * vox)
+    d = jnp.sqrt(((r - c) ** 2).sum(-1) + 1e-12)
+    w = rec.active.astype(r.dtype)
+    return jnp.sum(w * d) / jnp.maximum(jnp.sum(w), 1.0)
+
+
+def tracking_jax(rec, waypoints, params, world=None):
     """JAX tracking error: RMS distance of rec.x[:, :3] to the polyline through ``waypoints`` [L, 3]."""
     import jax.numpy as jnp
 
@@ -100,7 +126,7 @@ def effort(rec, m, case, params):
     return float(np.mean((T - _hover(params)) ** 2)) if len(T) else 0.0
 
 
-def effort_jax(rec, waypoints, params):
+def effort_jax(rec, waypoints, params, world=None):
     """JAX control effort: mean squared rotor command deviation from hover over active steps."""
     import jax.numpy as jnp
 
@@ -130,7 +156,7 @@ def clearance_margin(rec, m, case, params):
 OBJECTIVES = {
     o.name: o
     for o in (
-        Objective("exposure", exposure, "m", False),
+        Objective("exposure", exposure, "m", True, exposure_jax),
         Objective("tracking", tracking, "m", True, tracking_jax),
         Objective("time_to_goal", time_to_goal, "s", False),
         Objective("effort", effort, "N^2", True, effort_jax),

@@ -1,4 +1,4 @@
-"""``jaxguide tune``: a Taguchi, random or grid study of the factors of a factor file over a case set.
+"""``jaxguide tune``: a Taguchi, random, grid or gradient study of the factors of a factor file over a case set.
 
 Steps: read the factor file (:mod:`tuning.factors`); build the design (Taguchi: the smallest catalogue
 orthogonal array holding the factors' level counts; random: ``budget // n_cases`` seeded draws; grid:
@@ -8,11 +8,16 @@ weighted objective (smaller is better).  Taguchi: the S/N ratio (smaller-the-bet
 the noise cases, main effects, ANOVA (factors pooled as asked, or Taguchi's pooling-up when the
 design leaves fewer than 2 error df), the predicted optimum with its confidence interval, and a
 confirmation run of the optimum over the same cases, reported against the interval.  Random / grid:
-the row of least mean objective (its rerun is the confirmation).
+the row of least mean objective (its rerun is the confirmation).  Gradient (:mod:`tuning.gradient`):
+optax Adam on the factors (each must be differentiable; bounded by a sigmoid onto its factor range), one
+value_and_grad over the cases per step, charged as :data:`GRAD_COST` rollouts per case (measured:
+``benchmarks/results/tuning.jsonl``, calibration line), so ``budget // (cases x GRAD_COST)`` evaluations;
+the best iterate's rerun is the confirmation.
 
 Output folder: ``results.json`` (design, rows, objective, ANOVA, prediction, confirmation, budget,
 timing), ``best_params.json`` (a parameter file for ``jaxguide fly --params``), ``confirmation.txt``,
-``response_table.txt`` and the plots ``main_effects.png`` (mean S/N per level) and ``sn_ratios.png``.
+``response_table.txt`` and the plots ``main_effects.png`` (mean S/N per level) and ``sn_ratios.png``;
+gradient: ``gradient_loss.png`` (loss per step) and ``checkpoint.pkl`` (a rerun resumes).
 """
 
 from __future__ import annotations
@@ -28,6 +33,8 @@ from jaxguide.params import ParameterError
 from tuning import factors as fac
 from tuning import objectives as objm
 from tuning import taguchi as tg
+
+GRAD_COST = 3.0  #: rollouts one value_and_grad is charged per case (wall time vs a forward run; see the docstring)
 
 
 def _cases(name, base, factors, n_noise, steps, seed):
@@ -45,11 +52,14 @@ def run_tune(method: str, objective: str, factors_path, budget: int, out_dir, *,
              chunk: int | None = None, memory_mb: float = 1024.0, progress: bool = True) -> dict:
     """Run a study (module docstring); returns results.json's content."""
     t_start = time.perf_counter()
-    if method not in ("taguchi", "random", "grid"):
-        raise ParameterError(f"tune: --method {method!r} is not one of taguchi, random, grid")
+    if method not in ("taguchi", "random", "grid", "gradient"):
+        raise ParameterError(f"tune: --method {method!r} is not one of taguchi, random, grid, gradient")
     weights = objm.parse(objective)
     base, factors = fac.load_factors(factors_path)
     n_cases = n_noise
+    if method == "gradient":
+        return _run_gradient(weights, base, factors, budget, pathlib.Path(out_dir), cases, n_noise, steps, seed,
+                             chunk, memory_mb, progress, t_start)
     if method == "random":
         values = fac.design_values(factors, "random", n=max(budget // n_cases, 0) or None, seed=seed)
     else:
@@ -116,6 +126,62 @@ def run_tune(method: str, objective: str, factors_path, budget: int, out_dir, *,
     return report
 
 
+def _run_gradient(weights, base, factors, budget, out, cases, n_noise, steps, seed, chunk, memory_mb, progress,
+                  t_start) -> dict:
+    from tuning.gradient import check_objective, handle, tune_gradient
+    from tuning.sweep import sweep
+
+    check_objective(weights)
+    for f in factors:  # every factor differentiable, its range inside the parameter's (errors name both)
+        handle(f.name, base, f.range)
+    n_eval = int(budget // (n_noise * GRAD_COST))
+    if n_eval < 2:
+        raise ParameterError(f"tune: --method gradient needs --budget >= {math.ceil(2 * n_noise * GRAD_COST)} "
+                             f"(2 value_and_grad calls x {n_noise} cases x {GRAD_COST} rollouts each), got {budget}")
+    case_arg, planner = _cases(cases, base, factors, n_noise, steps, seed)
+    out.mkdir(parents=True, exist_ok=True)
+    res = tune_gradient(base, [f.name for f in factors], case_arg, weights, steps=n_eval - 1,
+                        ranges={f.name: f.range for f in factors}, checkpoint=out / "checkpoint.pkl",
+                        progress=progress)  # fmt: skip
+    vals = {k: (float(v) if np.ndim(v) == 0 else v) for k, v in res.values.items()}
+    conf = sweep([fac.apply(base, vals, where="best set")], case_arg, chunk=chunk, memory_mb=memory_mb, out=None,
+                 progress=False)  # fmt: skip
+    y_conf = np.stack([conf.matrix(k) * w for k, w in weights.items()]).sum(0)[0]
+    report = {"method": "gradient", "objective": weights, "factors": [f.__dict__ for f in factors],
+              "cases": {"set": cases, "n_noise": n_noise, "mpc_steps": steps, "seed": seed, "replanned_for": planner},
+              "budget": {"limit": budget, "rollouts": n_eval * n_noise * GRAD_COST, "rows": n_eval, "cases": n_noise,
+                         "grad_cost": GRAD_COST},
+              "history": res.history, "skipped_steps": res.skipped, "initial_loss": res.initial_loss,
+              "best_loss": res.best_loss, "timing": res.timing, "resumed_from": res.resumed_from,
+              "sweep": {"compiles": conf.compiles, "wall_s": res.timing["wall_s"]},
+              "confirmation": {"values": vals, "y": y_conf.tolist(), "mean": float(y_conf.mean()),
+                               "compiles": conf.compiles}}  # fmt: skip
+    report["wall_s"] = time.perf_counter() - t_start
+    (out / "best_params.json").write_text(fac.apply(base, vals, where="best set").to_json() + "\n")
+    (out / "results.json").write_text(json.dumps(report, indent=1, default=_jsonable))
+    (out / "confirmation.txt").write_text(_confirmation_text(report) + "\n")
+    _loss_plot(report, out)
+    return report
+
+
+def _loss_plot(r: dict, out: pathlib.Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    h = r["history"]
+    fig, ax = plt.subplots(figsize=(5, 2.8))
+    ax.plot([x["step"] for x in h], [x["loss"] for x in h], "o-", ms=3)
+    ax.axhline(r["confirmation"]["mean"], color="k", ls="--", lw=0.8, label="confirmation (host objective)")
+    ax.set_xlabel("optimizer step")
+    ax.set_ylabel("objective (JAX form)")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out / "gradient_loss.png", dpi=90)
+    plt.close(fig)
+
+
 def _best_level(D, sn, j):
     means = [sn[D[:, j] == lv].mean() for lv in range(int(D[:, j].max()) + 1)]
     return int(np.argmax(means))
@@ -137,6 +203,9 @@ def _confirmation_text(r: dict) -> str:
              f"rollouts ({r['budget']['rows']} rows x {r['budget']['cases']} cases; limit {r['budget']['limit']})",
              f"best set: {c['values']}", f"confirmation objective per case {np.round(c['y'], 5).tolist()}, "
              f"mean {c['mean']:.5g}"]  # fmt: skip
+    if r["method"] == "gradient":
+        lines.append(f"gradient: loss {r['initial_loss']:.5g} -> best {r['best_loss']:.5g} over {len(r['history'])} "
+                     f"value_and_grad calls; {r['skipped_steps']} step(s) skipped by apply_if_finite (non-finite)")
     if "prediction" in r:
         p = r["prediction"]
         lines.append(f"predicted S/N {p['sn']:.3f} dB, {100 * (1 - p['alpha']):.0f}% confirmation interval "

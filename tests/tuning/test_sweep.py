@@ -71,7 +71,7 @@ def test_objective_spec_parse_and_weighted():
     w = objm.parse("exposure+0.5*tracking")
     assert w == {"exposure": 1.0, "tracking": 0.5}
     assert objm.weighted({"exposure": 2.0, "tracking": 4.0}, w) == 4.0
-    assert objm.OBJECTIVES["tracking"].differentiable and not objm.OBJECTIVES["exposure"].differentiable
+    assert objm.OBJECTIVES["tracking"].differentiable and not objm.OBJECTIVES["time_to_goal"].differentiable
     with pytest.raises(ValueError, match="not one of"):
         objm.parse("exposure+speed")
 
