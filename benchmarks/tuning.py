@@ -49,9 +49,12 @@ import json
 import math
 import os
 import platform
+import sys
 import time
 from pathlib import Path
 
+# run as a script, this file's folder is sys.path[0] and its name would shadow the package ``tuning``
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
 os.environ.setdefault("JAX_ENABLE_X64", "1")
 
 import jax  # noqa: E402
@@ -235,28 +238,31 @@ def run_two_stage(pb: Problem, seed: int, budgets, keep: int = 6) -> dict:
 
 
 def calibrate(pb: Problem, reps: int = 3) -> dict:
-    """t(forward) and t(value_and_grad) of the gradient method's program over the cases (after compiles)."""
+    """rho = t(value_and_grad over the cases) / t(forward rollouts of the cases), both after their compiles.
+
+    The forward time is what the other methods pay: one sweep chunk of CHUNK members (the executable they
+    all use) divided by CHUNK members.
+    """
     from tuning.gradient import Reparam, make_value_and_grad
 
     rp = Reparam(pb.base, pb.names, {f.name: f.range for f in pb.factors})
     vg = make_value_and_grad(rp, pb.weights, pb.cases)
     t0 = time.perf_counter()
-    vg.forward(rp.z0)
-    c_fw = time.perf_counter() - t0
-    t0 = time.perf_counter()
     vg(rp.z0)
     c_vg = time.perf_counter() - t0
     tf, tg = [], []
+    pts = [pb.point(u) for u in np.random.default_rng(123).uniform(size=(CHUNK, len(pb.names)))]
     for _ in range(reps):
         t0 = time.perf_counter()
-        vg.forward(rp.z0)
-        tf.append(time.perf_counter() - t0)
+        pb.evaluate(pts)
+        tf.append((time.perf_counter() - t0) / CHUNK)
         t0 = time.perf_counter()
         vg(rp.z0)
         tg.append(time.perf_counter() - t0)
-    t_f, t_g = float(np.median(tf)), float(np.median(tg))
-    return {"t_forward_s": t_f, "t_value_and_grad_s": t_g, "rho": t_g / t_f, "first_forward_s": c_fw,
-            "first_value_and_grad_s": c_vg, "reps": reps}
+    pb.rollouts -= reps * CHUNK * len(pb.cases)  # calibration, not charged to a method
+    t_f, t_g = float(np.median(tf)) * len(pb.cases), float(np.median(tg))
+    return {"t_forward_s": t_f, "t_value_and_grad_s": t_g, "rho": t_g / t_f, "first_value_and_grad_s": c_vg,
+            "reps": reps, "forward_of": f"one sweep chunk of {CHUNK} members / {CHUNK}, x {len(pb.cases)} cases"}
 
 
 def run_gradient(pb: Problem, seed: int, budgets, rho: float, lr: float = 0.2) -> dict:

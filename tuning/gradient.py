@@ -329,6 +329,23 @@ def _groups(cases):
     return list(g.values())
 
 
+_JITTED: dict = {}
+
+
+def _jitted(loop, held, rec_loop, reparam, weights, steps, truncate):
+    def total(z, plant, state0):
+        lp = held if state0.recorded is not None else loop
+        v, aux = case_losses(lp, reparam, weights, z, plant, state0, steps, truncate)
+        return jnp.sum(v), (v, aux)
+
+    @jax.jit
+    def record(z, plant, state0):
+        lp = dataclasses.replace(rec_loop, plant=plant)
+        return lp.run(dataclasses.replace(state0, params=reparam.params(z)), steps)[1].poly
+
+    return jax.jit(jax.value_and_grad(total, has_aux=True)), jax.jit(total), record
+
+
 def make_value_and_grad(reparam: Reparam, weights: dict, cases, *, mpc=None, corridors: str = "bubble_bath",
                         truncate: int | None = None, polytopes: str = "live"):
     """``vg(z) -> (mean loss, grad dict, aux)`` over the cases: one jitted vmapped value_and_grad per plant group.
@@ -352,18 +369,11 @@ def make_value_and_grad(reparam: Reparam, weights: dict, cases, *, mpc=None, cor
     states = [initial_states(loop, reparam.base, cases, idx, pl) for idx, pl in zip(groups, plants, strict=True)]
     n, steps = len(cases), cases[0].steps
 
-    def total(z, plant, state0):
-        lp = held if state0.recorded is not None else loop
-        v, aux = case_losses(lp, reparam, weights, z, plant, state0, steps, truncate)
-        return jnp.sum(v), (v, aux)
-
-    vg_j = jax.jit(jax.value_and_grad(total, has_aux=True))
-    fw_j = jax.jit(total)
-
-    @jax.jit
-    def record(z, plant, state0):
-        lp = dataclasses.replace(rec_loop, plant=plant)
-        return lp.run(dataclasses.replace(state0, params=reparam.params(z)), steps)[1].poly
+    key = (reparam.base.to_json(indent=None), tuple(reparam.handles.items()), reparam.mu17_max,
+           tuple(sorted(weights.items())), repr(mpc), corridors, truncate, steps)
+    if key not in _JITTED:  # one compile per configuration, whatever the start point (a new Reparam)
+        _JITTED[key] = _jitted(loop, held, rec_loop, reparam, weights, steps, truncate)
+    vg_j, fw_j, record = _JITTED[key]
 
     def held_state(gi, polys):
         return initial_states(held, reparam.base, cases, groups[gi], plants[gi], polytopes=polys)

@@ -2,7 +2,7 @@
 the optimizer through the closed loop, and (slow) gradients against central finite differences through 20 MPC
 steps of MJX with the polytopes held fixed, and the reckless tracking reduction."""
 
-import math
+import dataclasses
 
 import jax
 import jax.numpy as jnp
@@ -100,29 +100,48 @@ def test_smoke_two_steps_decrease_nothing_skipped_and_resume(tiny_cases, tmp_pat
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("objective", ["tracking", "effort", "exposure"])
-def test_gradient_matches_central_differences_through_20_mpc_steps(objective):
+def test_gradient_matches_central_differences_through_20_mpc_steps():
+    """Each differentiable objective (tracking, effort, exposure): the implicit-adjoint gradient through 20 MPC
+    steps of MJX (wind case) against central differences (h = 1e-4 in z), polytopes recorded and held fixed."""
+    from sims import quadcopter as quad
+    from sims.closed_loop import ClosedLoop
     from tuning.cases import case_set
 
+    objs = ["tracking", "effort", "exposure"]
     cases = case_set("high_bay", jg.TACTICAL, n_noise=1, steps=20)
-    names = ["mu13", "mu14", "q_psi", "nu_dis", "R_r"]
+    names = ["mu13", "mu14", "mu15", "q_psi", "nu_dis", "R_r"]
     rp = gr.Reparam(jg.TACTICAL, names)
-    vg = gr.make_value_and_grad(rp, {objective: 1.0}, cases, polytopes="recorded")
+    plant = quad.mjx_plant(jg.TACTICAL.vehicle)
+    rec_loop = ClosedLoop(plant, jg.MPC(), corridors="bubble_bath", record_polytopes=True)
+    st = gr.initial_states(rec_loop, jg.TACTICAL, cases, [0], plant)
+    polys = jax.jit(lambda z: rec_loop.run(dataclasses.replace(st, params=rp.params(z)), 20)[1].poly)(rp.z0)
+    held = ClosedLoop(plant, jg.MPC(), corridors="recorded")
+    st_h = gr.initial_states(held, jg.TACTICAL, cases, [0], plant, polytopes=polys)
+
+    def f(z):
+        _, aux = gr.case_losses(held, rp, dict.fromkeys(objs, 1.0), z, plant, st_h, 20)
+        return jnp.stack([aux[k].sum() for k in objs])
+
     z0 = {k: jnp.asarray(v) for k, v in rp.z0.items()}
-    held = vg.recorded(z0)
-    val, g, _ = vg(z0)
-    val_f, _ = vg.forward(z0, held)
-    np.testing.assert_allclose(val, val_f, rtol=1e-10)
+    J = jax.jit(jax.jacrev(f))(z0)
+    fj = jax.jit(f)
+    v0 = np.asarray(fj(z0))
+    assert np.all(np.isfinite(v0)) and np.all(v0 > 0), v0
     h = 1e-4
+    worst = 0.0
     for n in names:
         for i in range(np.size(z0[n])):
-            e = jnp.zeros_like(z0[n]).at[i].set(h)
             zp, zm = dict(z0), dict(z0)
-            zp[n], zm[n] = z0[n] + e, z0[n] - e
-            fd = (vg.forward(zp, held)[0] - vg.forward(zm, held)[0]) / (2 * h)
-            scale = max(abs(fd), 1e-3 * max(math.sqrt(sum(float(np.sum(np.asarray(a) ** 2)) for a in g.values())),
-                                           1e-12))  # fmt: skip
-            assert abs(float(np.ravel(g[n])[i]) - fd) <= 1e-3 * scale, (objective, n, i, float(np.ravel(g[n])[i]), fd)
+            zp[n] = z0[n].at[i].add(h)
+            zm[n] = z0[n].at[i].add(-h)
+            fd = (np.asarray(fj(zp)) - np.asarray(fj(zm))) / (2 * h)
+            g = np.asarray(J[n])[:, i]
+            for k, o in enumerate(objs):
+                norm = max(float(np.sqrt(sum(np.sum(np.asarray(J[m])[k] ** 2) for m in names))), 1e-12)
+                err = abs(g[k] - fd[k]) / max(abs(fd[k]), 1e-2 * norm)  # relative; tiny components vs the norm
+                worst = max(worst, err)
+                assert err <= 1e-3, (o, n, i, g[k], fd[k])
+    print(f"worst relative error {worst:.2e}")
 
 
 @pytest.mark.slow

@@ -88,3 +88,39 @@ def test_run_tune_random_and_grid_on_a_stubbed_sweep(monkeypatch, tmp_path):
     assert r["best_row"] == int(np.argmin(y.mean(1)))
     r = tuning.tune.run_tune("grid", "tracking", EXAMPLES / "factors_small.json", 162, tmp_path, progress=False)
     assert r["budget"]["rows"] == 81
+
+
+def test_run_tune_gradient_on_a_stubbed_optimizer_writes_every_output(monkeypatch, tmp_path):
+    import tuning.gradient
+    import tuning.sweep
+    import tuning.tune
+
+    calls = []
+    seen = {}
+
+    def fake_tune(base, names, cases, weights, steps, ranges, checkpoint, progress):
+        seen.update(names=names, steps=steps, ranges=ranges)
+        vals = {"mu13": 0.61, "mu14": 0.5, "q_psi": 0.5, "nu_dis": 0.8}
+        hist = [{"step": i, "loss": 0.1 - 0.01 * i, "grad_norm": 1.0, "finite": True, "values": vals}
+                for i in range(steps + 1)]  # fmt: skip
+        return tuning.gradient.GradientResult(vals, {}, base, hist, 0, hist[-1]["loss"], 0.1, steps + 1,
+                                              {"wall_s": 1.0}, 0)  # fmt: skip
+
+    monkeypatch.setattr(tuning.sweep, "sweep", _stub_sweep(calls))
+    monkeypatch.setattr(tuning.gradient, "tune_gradient", fake_tune)
+    monkeypatch.setattr(tuning.tune, "_cases", lambda *a: ([_Case(0), _Case(1)], []))
+    r = tuning.tune.run_tune("gradient", "tracking", EXAMPLES / "factors_small.json", 30, tmp_path, progress=False)
+    assert r["method"] == "gradient" and r["budget"]["rows"] == 5 and r["confirmation"]["mean"] > 0
+    assert seen["steps"] == 30 // (2 * tuning.tune.GRAD_COST) - 1 and seen["ranges"]["mu13"] == (0.4, 0.9)
+    assert calls == [1]  # the confirmation run only
+    for f in ("results.json", "best_params.json", "confirmation.txt", "gradient_loss.png"):
+        assert (tmp_path / f).exists(), f
+    assert jg.params.load(tmp_path / "best_params.json").guidance.mu13 == 0.61
+    assert "0 step(s) skipped" in (tmp_path / "confirmation.txt").read_text()
+    with pytest.raises(jg.ParameterError, match=r"mu11 .*not reach the objective"):
+        tuning.tune.run_tune("gradient", "tracking", EXAMPLES / "factors_l54.json", 30, tmp_path, progress=False)
+    with pytest.raises(jg.ParameterError, match="needs --budget >= 12"):
+        tuning.tune.run_tune("gradient", "tracking", EXAMPLES / "factors_small.json", 11, tmp_path, progress=False)
+    with pytest.raises(jg.ParameterError, match="time_to_goal.*not differentiable"):
+        tuning.tune.run_tune("gradient", "time_to_goal", EXAMPLES / "factors_small.json", 30, tmp_path,
+                             progress=False)
