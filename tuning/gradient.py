@@ -50,7 +50,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxguide.params import SPEC_BY_NAME, ParameterError, Params, max_mu17, validate
-from jaxguide.params.specs import _parse_bound
 from tuning import objectives as objm
 
 #: float parameters that reach the closed-loop objective differentiably (the MPC's cost, reference and
@@ -61,6 +60,19 @@ COUPLED = ("mu16-mu15", "mu17/max")
 VECTORS = {"R_r": 3, "R_l": 4, "R_rf": 3, "hurwitz_r": 4, "hurwitz_psi": 2}
 DIFFERENTIABLE = SCALARS + COUPLED + tuple(VECTORS)
 _INDIRECT = {"mu16": "mu16-mu15", "mu17": "mu17/max"}
+
+
+def _interval(bound: str) -> tuple[float, float]:
+    """(lo, hi) of a spec's bound text ("> 0", ">= 1", "(0, 1]", "(0, pi]"); open or closed alike."""
+    num = lambda t: {"pi": math.pi, "pi/2": math.pi / 2}.get(t.strip(), None) or float(t)
+    b = bound.strip()
+    if not b:
+        return -math.inf, math.inf
+    if b[0] in "<>":
+        x = num(b.lstrip("<>="))
+        return (x, math.inf) if b[0] == ">" else (-math.inf, x)
+    lo, hi = b[1:-1].split(",")
+    return num(lo), num(hi)
 
 
 def _softplus_inv(y):
@@ -125,9 +137,7 @@ def handle(name: str, base: Params, range_=None) -> Handle:
     elif name == "mu17/max":
         lo, hi, kind = 0.0, 1.0, "frac"
     else:
-        b = _parse_bound(SPEC_BY_NAME[name].bound)
-        lo = -math.inf if b is None or b[0] is None else b[0]
-        hi = math.inf if b is None or b[2] is None else b[2]
+        lo, hi = _interval(SPEC_BY_NAME[name].bound)
         kind = "sigmoid" if math.isfinite(hi) else "softplus"
     if range_ is not None:
         rlo, rhi = (float(x) for x in range_)

@@ -151,5 +151,7 @@ def test_reckless_tracking_drops_3x_in_20_steps_with_mu13_fixed():
     cases = case_set("high_bay", jg.RECKLESS, n_noise=2, steps=100)
     names = ["R_r", "R_rf", "R_l", "q_psi", "nu_dis", "mu14", "hurwitz_r"]
     r = gr.tune_gradient(jg.RECKLESS, names, cases, "tracking", steps=20, lr=0.3, progress=False)
+    print(f"tracking {r.initial_loss:.5f} -> {r.best_loss:.5f} m ({r.initial_loss / r.best_loss:.2f}x) in "
+          f"{len(r.history) - 1} steps; skipped {r.skipped}; {r.timing}; values {r.values}")
     assert r.skipped == 0
     assert r.best_loss <= r.initial_loss / 3, (r.initial_loss, r.best_loss)
