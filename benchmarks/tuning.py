@@ -15,7 +15,10 @@ its best-so-far is read at each B, so a smaller budget is a prefix of the larger
   ranges; one value_and_grad over the cases is charged as ``rho`` rollouts per case, rho = t(value_and_grad)
   / t(forward) measured on this machine (the ``calibration`` line), so B allows floor(B / (n_cases rho))
   evaluations; its pick is the iterate of least loss (the JAX objective), scored once by the host
-  objective (uncharged, as every method's final pick);
+  objective (uncharged, as every method's final pick).  The sweep's forward carries host scoring and a
+  vmapped batch of CHUNK (whose interior-point loop runs to the slowest member), so rho is low; the row
+  ``gradient_b1`` reads the same runs charged against the same program's lean forward at the cases' batch
+  (rho_b1, the ``calibration_b1`` line), the larger charge;
 * ``taguchi``: the largest three-level catalogue array with N <= B rows (L27 / L54 / L81), factors on a
   seeded random choice of its columns, levels by the best mean S/N (smaller-the-better), plus the
   confirmation run of that optimum; its value is the better of the confirmation and the best row;
@@ -69,6 +72,8 @@ ROOT = Path(__file__).resolve().parents[1]
 OUT = Path(__file__).resolve().parent / "results" / "tuning.jsonl"
 FACTORS = ROOT / "tuning" / "examples" / "factors_gradient.json"
 METHODS = ("gradient", "taguchi", "two_stage", "random", "sobol", "tpe", "cmaes")
+#: summary rows: gradient_b1 is the gradient run charged against a lean batch-of-the-cases forward (calibrate_b1)
+ROWS = ("gradient", "gradient_b1", "taguchi", "two_stage", "random", "sobol", "tpe", "cmaes")
 OBJECTIVE = "exposure+tracking"
 CHUNK = 9
 
@@ -265,11 +270,35 @@ def calibrate(pb: Problem, reps: int = 3) -> dict:
             "reps": reps, "forward_of": f"one sweep chunk of {CHUNK} members / {CHUNK}, x {len(pb.cases)} cases"}
 
 
-def run_gradient(pb: Problem, seed: int, budgets, rho: float, lr: float = 0.2) -> dict:
+def calibrate_b1(pb: Problem, reps: int = 3) -> dict:
+    """rho_b1 = t(value_and_grad) / t(the same program's forward, no gradient), batch = the cases: the charge
+    against a lean forward rollout (no host scoring, no vmapped batch of CHUNK)."""
+    from tuning.gradient import Reparam, make_value_and_grad
+
+    rp = Reparam(pb.base, pb.names, {f.name: f.range for f in pb.factors})
+    vg = make_value_and_grad(rp, pb.weights, pb.cases)
+    t0 = time.perf_counter()
+    vg.forward(rp.z0)
+    c_fw = time.perf_counter() - t0
+    tf, tg = [], []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        vg.forward(rp.z0)
+        tf.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        vg(rp.z0)
+        tg.append(time.perf_counter() - t0)
+    t_f, t_g = float(np.median(tf)), float(np.median(tg))
+    return {"t_forward_b1_s": t_f, "t_value_and_grad_s": t_g, "rho_b1": t_g / t_f, "first_forward_s": c_fw,
+            "reps": reps}
+
+
+def run_gradient(pb: Problem, seed: int, budgets, rho: float, lr: float = 0.2, rho_b1: float | None = None) -> dict:
     from tuning.gradient import tune_gradient
 
     nc = len(pb.cases)
     per = nc * rho
+    per_b1 = nc * max(rho, rho_b1 or rho)
     n_eval = int(math.floor(max(budgets) / per + 1e-9))
     if n_eval < 1:
         return {"values": [], "at": {B: (math.nan, 0) for B in budgets}}
@@ -278,18 +307,25 @@ def run_gradient(pb: Problem, seed: int, budgets, rho: float, lr: float = 0.2) -
     res = tune_gradient(pb.base, pb.names, pb.cases, pb.weights, steps=n_eval - 1, lr=lr, clip=1.0,
                         ranges={f.name: f.range for f in pb.factors}, init=init, progress=False)  # fmt: skip
     losses = np.array([h["loss"] if h["finite"] else np.inf for h in res.history])
-    out, scored = {}, {}
-    for B in budgets:
-        n = int(math.floor(B / per + 1e-9))
-        if n < 1:
-            out[B] = (math.nan, 0)
-            continue
-        i = int(np.argmin(losses[:n]))
-        if i not in scored:  # the pick, scored by the host objective (uncharged, like every final pick)
-            vals = {k: (float(v) if np.ndim(v) == 0 else v) for k, v in res.history[i]["values"].items()}
-            scored[i] = float(pb.evaluate([vals])[0])
-        out[B] = (scored[i], n * per)
-    return {"values": list(scored.values()), "at": out, "jax_losses": losses.tolist(), "skipped": res.skipped,
+    scored = {}
+
+    def at(p):
+        out = {}
+        for B in budgets:
+            n = int(math.floor(B / p + 1e-9))
+            if n < 1:
+                out[B] = (math.nan, 0)
+                continue
+            i = int(np.argmin(losses[:n]))
+            if i not in scored:  # the pick, scored by the host objective (uncharged, like every final pick)
+                vals = {k: (float(v) if np.ndim(v) == 0 else v) for k, v in res.history[i]["values"].items()}
+                scored[i] = float(pb.evaluate([vals])[0])
+            out[B] = (scored[i], n * p)
+        return out
+
+    out, out_b1 = at(per), at(per_b1)
+    return {"values": list(scored.values()), "at": out, "at_b1": {str(B): list(v) for B, v in out_b1.items()},
+            "rho": rho, "rho_b1": rho_b1, "jax_losses": losses.tolist(), "skipped": res.skipped,
             "steps": len(res.history), "diverged": [h["diverged"] for h in res.history]}
 
 
@@ -315,7 +351,12 @@ def _lines(path):
 
 
 def summarize(lines, digest, budgets, f_base) -> list[dict]:
-    cells = [d for d in lines if d.get("type") == "cell" and d.get("config") == digest]
+    last = {}
+    for d in lines:  # a cell rerun supersedes the earlier line of the same method and seed
+        if d.get("type") == "cell" and d.get("config") == digest:
+            last[(d["method"], d["seed"])] = d
+    cells = list(last.values())
+    cells += [{**d, "method": "gradient_b1", "at": d["at_b1"]} for d in cells if "at_b1" in d]
     if not cells:
         return []
     allv = [v for d in cells for v in d["values"] if np.isfinite(v)]
@@ -323,7 +364,7 @@ def summarize(lines, digest, budgets, f_base) -> list[dict]:
     f_best = float(min(allv))
     out = []
     for B in budgets:
-        for m in METHODS:
+        for m in ROWS:
             r = [(d["at"][str(B)][0] - f_best) / (f_base - f_best) for d in cells
                  if d["method"] == m and np.isfinite(d["at"][str(B)][0])]  # fmt: skip
             if not r:
@@ -379,14 +420,21 @@ def main(argv=None):
         cal = {"type": "calibration", "config": digest, **calibrate(pb), "wall_s": time.perf_counter() - t0,
                "cpu_s": time.process_time() - c0}  # fmt: skip
         emit(cal)
-    done = {(d["method"], d["seed"]) for d in lines if d.get("type") == "cell" and d.get("config") == digest}
+    cal1 = next((d for d in lines if d.get("type") == "calibration_b1" and d.get("config") == digest), None)
+    if "gradient" in args.methods and cal1 is None:
+        c0, t0 = time.process_time(), time.perf_counter()
+        cal1 = {"type": "calibration_b1", "config": digest, **calibrate_b1(pb), "wall_s": time.perf_counter() - t0,
+                "cpu_s": time.process_time() - c0}  # fmt: skip
+        emit(cal1)
+    done = {(d["method"], d["seed"]) for d in lines if d.get("type") == "cell" and d.get("config") == digest
+            and (d["method"] != "gradient" or "at_b1" in d)}  # fmt: skip
     for seed in args.seeds:
         for m in args.methods:
             if (m, seed) in done:
                 continue
             c0, t0, r0 = time.process_time(), time.perf_counter(), pb.rollouts
             if m == "gradient":
-                r = run_gradient(pb, seed, args.budgets, cal["rho"])
+                r = run_gradient(pb, seed, args.budgets, cal["rho"], rho_b1=cal1["rho_b1"])
             elif m == "taguchi":
                 r = run_taguchi(pb, seed, args.budgets)
             elif m == "two_stage":

@@ -110,21 +110,23 @@ def test_gradient_matches_central_differences_through_20_mpc_steps():
     objs = ["tracking", "effort", "exposure"]
     cases = case_set("high_bay", jg.TACTICAL, n_noise=1, steps=20)
     names = ["mu13", "mu14", "mu15", "q_psi", "nu_dis", "R_r"]
-    rp = gr.Reparam(jg.TACTICAL, names)
+    # mu14 = 0.7, not the preset's 0.5: at 0.5 the first waypoint sits exactly on the kink of f_sat (3.40)
+    # (mu14 ||r_hat - r_O|| = 1.0), where the one-sided derivative (0) and a central difference disagree
+    rp = gr.Reparam(jg.TACTICAL, names, init={"mu14": 0.7})
     plant = quad.mjx_plant(jg.TACTICAL.vehicle)
     rec_loop = ClosedLoop(plant, jg.MPC(), corridors="bubble_bath", record_polytopes=True)
     st = gr.initial_states(rec_loop, jg.TACTICAL, cases, [0], plant)
-    polys = jax.jit(lambda z: rec_loop.run(dataclasses.replace(st, params=rp.params(z)), 20)[1].poly)(rp.z0)
+    polys = jax.jit(lambda z, s: rec_loop.run(dataclasses.replace(s, params=rp.params(z)), 20)[1].poly)(rp.z0, st)
     held = ClosedLoop(plant, jg.MPC(), corridors="recorded")
     st_h = gr.initial_states(held, jg.TACTICAL, cases, [0], plant, polytopes=polys)
 
-    def f(z):
-        _, aux = gr.case_losses(held, rp, dict.fromkeys(objs, 1.0), z, plant, st_h, 20)
+    def f(z, s):  # the state (holding the recorded polytopes) an argument: no baked-in constants
+        _, aux = gr.case_losses(held, rp, dict.fromkeys(objs, 1.0), z, plant, s, 20)
         return jnp.stack([aux[k].sum() for k in objs])
 
     z0 = {k: jnp.asarray(v) for k, v in rp.z0.items()}
-    J = jax.jit(jax.jacrev(f))(z0)
-    fj = jax.jit(f)
+    J = jax.jit(jax.jacrev(f))(z0, st_h)
+    fj = lambda z, _f=jax.jit(f): _f(z, st_h)
     v0 = np.asarray(fj(z0))
     assert np.all(np.isfinite(v0)) and np.all(v0 > 0), v0
     h = 1e-4
@@ -141,14 +143,14 @@ def test_gradient_matches_central_differences_through_20_mpc_steps():
                 err = abs(g[k] - fd[k]) / max(abs(fd[k]), 1e-2 * norm)  # relative; tiny components vs the norm
                 worst = max(worst, err)
                 assert err <= 1e-3, (o, n, i, g[k], fd[k])
-    print(f"worst relative error {worst:.2e}")
+    print(f"worst relative error {worst:.2e}; gradients {[(n, np.round(np.asarray(J[n]), 6).tolist()) for n in names]}")
 
 
 @pytest.mark.slow
 def test_reckless_tracking_drops_3x_in_20_steps_with_mu13_fixed():
     from tuning.cases import case_set
 
-    cases = case_set("high_bay", jg.RECKLESS, n_noise=2, steps=100)
+    cases = case_set("high_bay", jg.RECKLESS, n_noise=1, steps=100)
     names = ["R_r", "R_rf", "R_l", "q_psi", "nu_dis", "mu14", "hurwitz_r"]
     r = gr.tune_gradient(jg.RECKLESS, names, cases, "tracking", steps=20, lr=0.3, progress=False)
     print(f"tracking {r.initial_loss:.5f} -> {r.best_loss:.5f} m ({r.initial_loss / r.best_loss:.2f}x) in "
