@@ -38,7 +38,8 @@ Output: one JSON line per finished (method, seed) cell in ``--out`` (default
 benchmarks/results/tuning.jsonl; resumable: cells already there with the same configuration are skipped),
 a calibration line, and a summary line per budget and method (median, quartiles, mean and std of the
 regret over seeds) after each run, with the machine, load average, CPU and wall time.  ``--quick``: one
-seed, budget 54, 10 MPC steps, written to stdout only (a few minutes on a 2-core CPU, mostly compiling).
+seed, budget 54, 10 MPC steps, no ``calibration_b1``, written to stdout only (mostly compiling: the sweep's
+chunk and the value_and_grad).
 
 Usage: python benchmarks/tuning.py [--quick] [--seeds 0 1 ...] [--budgets 54 108 500] [--steps 20]
        [--methods gradient taguchi ...] [--out FILE]
@@ -421,7 +422,7 @@ def main(argv=None):
                "cpu_s": time.process_time() - c0}  # fmt: skip
         emit(cal)
     cal1 = next((d for d in lines if d.get("type") == "calibration_b1" and d.get("config") == digest), None)
-    if "gradient" in args.methods and cal1 is None:
+    if "gradient" in args.methods and cal1 is None and not args.quick:  # --quick: one compile less
         c0, t0 = time.process_time(), time.perf_counter()
         cal1 = {"type": "calibration_b1", "config": digest, **calibrate_b1(pb), "wall_s": time.perf_counter() - t0,
                 "cpu_s": time.process_time() - c0}  # fmt: skip
@@ -434,7 +435,7 @@ def main(argv=None):
                 continue
             c0, t0, r0 = time.process_time(), time.perf_counter(), pb.rollouts
             if m == "gradient":
-                r = run_gradient(pb, seed, args.budgets, cal["rho"], rho_b1=cal1["rho_b1"])
+                r = run_gradient(pb, seed, args.budgets, cal["rho"], rho_b1=cal1["rho_b1"] if cal1 else None)
             elif m == "taguchi":
                 r = run_taguchi(pb, seed, args.budgets)
             elif m == "two_stage":
