@@ -31,6 +31,8 @@ import time
 from pathlib import Path
 
 RESULTS = Path(__file__).parent / "results" / "sweep_scaling.jsonl"
+# run as a script, this folder is sys.path[0], and benchmarks/tuning.py would shadow the package ``tuning``
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
 
 
 def _args(argv):
