@@ -255,7 +255,8 @@ def _vertex_walk(c, Wt, wmask, lo, hi, q, polished, act, vertex=None, pivots: in
 def _smallest3(x):
     """Indices int32[3] of the 3 smallest entries of x f[M] (M >= 3), ties to the lower index.
 
-    The order and tie rule of ``lax.top_k(-x, 3)`` (equal on every input without NaN), as three
+    The order and tie rule of a stable ``argsort(x)[:3]``, which is ``lax.top_k(-x, 3)``'s on every input
+    without NaN once -0.0 and +0.0 are merged (top_k ranks by total order, -0.0 above +0.0), as three
     masked min passes: XLA's CPU TopK costs ~30x more at M ~ 500 (it dominated Bubble Bath).
     """
     ar = jnp.arange(x.shape[0], dtype=jnp.int32)

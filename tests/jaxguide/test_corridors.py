@@ -7,7 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 from scipy.optimize import linprog
 
@@ -392,14 +392,23 @@ _smallest3_jit = jax.jit(_smallest3)
 
 
 @settings(max_examples=60, deadline=None)
-@given(st.lists(st.sampled_from([0.0, -1.5, 2.0, 1e-300, np.inf, 3.0]) | st.floats(-5, 5), min_size=3, max_size=40))
+# subnormals excluded: XLA's CPU kernels flush them to zero (a tie), NumPy's argsort does not
+@given(
+    st.lists(
+        st.sampled_from([0.0, -0.0, -1.5, 2.0, 1e-300, np.inf, 3.0]) | st.floats(-5, 5, allow_subnormal=False),
+        min_size=3,
+        max_size=40,
+    )
+)
+@example([0.0, 0.0, -0.0])  # CI found it: top_k orders -0.0 below +0.0, the polish (by value) ties them
 def test_smallest3_is_top_k_of_the_negation(x):
-    """The polish's replacement for lax.top_k(-x, 3): same indices and order, ties (and infs) included."""
+    """The polish's replacement for lax.top_k(-x, 3): the first 3 of a stable argsort (ties to the lower
+    index, infs included), which is top_k's order once signed zeros are merged (top_k ranks by total order)."""
     x = np.asarray(x, float)
-    want = np.asarray(jax.lax.top_k(-jnp.asarray(x), 3)[1])
-    np.testing.assert_array_equal(np.asarray(_smallest3_jit(jnp.asarray(x))), want)
-    # and the stable-sort definition: the first 3 of argsort(x, stable)
-    np.testing.assert_array_equal(want, np.argsort(x, kind="stable")[:3])
+    got = np.asarray(_smallest3_jit(jnp.asarray(x)))
+    np.testing.assert_array_equal(got, np.argsort(x, kind="stable")[:3])
+    want = np.asarray(jax.lax.top_k(-jnp.asarray(x + 0.0), 3)[1])  # x + 0.0 turns -0.0 into +0.0
+    np.testing.assert_array_equal(got, want)
 
 
 # ----------------------------------------------------------------------------------------------
