@@ -131,3 +131,42 @@ class Metrics:
 
 
 __all__ = ["Metrics", "mpc_health"]
+
+
+def distance_to_known_obstacles(points, t, occupied, explored_at, origin, voxel) -> np.ndarray:
+    """float64[T]: distance (m) from each position to O as it was known at its time (Remark 3.1).
+
+    O(t) = occupied AND explored by time t: the obstacle set the guidance system itself sees, which grows
+    over a mission, unlike the true occupied set of :meth:`jaxguide.World.distance_metrics`.  This is
+    the chapter's "distance from the obstacles' set O" (Sect. 3.5) read with O's own definition.
+
+    points f[T, 3] (m) at times t f[T] (s, non-decreasing); occupied bool[X, Y, Z] (the true map);
+    explored_at f[X, Y, Z]: the time (s) each voxel was first explored, inf if never; origin, voxel (m;
+    voxel a scalar or [3]).  Distances are to voxel centres, exact (a KD-tree of O(t) per distinct
+    known-set, rebuilt only when O grew); inf while O(t) is empty.
+    """
+    p = np.asarray(points, float).reshape(-1, 3)
+    t = np.asarray(t, float).ravel()
+    occ = np.asarray(occupied, bool)
+    te = np.asarray(explored_at, float)
+    if len(t) != len(p) or te.shape != occ.shape:
+        raise ValueError(f"points [{len(p)}, 3] need t [{len(p)}] (got {len(t)}); explored_at must have the "
+                         f"map's shape {occ.shape} (got {te.shape})")
+    if len(t) > 1 and np.any(np.diff(t) < 0):
+        raise ValueError("t must be non-decreasing")
+    from scipy.spatial import cKDTree
+
+    idx = np.argwhere(occ & np.isfinite(te))
+    when = te[tuple(idx.T)]
+    order = np.argsort(when, kind="stable")
+    idx, when = idx[order], when[order]
+    centres = np.asarray(origin, float) + (idx + 0.5) * np.broadcast_to(np.asarray(voxel, float), (3,))
+    # n_known[i]: how many O voxels were known at t[i]; samples with the same count share one tree
+    n_known = np.searchsorted(when, t, side="right")
+    out = np.full(len(p), np.inf)
+    bounds = np.flatnonzero(np.diff(n_known)) + 1
+    for lo, hi in zip(np.r_[0, bounds], np.r_[bounds, len(p)], strict=True):
+        k = n_known[lo]
+        if k:
+            out[lo:hi] = cKDTree(centres[:k]).query(p[lo:hi])[0]
+    return out
