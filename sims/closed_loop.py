@@ -55,7 +55,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxguide import dynamics, linearization
-from jaxguide.params import ParameterError, Params, check
+from jaxguide.params import ParameterError, Params, check, check_batch
 from jaxguide.status import Status, ok
 from sims import quadcopter as quad
 from sims.references import reference_at
@@ -345,8 +345,7 @@ class ClosedLoop:
                     raise ParameterError(f"params_axis=0: every parameter needs a leading batch axis of x0's B = {B}; "
                                          f"params{jax.tree_util.keystr(path)} has shape {np.shape(leaf)} (stack "
                                          "presets with jax.tree_util.tree_map, or pass params_axis=None)")
-            for b in range(B):
-                check(jax.tree_util.tree_map(lambda a, b=b: a[b], params), None, f"ClosedLoop.reset (member {b})")
+            check_batch(params, B, "ClosedLoop.reset")  # member 0 in full, then the varying fields
         else:
             check(params, None, "ClosedLoop.reset")
         if self.corridors == "bubble_bath" and world is None:

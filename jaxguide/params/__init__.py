@@ -32,7 +32,19 @@ from jaxguide.params.model import (
     preset,
     tilt_angle,
 )
-from jaxguide.params.specs import CROSS, SPEC_BY_NAME, SPECS, Cross, Spec, check, check_value, max_mu17, table, validate
+from jaxguide.params.specs import (
+    CROSS,
+    SPEC_BY_NAME,
+    SPECS,
+    Cross,
+    Spec,
+    check,
+    check_batch,
+    check_value,
+    max_mu17,
+    table,
+    validate,
+)
 
 __all__ = [
     "CROSS",
@@ -49,6 +61,7 @@ __all__ = [
     "TACTICAL",
     "Vehicle",
     "check",
+    "check_batch",
     "check_value",
     "clearance",
     "in_tilt_polygon_margin",

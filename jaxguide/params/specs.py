@@ -414,6 +414,47 @@ def check(p: Params, fields=None, where: str = "validate") -> Params:
     return p
 
 
+def check_batch(p: Params, batch: int, where: str = "validate") -> Params:
+    """:func:`check` on every member of a parameter batch (every leaf with a leading axis ``batch``).
+
+    Member 0 is checked in full; the other members only on the fields that vary across the batch
+    and the cross conditions that involve them (the rest equal member 0's, already checked), so a
+    sweep over a few parameters pays for those few.  A field varies when any member differs from
+    member 0 (NaN counts as differing, so it is checked and named).  The error names the member.
+
+    Raises:
+        ParameterError: ``"{where} (member b): ..."`` for the first offending member b.
+    """
+    if not isinstance(p, Params):
+        raise ParameterError(f"{where}: params must be jaxguide.Params, got {type(p).__name__}", name="params",
+                             value=p, where=where)
+    for path, leaf in jax.tree_util.tree_leaves_with_path(p):
+        if np.shape(leaf)[:1] != (batch,):
+            raise ParameterError(f"{where}: every parameter of a batch needs a leading axis of {batch}; "
+                                 f"params{jax.tree_util.keystr(path)} has shape {np.shape(leaf)}", name="params",
+                                 value=np.shape(leaf), where=where)
+    member = lambda b: jax.tree_util.tree_map(lambda a: a[b], p)  # noqa: E731
+    check(member(0), None, f"{where} (member 0)")
+    varying = set()
+    for s in SPECS:
+        leaves = jax.tree_util.tree_leaves(_get(p, s.name))
+        if not all(_is_concrete(a) for a in leaves):
+            continue  # traced: nothing to check here (as in check)
+        # a field without the batch axis is static (pytree metadata), shared by every member
+        if any(np.ndim(a) and not np.all(np.asarray(a) == np.asarray(a)[:1]) for a in leaves):
+            varying.add(s.name)
+    if not varying:
+        return p
+    fields = set(varying)
+    for c in CROSS:
+        if varying.intersection(c.names):
+            fields.update(c.names)
+    names = [s.name for s in SPECS if s.name in fields]  # table order: the first offending field is named
+    for b in range(1, batch):
+        check(member(b), names, f"{where} (member {b})")
+    return p
+
+
 def validate(p: Params) -> Params:
     """Check every concrete parameter against :data:`SPECS` and the cross conditions :data:`CROSS`.
 

@@ -377,3 +377,69 @@ def test_cli_fly_params_file_reaches_fly_and_bad_file_exits_2(tmp_path, monkeypa
         err = capsys.readouterr().err.strip().splitlines()
         assert rc == 2 and len(err) == 1 and fragment in err[0], err
     assert len(calls) == 1
+
+
+def _stack(members):
+    return jax.tree_util.tree_map(lambda *a: np.stack([np.asarray(x) for x in a]), *members)
+
+
+def _loop_verdict(members):
+    """The reference: check() on each member in turn; (member, parameter) of the first failure or None."""
+    from jaxguide.params import check
+
+    for b, m in enumerate(members):
+        try:
+            check(m, None, "x")
+        except ParameterError as e:
+            return b, e.name
+    return None
+
+
+@pytest.mark.parametrize(
+    "case",
+    [
+        "valid",  # several fields vary, all valid
+        "nan_late",  # NaN in the last member only
+        "range_late",  # mu13 out of range in member 3
+        "cross_late",  # mu6 raised above mu7 in member 2 only: a cross condition on one varying field
+        "cross_partner",  # mu7 varies; the cross mu7 > mu6 fails although mu6 is constant
+        "vehicle",  # a vehicle field (T_max) below T_min in one member
+        "first",  # member 0 itself is bad
+    ],
+)
+def test_check_batch_matches_a_loop_over_members(case):
+    from jaxguide.params import check_batch
+
+    base = jg.TACTICAL
+    g = base.guidance
+    members = [base.replace(mu13=0.3 + 0.1 * b, q_psi=float(g.q_psi) * (1 + 0.1 * b)) for b in range(5)]
+    if case == "nan_late":
+        members[4] = members[4].replace(mu14=float("nan"))
+    elif case == "range_late":
+        members[3] = members[3].replace(mu13=1.5)
+    elif case == "cross_late":
+        members[2] = members[2].replace(mu6=float(g.mu7) + 0.1)
+    elif case == "cross_partner":
+        members = [m.replace(mu7=float(g.mu7) + 0.05 * b) for b, m in enumerate(members)]
+        members[3] = members[3].replace(mu7=float(g.mu6) - 0.01)
+    elif case == "vehicle":
+        members[1] = members[1].replace(T_max=float(base.vehicle.T_min) * 0.5)
+    elif case == "first":
+        members[0] = members[0].replace(mu13=-1.0)
+    want = _loop_verdict(members)
+    assert (want is None) == (case == "valid")
+    pb = _stack(members)
+    if want is None:
+        assert check_batch(pb, 5, "x") is pb
+    else:
+        with pytest.raises(ParameterError, match=rf"\(member {want[0]}\)") as e:
+            check_batch(pb, 5, "x")
+        assert e.value.name == want[1]
+
+
+def test_check_batch_needs_the_batch_axis_on_every_leaf():
+    from jaxguide.params import check_batch
+
+    pb = _stack([jg.TACTICAL] * 3)
+    with pytest.raises(ParameterError, match="leading axis of 4"):
+        check_batch(pb, 4, "x")
