@@ -6,10 +6,10 @@ map change (:meth:`Replanner.update`, :meth:`Replanner.add_obstacles`) or move
 path and takes the cheaper:
 
 * repair: absorb the change into the D* Lite state and finish its ComputeShortestPath (predicted
-  time: a running mean of the measured repairs for changes that met the current path at the same
+  time: the median of the latest measured repairs for changes that met the current path at the same
   place, :func:`bucket_of`: off the path, or the quarter of it, from the start, of its changed node
   nearest the goal; D* Lite's work depends on it);
-* fresh: :func:`~jaxguide.planning.astar` on the new World (predicted time: a running mean of the
+* fresh: :func:`~jaxguide.planning.astar` on the new World (predicted time: the median of the latest
   measured fresh searches).
 
 A fresh A* costs a fresh A* and nothing else: the D* Lite state absorbs the new World (new weights
@@ -19,9 +19,11 @@ return the optimal cost (the repair equals a fresh search to 1e-12 relative), so
 changes only the time.  :meth:`Replanner.plan` times one A* beside the initial search (the fresh
 searches' first measurement); the first change of each bucket is
 repaired (a probe: nothing is known yet about such repairs on this map), and so is the change after
-``probe_every`` fresh searches in a row; the other choices follow the measurements.  Each choice
+``probe_every`` fresh searches in a row (and, symmetrically, a fresh search after ``probe_every``
+repairs in a row unless repairs are predicted at most half as costly); the other choices follow the
+measurements.  Each choice
 is appended to :attr:`Replanner.log` (``choice``, ``probe``, the two predictions, the measured
-CPU ms, expanded nodes).  The running means live in a :class:`CostModel`, which copies of the
+CPU ms, expanded nodes).  The measurements live in a :class:`CostModel`, which copies of the
 Replanner share.
 """
 
@@ -64,44 +66,89 @@ def bucket_of(hit) -> str:
 
 @dataclass
 class CostModel:
-    """Running means (exponential, weight ``alpha`` on the newest) the front door predicts from.
+    """What the front door predicts from: the median of the latest ``window`` measurements of each way.
+
+    A median, not a running mean: on a shared machine one search that lost the core for a while
+    (2-3x its usual time) must not flip the choice, and a mean of the fresh searches is only
+    re-measured when a fresh search is chosen, so one slow outlier could make every later change a
+    (slower) repair.  For the same reason both ways are probed: a repair after ``probe_every`` fresh
+    searches in a row, and a fresh search after ``probe_every`` repairs in a row unless the repairs are
+    predicted at most half a fresh search (then a stale fresh figure cannot change the choice).
 
     Attributes:
-        repair_ms: {bucket: measured ms of a repair} per :data:`BUCKETS` entry of the change (the
+        window: measurements kept per way (and per bucket for repairs).
+        repair_hist: {bucket: [ms, ...]} measured repairs per :data:`BUCKETS` entry of the change (the
             whole repair: installing the World, re-keying, the search, the path extraction).
-        fresh_ms: measured ms of a fresh A* call (None until measured).
-        repair_expanded, fresh_expanded: the same for the expansions (the log; not used to choose).
-        probe_every, fresh_streak: the probe period and the current run of fresh searches.
+        fresh_hist: [ms, ...] measured fresh A* calls.
+        repair_ms, fresh_ms, repair_expanded, fresh_expanded: the medians (properties; None until
+            measured); the expansions are logged, not used to choose.
+        probe_every, fresh_streak, repair_streak: the probe period and the current runs of each way.
         force: "repair" or "fresh" to override the prediction (tests), None to predict.
     """
 
-    alpha: float = 0.5
-    #: after this many fresh searches in a row the next change is repaired anyway (a probe: repairs may
-    #: have become cheap, e.g. once the D* Lite search has spread over the map)
+    window: int = 8
     probe_every: int = 16
     fresh_streak: int = 0
-    repair_ms: dict = field(default_factory=dict)
-    fresh_ms: float | None = None
-    repair_expanded: dict = field(default_factory=dict)
-    fresh_expanded: float | None = None
+    repair_streak: int = 0
+    repair_hist: dict = field(default_factory=dict)
+    fresh_hist: list = field(default_factory=list)
+    repair_exp_hist: dict = field(default_factory=dict)
+    fresh_exp_hist: list = field(default_factory=list)
     force: str | None = None
 
-    def _mix(self, old, new):
-        return new if old is None else (1.0 - self.alpha) * old + self.alpha * new
+    def _push(self, hist: list, x: float):
+        hist.append(float(x))
+        del hist[: max(len(hist) - self.window, 0)]
 
     def observe(self, choice: str, expanded: int, ms: float, bucket: str = "unknown"):
         if choice == "repair":
-            self.repair_ms[bucket] = self._mix(self.repair_ms.get(bucket), ms)
-            self.repair_expanded[bucket] = self._mix(self.repair_expanded.get(bucket), expanded)
+            self._push(self.repair_hist.setdefault(bucket, []), ms)
+            self._push(self.repair_exp_hist.setdefault(bucket, []), expanded)
         else:
-            self.fresh_ms = self._mix(self.fresh_ms, ms)
-            self.fresh_expanded = self._mix(self.fresh_expanded, expanded)
+            self._push(self.fresh_hist, ms)
+            self._push(self.fresh_exp_hist, expanded)
+
+    @staticmethod
+    def _median(h):
+        return float(np.median(h)) if h else None
+
+    @property
+    def repair_ms(self) -> dict:
+        return {b: self._median(h) for b, h in self.repair_hist.items()}
+
+    @property
+    def fresh_ms(self):
+        return self._median(self.fresh_hist)
+
+    @property
+    def repair_expanded(self) -> dict:
+        return {b: self._median(h) for b, h in self.repair_exp_hist.items()}
+
+    @property
+    def fresh_expanded(self):
+        return self._median(self.fresh_exp_hist)
 
     def predict(self, bucket: str = "unknown"):
         """(predicted repair ms, predicted fresh ms) for a change in ``bucket``; None where nothing is known."""
         if self.force is not None:
             return (0.0, 1.0) if self.force == "repair" else (1.0, 0.0)
-        return self.repair_ms.get(bucket), self.fresh_ms
+        return self._median(self.repair_hist.get(bucket)), self.fresh_ms
+
+    def choose(self, bucket: str = "unknown") -> tuple[str, bool, float | None, float | None]:
+        """(choice, probe, predicted repair ms, predicted fresh ms) for a change in ``bucket``."""
+        rep, fre = self.predict(bucket)
+        if self.force is not None:
+            return self.force, False, rep, fre
+        if rep is None or fre is None or self.fresh_streak >= self.probe_every:
+            return "repair", True, rep, fre  # nothing known of such repairs (or fresh), or a repair probe
+        if self.repair_streak >= self.probe_every and rep > 0.5 * fre:
+            return "fresh", True, rep, fre  # re-measure the fresh searches
+        return ("repair" if rep <= fre else "fresh"), False, rep, fre
+
+    def count(self, choice: str):
+        """Advance the streaks after a replan by ``choice``."""
+        self.fresh_streak = self.fresh_streak + 1 if choice == "fresh" else 0
+        self.repair_streak = self.repair_streak + 1 if choice == "repair" else 0
 
 
 class Replanner:
@@ -232,16 +279,14 @@ class Replanner:
     def _replan(self) -> Path:
         m = self.model
         b = self._bucket
-        rep, fre = m.predict(b)
-        probe = m.force is None and (rep is None or m.fresh_streak >= m.probe_every)
-        choice = "repair" if (probe or fre is None or rep <= fre) else "fresh"
+        choice, probe, rep, fre = m.choose(b)
         t0 = _clock()
         p = guarded(self.throw, self._repair) if choice == "repair" else self._fresh()
         ms = (_clock() - t0) * 1e3
         if np.isfinite(p.cost):
             m.observe(choice, int(p.expanded), ms, b)
             self._path_flat = np.ravel_multi_index(tuple(np.asarray(p.indices).T), self.ds.grid.shape)
-        m.fresh_streak = m.fresh_streak + 1 if choice == "fresh" else 0
+        m.count(choice)
         self.log.append({"choice": choice, "probe": bool(probe), "bucket": b, "predicted_repair_ms": rep,
                          "predicted_fresh_ms": fre, "ms": ms, "expanded": int(p.expanded)})
         return p

@@ -777,7 +777,31 @@ def test_replanner_chooses_by_predicted_work():
     m.observe("repair", 10, 4.0, "0-25%")
     assert m.predict("0-25%")[0] == pytest.approx(7.0) and m.repair_expanded["0-25%"] == pytest.approx(55.0)
     m.force = "fresh"
-    assert m.predict("0-25%") == (1.0, 0.0)
+    assert m.predict("0-25%") == (1.0, 0.0) and m.choose("0-25%")[:2] == ("fresh", False)
+    m.force = None
+    # one outlier (a search that lost the core) does not flip the choice: medians of the latest window
+    for ms in (2.1, 1.9, 30.0):
+        m.observe("fresh", 50, ms)
+    assert m.fresh_ms == pytest.approx(2.05) and m.choose("0-25%")[0] == "fresh"
+    for _ in range(20):
+        m.observe("fresh", 50, 2.0)
+    assert len(m.fresh_hist) == m.window and m.fresh_ms == 2.0
+    # probes: a new bucket is repaired; after probe_every fresh in a row a repair, after probe_every repairs
+    # in a row a fresh search unless repairs are predicted at most half as costly
+    assert m.choose("50-75%")[:2] == ("repair", True)
+    for _ in range(m.probe_every):
+        m.count("fresh")
+    assert m.choose("0-25%")[:2] == ("repair", True)
+    m.count("repair")
+    assert m.fresh_streak == 0 and m.choose("0-25%")[:2] == ("fresh", False)
+    m.observe("repair", 10, 1.5, "25-50%")  # repairs here cost 0.75 fresh: chosen, re-checked every 16
+    m.count("fresh")
+    for _ in range(m.probe_every):
+        assert m.choose("25-50%")[:2] == ("repair", False)
+        m.count("repair")
+    assert m.choose("25-50%")[:2] == ("fresh", True)
+    m.observe("repair", 10, 0.5, "75-100%")  # at most half a fresh search: no fresh probe
+    assert m.choose("75-100%")[:2] == ("repair", False)
     hit = np.zeros(10, bool)
     assert bucket_of(hit) == "off_path" and bucket_of(None) == "unknown"
     hit[0] = True
