@@ -346,16 +346,24 @@ def run_front_door(name, m, start, goal, ns, ahead_ns, runs, seed, sink=None):
                     O[tuple(cubes.T)] = True
                 wn = world0.update(occupied_new=O)
                 wn.host_field()
+                # the copy first (a deep copy of the D* Lite state evicts the caches), then both calls in
+                # alternating order, so neither is the one that runs on cold caches
+                fd = fd0.copy()
+                order = ("astar", "fd") if len(choices) % 2 == 0 else ("fd", "astar")
                 try:
-                    pa, t = timed(astar, wn, start, goal, p)
+                    for who in order:
+                        if who == "astar":
+                            pa, ta = timed(astar, wn, start, goal, p)
+                            ca = _CPU["last"]
+                        else:
+                            pf, tf = timed(fd.update, wn)
+                            cf = _CPU["last"]
                 except PlanningError:
                     continue
-                T["astar_given_world"].append(t)
-                C["astar_given_world"].append(_CPU["last"])
-                fd = fd0.copy()
-                pf, t = timed(fd.update, wn)
-                T["front_door_given_world"].append(t)
-                C["front_door_given_world"].append(_CPU["last"])
+                T["astar_given_world"].append(ta)
+                C["astar_given_world"].append(ca)
+                T["front_door_given_world"].append(tf)
+                C["front_door_given_world"].append(cf)
                 choices.append(fd.log[-1]["choice"])
                 diff.append(abs(pf.cost - pa.cost) / pa.cost)
             med = {k: stats(v)["median"] for k, v in T.items()}
