@@ -157,6 +157,7 @@ def main(argv=None):
 
     def emit(d):
         d["machine"] = machine()
+        d["loadavg"] = list(os.getloadavg())
         s = json.dumps(d)
         print(s, flush=True)
         lines.append(s)

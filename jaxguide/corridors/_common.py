@@ -291,28 +291,61 @@ def _window_tables(W: tuple[int, int, int], pshape: tuple[int, int, int]):
     return lin.astype(np.int32), o, valid, int(base_pad), strides.astype(np.int32)
 
 
-def gather_window(m, Oflat, pshape, W, r):
+def window_prefix(W: tuple[int, int, int], radius: float) -> int:
+    """Static length (a multiple of 32, at most the padded window) of the prefix of the sorted window
+    offsets holding every offset o whose voxel centre can lie within ``radius`` voxels of a pose in
+    the centre voxel: per axis the centre is at least (|o_a| - 1/2)_+ away, and
+    |o| <= |(|o_a| - 1/2)_+| + sqrt(3) / 2, so the prefix |o|^2 <= (radius + sqrt(3) / 2)^2 suffices.
+    """
+    offs = window_offsets(tuple(W))
+    Np = -(-offs.shape[0] // 32) * 32
+    sq = np.sum(offs.astype(np.int64) ** 2, axis=1)
+    n = int(np.searchsorted(sq, (radius + math.sqrt(3) / 2) ** 2 + 1e-9, side="right"))
+    return min(-(-n // 32) * 32, Np)
+
+
+def gather_window(m, Oflat, pshape, W, r, n: int | None = None):
     """Window voxels around pose r, structure of arrays over the window's N (padded) offsets.
 
     Returns (occ bool[N], dp f[3, N] offset from r (m), o f[3, N] integer offsets, idx int32[3]).
     The voxel of r is floor((r - origin) / voxel + 1/2) (jaxguide.voxels' convention).  The offset
     is o * voxel + (centre(idx_r) - r), with a residual below 1e-9 voxel set to zero, so
     voxel-centred poses give exact multiples of the edges.  A pose far outside the grid sees only
-    padding (no obstacles).
+    padding (no obstacles).  ``n``: only the first n (static, a multiple of 32) sorted offsets.
     """
-    lin, o, valid, base_pad, strides = _window_tables(tuple(W), tuple(pshape))
-    vox = jnp.asarray(m.voxel)
+    return gather(Oflat, m.origin, m.voxel, _map_shape(m), pshape, W, r, n)
+
+
+def window_pose(origin, voxel, r):
+    """(idx int32[3] the voxel of r, resid f[3] = centre(idx) - r (zeroed below 1e-9 voxel), voxel, dtype)."""
+    vox = jnp.asarray(voxel)
     dtype = jnp.result_type(vox.dtype, jnp.asarray(r).dtype, jnp.float32)
     vox = vox.astype(dtype)
-    org = jnp.asarray(m.origin, dtype)
-    shape = jnp.asarray(_map_shape(m))
-    Wa = jnp.asarray(W)
-    u = (r - org) / vox
+    u = (r - jnp.asarray(origin, dtype)) / vox
     idx = jnp.floor(u + 0.5).astype(jnp.int32)
-    idx_c = jnp.clip(idx, -(Wa + 1), shape + Wa)
     resid = (idx - u) * vox
     resid = jnp.where(jnp.abs(resid) < 1e-9 * vox, 0.0, resid)
+    return idx, resid, vox, dtype
+
+
+def window_table(W: tuple[int, int, int]) -> np.ndarray:
+    """The sorted window offsets as f64[3, N] padded with zeros to a multiple of 32 (gather's o)."""
+    offs = window_offsets(tuple(W))
+    o = np.zeros((3, -(-offs.shape[0] // 32) * 32), np.float64)
+    o[:, :offs.shape[0]] = offs.T
+    return o
+
+
+def gather(Oflat, origin, voxel, shape, pshape, W, r, n: int | None = None):
+    """:func:`gather_window` on the map's arrays (``shape``, ``pshape``, ``W``, ``n`` static)."""
+    lin, o, valid, base_pad, strides = _window_tables(tuple(W), tuple(pshape))
+    idx, resid, vox, dtype = window_pose(origin, voxel, r)
+    shape = jnp.asarray(shape)
+    Wa = jnp.asarray(W)
+    idx_c = jnp.clip(idx, -(Wa + 1), shape + Wa)
     base = jnp.sum(idx_c * jnp.asarray(strides)) + base_pad
+    if n is not None:  # a static prefix of the sorted offsets (see window_prefix)
+        lin, o, valid = lin[:n], o[:, :n], valid[:n]
     occ = Oflat[base + jnp.asarray(lin)] & jnp.asarray(valid)
     oj = jnp.asarray(o, dtype)
     dp = oj * vox[:, None] + resid[:, None]

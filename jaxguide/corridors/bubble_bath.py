@@ -8,6 +8,12 @@ At the UAV position r with velocity v (world frame):
    ranked by (integer squared offset from r's voxel, linear voxel index), with
    ``Status.H_TRUNCATED`` when truncated.  Points are read from a static window of voxels around
    r (sorted once, at trace time, in that rank order, so truncation is a prefix: no sort per pose).
+   *Static buckets:* the gather reads the smallest prefix of the sorted window that holds every
+   voxel within max(rho, safety radius) (:data:`WINDOW_RADII`), and the LPs and pyramids run on the
+   smallest bucket of :data:`ROW_BUCKETS` holding all of H's valid rows (K_H otherwise), so the
+   work follows |H| and rho, not K_H and v_cap; nothing is truncated by a bucket and the answer is
+   the full computation's (the 2,306 house-path poses bit-identical).  A ``vmap`` batch shares the
+   branch of its largest member (``custom_vmap``), so a batch runs one branch, not all.
 2. **Parent ellipsoid** (erratum 7): with Q = -P / (-c), minimize trace(Q) subject to
    h^T Q h >= 1 (h in H, relative to r), lambda_max(Q) <= 1 / R_uav^2 and Q >= I / rho_s^2.
    *Decision:* Q is kept diagonal in the velocity frame U (e1 along v, e2 horizontal), Q = U
@@ -39,11 +45,13 @@ tol; NONFINITE_INPUT for a non-finite r or v (then computed at 0).
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import Any
 
 import jax
+import jax.custom_batching
 import jax.numpy as jnp
 import numpy as np
 
@@ -53,16 +61,20 @@ from jaxguide.corridors._common import (
     ObstaclePoints,
     PaddedObstacles,
     Polytope,
+    _map_shape,
     _register,
     axes,
     first_k,
-    gather_window,
+    gather,
     map_clearance,
     map_margin,
     pad_obstacles,
     pyramid_cell_soa,
     velocity_frame,
     window_halfwidth,
+    window_pose,
+    window_prefix,
+    window_table,
 )
 from jaxguide.corridors.lp import lp_active
 from jaxguide.params import check
@@ -164,22 +176,87 @@ def _in_H(dp, v, rho, srad, occ):
     return occ & (((d2 <= rho * rho * (1 + CELL_TOL)) & ahead) | (d2 <= srad * srad * (1 + CELL_TOL)))
 
 
+#: static radii (voxels) of the window prefixes H may be read from, the full window past the last:
+#: a pose reads the smallest prefix that holds every voxel within max(rho, safety radius) of it
+WINDOW_RADII = (6.0, 10.0, 15.0)
+
+
 def _select_map(src, Oflat, pshape, W, r, v, rho, srad, K):
-    """H from the voxel window: (dp f[3, K], world f[3, K], valid bool[K], n_H)."""
-    occ, dp, o, idx = gather_window(src, Oflat, pshape, W, r)
-    inH = _in_H(dp, v, rho, srad, occ)
-    N = occ.shape[0]
+    """H from the voxel window: (dp f[3, K], world f[3, K], valid bool[K], n_H).
+
+    The window's offsets are sorted by rank, so every voxel within R = max(rho, srad) of r lies
+    in a prefix of them (:func:`window_prefix`); the gather and the selection read the smallest
+    static prefix of :data:`WINDOW_RADII` that does (:func:`_switch`), with the same positions,
+    count and padding as the full window.
+    """
+    origin, voxel, shape = jnp.asarray(src.origin), jnp.asarray(src.voxel), _map_shape(src)
+    o_tab = window_table(W)
+    N = o_tab.shape[1]
     Kk = min(K, N)
-    pos, valid, n_H = first_k(inH, Kk)
-    dpk = dp[:, pos]
-    vox = jnp.asarray(src.voxel, dp.dtype)
-    wk = jnp.asarray(src.origin, dp.dtype)[:, None] + (idx[:, None] + o[:, pos]) * vox[:, None]
+    lens, radii = [], []
+    for R in WINDOW_RADII:
+        n = window_prefix(W, R)
+        if n < N and n not in lens:
+            lens.append(n)
+            radii.append(R)
+    lens.append(N)
+    idx, resid, vox, dtype = window_pose(origin, voxel, r)
+
+    def index(args):
+        _, _, vx, _, _, rho, srad = args
+        Rv = jnp.maximum(rho, srad) * math.sqrt(1 + CELL_TOL) / jnp.min(vx) * (1 + 1e-9)
+        return jnp.sum((Rv > jnp.asarray(radii, Rv.dtype)).astype(jnp.int32))
+
+    def branch(n, args):
+        Of, org, vx, r, v, rho, srad = args
+        occ, dp, _, _ = gather(Of, org, vx, shape, pshape, W, r, n)
+        kb = min(Kk, n)
+        pos, valid, n_H = first_k(_in_H(dp, v, rho, srad, occ), kb)
+        if kb < Kk:  # the full window's padding: position 0, invalid
+            pos = jnp.concatenate([pos, jnp.zeros(Kk - kb, pos.dtype)])
+            valid = jnp.concatenate([valid, jnp.zeros(Kk - kb, bool)])
+        return pos, valid, n_H, dp[:, pos]
+
+    sg = jax.lax.stop_gradient
+    args = (Oflat, origin, voxel, sg(r), sg(v), sg(jnp.asarray(rho, dtype)), sg(jnp.asarray(srad, dtype)))
+    pos, valid, n_H, dpk = _switch(index, [functools.partial(branch, n) for n in lens], args)
+    dpk = dpk + (resid - sg(resid))[:, None]  # + 0: the derivative of p - r in r (-1), as before
+    wk = jnp.asarray(origin, dtype)[:, None] + (idx[:, None] + jnp.asarray(o_tab, dtype)[:, pos]) * vox[:, None]
     if Kk < K:
         pad = K - Kk
         dpk = jnp.concatenate([dpk, jnp.zeros((3, pad), dpk.dtype)], 1)
         wk = jnp.concatenate([wk, jnp.zeros((3, pad), wk.dtype)], 1)
         valid = jnp.concatenate([valid, jnp.zeros(pad, bool)])
     return dpk, wk, valid, n_H
+
+
+def _switch(index, branches, args):
+    """``lax.switch(index(args), branches, args)`` that stays a branch under ``vmap``.
+
+    A plain switch on a batched index runs every branch (a select); here (``custom_vmap``) a batch
+    runs one branch, the largest member index, so the branches must be ordered: a larger index
+    gives the same answer wherever a smaller one applies.  ``args`` hold every traced input (none
+    closed over, so a batched map or parameter is an ordinary batched argument) and carry no
+    tangents (the callers stop their gradients).  ``index`` and ``branches`` may close over static
+    values and NumPy constants only.
+    """
+    if len(branches) == 1:
+        return branches[0](args)
+
+    @jax.custom_batching.custom_vmap
+    def call(args):
+        return jax.lax.switch(index(args), branches, args)
+
+    @call.def_vmap
+    def _rule(axis_size, in_batched, args):
+        (ax,) = in_batched
+        axes_ = jax.tree_util.tree_map(lambda b: 0 if b else None, ax)
+        i = jnp.max(jax.vmap(index, in_axes=(axes_,), axis_size=axis_size)(args))
+        vb = [lambda a, f=f: jax.vmap(f, in_axes=(axes_,), axis_size=axis_size)(a) for f in branches]
+        out = jax.lax.switch(i, vb, args)
+        return out, jax.tree_util.tree_map(lambda _: True, out)
+
+    return call(args)
 
 
 def _select_points(src, r, v, rho, srad, K):
@@ -210,6 +287,86 @@ def _quad(q, X):
     return q[0] * X[0] * X[0] + q[1] * X[1] * X[1] + q[2] * X[2] * X[2]
 
 
+def _child_dirs(ang):
+    """Directions d_l f[L, 3] of the children (3.32) from (gamma_l, eta_l) f[L, 2] (world frame)."""
+    return jnp.stack(
+        [jnp.cos(ang[:, 0]) * jnp.cos(ang[:, 1]), jnp.sin(ang[:, 0]) * jnp.cos(ang[:, 1]), jnp.sin(ang[:, 1])], -1
+    )
+
+
+def _rows(dp, hmask, U, R_uav, rs, mu11, thresh, *, n_az, n_el, children, full_set):
+    """Everything Bubble Bath computes over H's rows dp f[3, B], hmask bool[B] (3.28)-(3.33), (3.26).
+
+    Returns (q f[3] parent, qcs f[L, 3] children (frame diagonals), converged, oc bool[B],
+    arg int32[n_p] the row of each pyramid's smallest F_q . (p - r) over O_c (-1: empty),
+    min |h|^2 over H, min |h|^2 over O_c).  Only min / argmin / elementwise work runs along B,
+    so trailing masked rows change nothing: any B holding every valid row gives the same answer.
+    """
+    dtype = dp.dtype
+    hl = U.T @ dp  # [3, B] frame coordinates
+    Wp = hl * hl
+    d2h = Wp[0] + Wp[1] + Wp[2]
+    dmin2 = jnp.min(jnp.where(hmask, d2h, jnp.inf))
+    cvec = jnp.asarray(TRACE_WEIGHTS, dtype)
+    lo = jnp.full(3, 1.0 / (rs * rs), dtype)
+    hi_p = jnp.maximum(1.0 / (R_uav * R_uav), jnp.where(jnp.isfinite(dmin2), 1.0 / dmin2, 0.0))
+    q, conv_p = lp_active(cvec, Wp, hmask, lo, jnp.full(3, hi_p, dtype))
+    oc = hmask & (_quad(q, hl) <= thresh)
+
+    # children (3.32): centres on the boundary of the parent shrunk by mu11
+    if children:
+        cl = (_child_dirs(jnp.asarray(children, dtype)) @ U) / jnp.sqrt(q) / jnp.sqrt(mu11)
+
+        def child(c_l):
+            X = hl - c_l[:, None]
+            Wc = X * X
+            dm = jnp.min(jnp.where(hmask, Wc[0] + Wc[1] + Wc[2], jnp.inf))
+            hi = jnp.maximum(2.0 * lo[0], jnp.where(jnp.isfinite(dm), 4.0 / dm, 0.0))
+            qc, conv = lp_active(cvec, Wc, hmask, lo, jnp.full(3, hi, dtype))
+            return qc, conv, hmask & (_quad(qc, X) <= thresh)
+
+        qcs, conv_c, occ_c = jax.vmap(child)(cl)
+        oc = oc | jnp.any(occ_c, axis=0)
+        converged = conv_p & jnp.all(conv_c)
+    else:
+        qcs = jnp.zeros((0, 3), dtype)
+        converged = conv_p
+    if full_set:
+        oc = hmask
+
+    F = axes(n_az, n_el, dtype)
+    n_p = n_az * n_el
+    cell = pyramid_cell_soa(dp[0], dp[1], dp[2], n_az, n_el)
+    onehot = (jnp.arange(n_p)[:, None] == cell[None, :]) & oc[None, :]  # [n_p, B]
+    proj = jnp.sum(F.T[:, cell] * dp, axis=0)
+    pmat = jnp.where(onehot, proj[None, :], jnp.inf)
+    arg = jnp.where(jnp.any(onehot, axis=1), jnp.argmin(pmat, axis=1), -1).astype(jnp.int32)
+    doc2 = jnp.min(jnp.where(oc, d2h, jnp.inf))
+    return q, qcs, converged, oc, arg, dmin2, doc2
+
+
+#: static row buckets of H (each at most K_H): a pose's rows run in the smallest bucket holding all of
+#: its valid rows (a prefix of the K_H slots), so the LPs scale with |H|, not K_H; never truncates
+ROW_BUCKETS = (128,)
+
+
+def _bucketed(rows, K, dp, hmask, *rest):
+    """``rows`` on the smallest static bucket of :data:`ROW_BUCKETS` holding every valid row (a prefix
+    of H's K slots), O_c padded back to K (:func:`_switch`: one bucket for a vmapped batch)."""
+    buckets = tuple(sorted({b for b in ROW_BUCKETS if b < K})) + (K,)
+    small = np.asarray(buckets[:-1], np.int32)  # NumPy: a jnp array made here would be a closed-over tracer
+
+    def index(args):
+        return jnp.sum((jnp.sum(args[1].astype(jnp.int32)) > small).astype(jnp.int32))
+
+    def run(b, args):
+        dp, hm, *rest = args
+        q, qcs, conv, oc, arg, dmin2, doc2 = rows(dp[:, :b], hm[:b], *rest)
+        return q, qcs, conv, jnp.pad(oc, (0, K - b)), arg, dmin2, doc2
+
+    return _switch(index, [functools.partial(run, b) for b in buckets], (dp, hmask, *rest))
+
+
 def _core(src, Oflat, pshape, W, r, v, params, full_set, rule, children, tol, voxel):
     g, veh = params.guidance, params.vehicle
     n_az, n_el, K = g.n_az, g.n_el, g.K_H
@@ -235,66 +392,37 @@ def _core(src, Oflat, pshape, W, r, v, params, full_set, rule, children, tol, vo
         dp, world, hmask, n_H = _select_points(src, r, v, rho, srad, K)
     dp = dp.astype(dtype)  # [3, K]
 
-    # parent ellipsoid: an LP in the velocity frame
     U = velocity_frame(v).astype(dtype)
-    hl = U.T @ dp  # [3, K] frame coordinates
-    Wp = hl * hl
-    d2h = Wp[0] + Wp[1] + Wp[2]
-    dmin2 = jnp.min(jnp.where(hmask, d2h, jnp.inf))
-    cvec = jnp.asarray(TRACE_WEIGHTS, dtype)
-    lo = jnp.full(3, 1.0 / (rs * rs), dtype)
-    touching = dmin2 < R_uav * R_uav * (1 - CELL_TOL)
-    hi_p = jnp.maximum(1.0 / (R_uav * R_uav), jnp.where(jnp.isfinite(dmin2), 1.0 / dmin2, 0.0))
-    q, conv_p = lp_active(cvec, Wp, hmask, lo, jnp.full(3, hi_p, dtype))
-    parent = _ellipsoid(r, U, q)
     thresh = (1.0 + g.mu12) ** 2 * (1 + CELL_TOL)
-    oc = hmask & (_quad(q, hl) <= thresh)
-
-    # children (3.32): centres on the boundary of the parent shrunk by mu11
+    scal = tuple(jax.lax.stop_gradient(jnp.asarray(x, dtype)) for x in (R_uav, rs, g.mu11, thresh))
+    rows = functools.partial(_rows, n_az=n_az, n_el=n_el, children=children, full_set=full_set)
+    q, qcs, converged, oc, arg, dmin2, doc2 = _bucketed(rows, K, jax.lax.stop_gradient(dp), hmask,
+                                                        jax.lax.stop_gradient(U), *scal)
+    parent = _ellipsoid(r, U, q)
     if children:
         ang = jnp.asarray(children, dtype)
-        dirs = jnp.stack(
-            [jnp.cos(ang[:, 0]) * jnp.cos(ang[:, 1]), jnp.sin(ang[:, 0]) * jnp.cos(ang[:, 1]), jnp.sin(ang[:, 1])], -1
-        )
-        cl = (dirs @ U) / jnp.sqrt(q) / jnp.sqrt(g.mu11)  # [L, 3] frame coordinates
-
-        def child(c_l):
-            X = hl - c_l[:, None]
-            Wc = X * X
-            dm = jnp.min(jnp.where(hmask, Wc[0] + Wc[1] + Wc[2], jnp.inf))
-            hi = jnp.maximum(2.0 * lo[0], jnp.where(jnp.isfinite(dm), 4.0 / dm, 0.0))
-            qc, conv = lp_active(cvec, Wc, hmask, lo, jnp.full(3, hi, dtype))
-            return qc, conv, hmask & (_quad(qc, X) <= thresh)
-
-        qcs, conv_c, occ_c = jax.vmap(child)(cl)
-        oc = oc | jnp.any(occ_c, axis=0)
+        cl = (_child_dirs(ang) @ U) / jnp.sqrt(q) / jnp.sqrt(g.mu11)  # [L, 3] frame coordinates
         centres = r + cl @ U.T
         kids = jax.vmap(lambda c, qq: _ellipsoid(c, U, qq))(centres, qcs)
-        converged = conv_p & jnp.all(conv_c)
     else:
         kids = None
-        converged = conv_p
-    if full_set:
-        oc = hmask
+    touching = dmin2 < R_uav * R_uav * (1 - CELL_TOL)
 
-    # offsets per pyramid (3.26), erratum 6
+    # offsets per pyramid (3.26), erratum 6: the minimizing point of each pyramid (from the rows'
+    # bucket), its projection recomputed here so that f keeps its derivatives in r and the margin
     F = axes(n_az, n_el, dtype)
     n_p = n_az * n_el
-    cell = pyramid_cell_soa(dp[0], dp[1], dp[2], n_az, n_el)
-    onehot = (jnp.arange(n_p)[:, None] == cell[None, :]) & oc[None, :]  # [n_p, K]
-    proj = jnp.sum(F.T[:, cell] * dp, axis=0)
-    pmat = jnp.where(onehot, proj[None, :], jnp.inf)
-    mn = jnp.min(pmat, axis=1)
+    nonempty = arg >= 0
+    a = jnp.maximum(arg, 0)
+    mn = jnp.where(nonempty, jnp.sum(F.T * dp[:, a], axis=0), jnp.inf)
     if rule == "chapter":
-        arg = jnp.argmin(pmat, axis=1)  # p_s of (3.27)
-        nonempty = jnp.isfinite(mn)
-        cross = F @ dp[:, arg]  # [q, s] = F_q . (p_s - r)
+        cross = F @ dp[:, a]  # [q, s] = F_q . (p_s - r), p_s of (3.27)
         cross = jnp.where(nonempty[None, :] & ~jnp.eye(n_p, dtype=bool), cross, jnp.inf)
         mn = jnp.minimum(mn, jnp.min(cross, axis=1))
     Fr = F @ r
     f = Fr + jnp.where(jnp.isfinite(mn), mn - mg, rs)
 
-    dist_oc = jnp.sqrt(jnp.min(jnp.where(oc, d2h, jnp.inf)))
+    dist_oc = jnp.sqrt(doc2)
     status = jnp.int32(0)
     status |= jnp.where(n_H > K, jnp.int32(Status.H_TRUNCATED), 0)
     status |= jnp.where(dist_oc < clear, jnp.int32(Status.BELOW_CLEARANCE), 0)

@@ -330,6 +330,137 @@ def test_bad_inputs():
 
 
 # ----------------------------------------------------------------------------------------------
+# static buckets: H's rows (ROW_BUCKETS) and window prefixes (WINDOW_RADII)
+
+# K_H = 256 > the 128-row bucket and a window of radius v_cap n_t nu_s dT = 3 m = 15 voxels, so both
+# switches have several branches; dense worlds give poses with |H| above 128 and speeds span the prefixes
+P_BIG = TACTICAL.replace(v_cap=1.5, K_H=256)
+W_BIG = bubble_window(P_BIG, (VOX,) * 3)
+SPEEDS = (0.0, 0.4, 0.9, 1.4, 3.0)  # rho = 0.6 m (v_bar), 0.8, 1.8, 2.8, 3.0 (v_cap): every prefix
+
+
+SHAPE_BIG = (20, 20, 12)
+
+
+def _bucket_poses(seed, n):
+    """A 4 x 4 x 2.4 m world at 10% density and n poses >= 0.3 m from O (on and off voxel centres)."""
+    rng = np.random.default_rng(seed)
+    occ = rng.random(SHAPE_BIG) < 0.1
+    exp = rng.random(SHAPE_BIG) < 0.95
+    pts = np.argwhere(occ & exp) * VOX + ORIGIN
+    cand = np.argwhere(np.ones(SHAPE_BIG, bool)) * VOX + ORIGIN
+    rs, vs = [], []
+    while len(rs) < n:
+        r = cand[rng.integers(len(cand))] + (0.0 if len(rs) % 2 == 0 else rng.uniform(-0.1, 0.1, 3))
+        if np.min(np.linalg.norm(pts - r, axis=1)) > 0.3:
+            v = rng.normal(size=3)
+            rs.append(r)
+            vs.append(v / np.linalg.norm(v) * SPEEDS[len(vs) % len(SPEEDS)])
+    m = VoxelMap(jnp.asarray(occ), jnp.asarray(exp), jnp.asarray(ORIGIN), jnp.full(3, VOX))
+    return m, np.array(rs), np.array(vs)
+
+
+def _same(a, b, tol=0.0):
+    """Polytopes, status, H, O_c and ellipsoids equal: bit-identical (tol 0) or floats to rtol = atol = tol."""
+    eq = np.testing.assert_array_equal if tol == 0 else lambda x, y, **k: np.testing.assert_allclose(
+        x, y, rtol=tol, atol=tol, **k)
+    for name in ("F", "f"):
+        eq(np.asarray(getattr(a, name)), np.asarray(getattr(b, name)), err_msg=name)
+    np.testing.assert_array_equal(np.asarray(a.status), np.asarray(b.status))
+    for name in ("h_mask", "oc_mask", "n_H"):
+        np.testing.assert_array_equal(np.asarray(getattr(a.info, name)), np.asarray(getattr(b.info, name)),
+                                      err_msg=name)
+    for name in ("points", "offsets"):
+        eq(np.asarray(getattr(a.info, name)), np.asarray(getattr(b.info, name)), err_msg=name)
+    eq(np.asarray(a.info.parent.Q), np.asarray(b.info.parent.Q), err_msg="parent Q")
+    eq(np.asarray(a.info.children.Q), np.asarray(b.info.children.Q), err_msg="children Q")
+
+
+def test_buckets_match_reference_batched_and_single():
+    """A vmapped batch mixing small and large |H| and every window prefix (the batch runs the largest
+    member's branch) against the NumPy reference (tolerances of test_matches_reference), and each pose
+    alone (its own, smaller branch) equal to its batch row (masks and status exactly, floats to 1e-12
+    relative and absolute, as in test_path_vmap_equals_single_calls: XLA fuses a batch differently)."""
+    import importlib
+
+    bbm = importlib.import_module("jaxguide.corridors.bubble_bath")
+    m, rs, vs = _bucket_poses(7, 10)
+    pm = pad_map(m, W_BIG)
+    path = jax.jit(lambda pm, rs, vs: bubble_bath_path(pm, rs, vs, P_BIG))(pm, rs, vs)
+    one = jax.jit(lambda pm, r, v: bubble_bath(pm, r, v, P_BIG, throw=False))
+    n_H = np.asarray(path.info.n_H)
+    assert n_H.max() > max(bbm.ROW_BUCKETS) and n_H.min() <= max(bbm.ROW_BUCKETS), n_H  # both row buckets
+    for k in range(len(rs)):
+        ref = bubble_bath_np(m, rs[k], vs[k], P_BIG, window=W_BIG)
+        assert int(path.info.n_H[k]) == ref.n_H
+        n = min(ref.n_H, P_BIG.guidance.K_H)
+        np.testing.assert_allclose(np.asarray(path.info.points[k])[:n], ref.H, atol=1e-12)
+        np.testing.assert_allclose(_frame_diag(jax.tree_util.tree_map(lambda x, k=k: x[k], path.info.parent),
+                                               path.info.frame[k]), ref.q, rtol=1e-7)
+        np.testing.assert_array_equal(np.asarray(path.info.oc_mask[k])[:n], ref.oc)
+        np.testing.assert_allclose(np.asarray(path.f[k]), ref.f, atol=1e-9)
+        assert int(path.status[k]) == ref.status
+        _same(one(pm, rs[k], vs[k]), jax.tree_util.tree_map(lambda x, k=k: x[k], path), tol=1e-12)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", [7, 1234])
+def test_buckets_bit_identical_to_the_full_rows_and_window(seed):
+    """The bucketed Bubble Bath against itself with one bucket (all K_H rows, the full window), batched
+    (10 poses) and single (2 poses): status, H's masks and O_c exactly, floats (f, H, ellipsoids) to 1e-13
+    relative and absolute (seed 7: 3 of 320 f one ulp apart, XLA fuses the prefix gather differently;
+    the 2,306 house poses are bit-identical)."""
+    import importlib
+
+    bbm = importlib.import_module("jaxguide.corridors.bubble_bath")
+    m, rs, vs = _bucket_poses(seed, 10)
+    pm = pad_map(m, W_BIG)
+    run = lambda: jax.jit(lambda pm, rs, vs: bubble_bath_path(pm, rs, vs, P_BIG))(pm, rs, vs)  # noqa: E731
+    one = lambda k: jax.jit(lambda pm, r, v: bubble_bath(pm, r, v, P_BIG, throw=False))(pm, rs[k], vs[k])  # noqa: E731
+    got, got1 = run(), [one(k) for k in (0, 3)]
+    saved = bbm.ROW_BUCKETS, bbm.WINDOW_RADII
+    try:
+        bbm.ROW_BUCKETS, bbm.WINDOW_RADII = (), ()
+        want, want1 = run(), [one(k) for k in (0, 3)]  # fresh jits: traced again with a single branch
+    finally:
+        bbm.ROW_BUCKETS, bbm.WINDOW_RADII = saved
+    _same(got, want, tol=1e-13)
+    for a, b in zip(got1, want1, strict=True):
+        _same(a, b, tol=1e-13)
+
+
+@settings(max_examples=60, deadline=None)
+@given(W=st.tuples(*[st.integers(1, 9)] * 3), radius=st.floats(0.0, 12.0) | st.sampled_from([0.5, 1.0, 2.0, 3.0]))
+def test_window_prefix_holds_every_offset_within_the_radius(W, radius):
+    """Every window offset whose voxel centre can be within ``radius`` voxels of a pose in the centre
+    voxel ((|o_a| - 1/2)_+ per axis; integer radii put offsets exactly on the boundary) lies in the
+    prefix; the prefix is a multiple of 32 and at most the padded window."""
+    from jaxguide.corridors._common import window_offsets, window_prefix
+
+    offs = window_offsets(W)
+    n = window_prefix(W, radius)
+    Np = -(-len(offs) // 32) * 32
+    assert n % 32 == 0 and n <= Np
+    near = np.sum(np.maximum(np.abs(offs) - 0.5, 0.0) ** 2, axis=1) <= radius**2
+    assert not np.any(near[n:])
+
+
+def test_f_derivative_in_r_is_the_axis_on_empty_pyramids(bb):
+    """f_q = F_q . p - margin for a pyramid holding a point p of O_c (no r), F_q . r + rho_s otherwise:
+    the Jacobian of f in r is F_q on empty pyramids and 0 elsewhere (forward and reverse mode)."""
+    rng, occ, exp = _world(3)
+    r, v = _pose(rng, occ, exp, False)
+    m = _map(occ, exp)
+    f = lambda r: bubble_bath(m, r, v, P, window=W, throw=False).f  # noqa: E731
+    out = bubble_bath(m, r, v, P, window=W, throw=False)
+    empty = np.abs(np.asarray(out.f) - (np.asarray(out.F) @ r + P.guidance.sensing_radius)) < 1e-9
+    assert empty.any() and not empty.all()
+    want = np.where(empty[:, None], np.asarray(out.F), 0.0)
+    np.testing.assert_allclose(np.asarray(jax.jacfwd(f)(jnp.asarray(r))), want, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(jax.jacrev(f)(jnp.asarray(r))), want, atol=1e-12)
+
+
+# ----------------------------------------------------------------------------------------------
 # pieces
 
 
