@@ -13,6 +13,7 @@ from scipy.optimize import linprog
 
 from jaxguide import TACTICAL, Status
 from jaxguide.corridors import (
+    DEFAULT_CHILDREN,
     ObstaclePoints,
     box_polytope,
     bubble_bath,
@@ -373,10 +374,13 @@ def _same(a, b, tol=0.0):
     for name in ("points", "offsets"):
         eq(np.asarray(getattr(a.info, name)), np.asarray(getattr(b.info, name)), err_msg=name)
     eq(np.asarray(a.info.parent.Q), np.asarray(b.info.parent.Q), err_msg="parent Q")
-    eq(np.asarray(a.info.children.Q), np.asarray(b.info.children.Q), err_msg="children Q")
+    if a.info.children is not None:
+        eq(np.asarray(a.info.children.Q), np.asarray(b.info.children.Q), err_msg="children Q")
 
 
-def test_buckets_match_reference_batched_and_single():
+@pytest.mark.parametrize("children", [(), pytest.param(DEFAULT_CHILDREN, marks=pytest.mark.slow)],
+                         ids=["parent_only", "children"])
+def test_buckets_match_reference_batched_and_single(children):
     """A vmapped batch mixing small and large |H| and every window prefix (the batch runs the largest
     member's branch) against the NumPy reference (tolerances of test_matches_reference), and each pose
     alone (its own, smaller branch) equal to its batch row (masks and status exactly, floats to 1e-12
@@ -386,12 +390,12 @@ def test_buckets_match_reference_batched_and_single():
     bbm = importlib.import_module("jaxguide.corridors.bubble_bath")
     m, rs, vs = _bucket_poses(7, 10)
     pm = pad_map(m, W_BIG)
-    path = jax.jit(lambda pm, rs, vs: bubble_bath_path(pm, rs, vs, P_BIG))(pm, rs, vs)
-    one = jax.jit(lambda pm, r, v: bubble_bath(pm, r, v, P_BIG, throw=False))
+    path = jax.jit(lambda pm, rs, vs: bubble_bath_path(pm, rs, vs, P_BIG, children=children))(pm, rs, vs)
+    one = jax.jit(lambda pm, r, v: bubble_bath(pm, r, v, P_BIG, children=children, throw=False))
     n_H = np.asarray(path.info.n_H)
     assert n_H.max() > max(bbm.ROW_BUCKETS) and n_H.min() <= max(bbm.ROW_BUCKETS), n_H  # both row buckets
     for k in range(len(rs)):
-        ref = bubble_bath_np(m, rs[k], vs[k], P_BIG, window=W_BIG)
+        ref = bubble_bath_np(m, rs[k], vs[k], P_BIG, window=W_BIG, children=children)
         assert int(path.info.n_H[k]) == ref.n_H
         n = min(ref.n_H, P_BIG.guidance.K_H)
         np.testing.assert_allclose(np.asarray(path.info.points[k])[:n], ref.H, atol=1e-12)
