@@ -7,7 +7,9 @@
 The loop (host Python: it is sequential; every numeric stage is its own jitted call):
 
 1. **see** from r0: one camera frame (:mod:`sims.camera`) at the start pose; ``World.update``.
-2. **goal** (Algorithm 3.1, :func:`jaxguide.select_goal`) on the current World from the measured r, v.
+2. **goal** (Algorithm 3.1, :func:`jaxguide.select_goal`) on the current World from the measured r, v,
+   preferring a *seen-accessible* partition (:func:`choose_goal`: not reached by climbing through unseen
+   space, such as a second floor through an unseen ceiling).
    MAPPED ends the mission (``MAPPED``); NO_REACHABLE_GOAL ends it (``NO_REACHABLE_GOAL``).  A goal
    whose voxel is already explored is skipped and its partition excluded (below).
 3. **plan**: Algorithm 3.3 (:class:`jaxguide.planning.safety.SafetyMonitor`: the danger cylinder while
@@ -76,18 +78,28 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxguide.goals import node_boxes, select_goal
+from jaxguide.goals import Goal, node_boxes, rank_goals, select_goal
 from jaxguide.params import ParameterError, Params, clearance, preset, validate
 from jaxguide.status import Status, ok
 from jaxguide.voxels import make_map, world_to_index
 from jaxguide.world import World
 from sims import camera, scenarios
-from sims.mission_paths import _blocked, _cut, _frontier, _goal_map, _heading, _wrap, layer_distance  # noqa: F401
+from sims.mission_paths import (  # noqa: F401
+    _blocked,
+    _cut,
+    _frontier,
+    _goal_map,
+    _heading,
+    _wrap,
+    goal_voxel,
+    layer_distance,
+    seen_access,
+)
 from sims.mission_report import Mission, MissionMetrics, params_hash
 from sims.mission_report import version as _version
 
 __all__ = ["TIME_LIMIT", "MIN_GAIN", "END_STATUSES", "MissionError", "MissionMetrics", "Mission", "retarget",
-           "run_mission", "start_pose", "params_hash"]
+           "run_mission", "start_pose", "params_hash", "choose_goal"]
 
 TIME_LIMIT = 300.0  #: default simulated time limit (s)
 SEEN_Z = 3  #: voxels above and below a path voxel that must be seen (0.6 m at 0.2 m: radius + margin)
@@ -106,6 +118,11 @@ MIN_GAIN = 50  #: explored voxels a goal must add between its choice and its det
 #: explored since (the camera may have seen the way by then), and all lapse when MAPPED would end a mission
 #: whose map grew since the last such re-admission
 REVISIT_SHARE = 0.02
+#: m: a seen-accessible goal (:func:`choose_goal`) may lie this far above or below the space reached from
+#: the UAV through seen space and along unseen horizontal layers (two voxels: a partition's snapped
+#: barycentre need not share a layer with the seen space; 1.0 m put the first goal of two_story inside the
+#: unseen first-floor slab, whose middle voxel no ray reaches)
+ACCESS_Z = 0.4
 END_STATUSES = ("MAPPED", "NO_REACHABLE_GOAL", "TIME_LIMIT", "COLLISION", "DIVERGED")
 
 
@@ -143,6 +160,68 @@ def retarget(state, traj, world, psi_f=None):
     )  # fmt: skip
 
 
+def choose_goal(gm, d2, r, v, params: Params, seen=None) -> tuple[Goal, str]:
+    """Algorithm 3.1's goal, preferring one the UAV can reach through space its camera can see.
+
+    :func:`jaxguide.select_goal` takes, among the qualifying partitions ordered by their distance to the
+    blend point (3.1), the first whose barycentre is *accessible* (greedy A* on the free space with the
+    planner clearance, unexplored voxels free by Remark 3.1).  On a two-story map that makes a
+    second-floor partition accessible from the first floor through the unseen first-floor ceiling: the
+    path climbs into space the forward camera cannot see, the frontier cut stops the UAV under it, and
+    it searches the ceiling for the stairwell until the goal stalls (70 s tactical, 91 + 64 s reckless on
+    ``two_story`` seed 0, 300 s missions, before this rule).  So the mission reads "accessible" as
+    *seen-accessible* first: the same candidates in the same order, the first whose goal voxel lies in
+    :func:`sims.mission_paths.seen_access` (seen space, unseen space along its horizontal layers, and
+    :data:`ACCESS_Z` above or below) and in the start's free component; only when no qualifying
+    partition is seen-accessible is the plain rule's goal taken (so this never ends a mission early:
+    MAPPED and NO_REACHABLE_GOAL are the plain rule's).  A second floor becomes seen-accessible once the
+    camera has seen the stair (the seen space then climbs it).
+
+    Args:
+        gm, d2: the goal map and its distance field (:func:`sims.mission_paths._goal_map`).
+        r, v: f[3] UAV position (m) and velocity (m/s).
+        params: the mission's Params.
+        seen: bool[nx, ny, nz], voxels a path may enter (the mission's frontier mask); None: the plain rule.
+
+    Returns:
+        (:class:`jaxguide.goals.Goal`, ``"seen"`` | ``"any"`` | ``"plain"``): ``"plain"`` when ``seen`` is
+        None or the UAV's voxel is not in it, ``"any"`` when no qualifying partition is seen-accessible.
+    """
+    from scipy import ndimage
+
+    from jaxguide.planning.graph import free_mask
+
+    goal = select_goal(gm, r, v, params, d2=d2)
+    if seen is None or not ok(goal.status):
+        return goal, "plain"
+    free = np.asarray(free_mask(np.asarray(d2), clearance(params)))
+    voxel = np.asarray(gm.voxel, float)
+    origin = np.asarray(gm.origin, float)
+    s = np.floor((np.asarray(r, float) - origin) / voxel + 0.5).astype(int)
+    acc = seen_access(free, seen, s, int(round(ACCESS_Z / float(voxel[2]))))
+    if acc is None:
+        return goal, "plain"
+    if acc[tuple(np.asarray(goal.voxel))]:
+        return goal, "seen"
+    lab, _ = ndimage.label(free, structure=np.ones((3, 3, 3), bool))
+    acc &= lab == lab[tuple(np.clip(s, 0, np.array(free.shape) - 1))]
+    g = params.guidance
+    part = goal.part
+    rk = rank_goals(part.counts, part.leaf, jnp.asarray(origin), np.asarray(r, float), np.asarray(v, float),
+                    g.mu1, g.mu2)
+    cand = np.flatnonzero(np.asarray(rk.qualifies))
+    tie = 1e-9  # jaxguide.goals._TIE: the same ordering as select_goal
+    order = cand[np.lexsort((cand, np.round(np.asarray(rk.d_bary)[cand] / tie),
+                             np.round(np.asarray(rk.d_box)[cand] / tie)))]
+    lo, hi, _ = node_boxes(part.counts.shape, part.counts.depth)
+    pts = np.argwhere(free)
+    for n, i in enumerate(order, 1):
+        gv = goal_voxel(pts, lo[i], hi[i], voxel)
+        if acc[tuple(gv)]:
+            return goal._replace(point=origin + gv * voxel, voxel=gv, partition=int(i), tried=n), "seen"
+    return goal, "any"
+
+
 def start_pose(sc: scenarios.Scenario, params: Params, seed: int = 0):
     """(r0 f[3] m, yaw rad) of a seed (see the module docstring); MissionError if r0 lacks clearance."""
     reach = camera.reachable_free(sc.map, sc.start, params)
@@ -176,7 +255,7 @@ def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: b
                 progress: bool = True, out_dir=None,
                 plots: bool = True, observable_cache: bool = True, prior_explored=None,
                 animate: bool = False, controller=None, plant=None, corridors: str = "bubble_bath",
-                profile: bool = False) -> Mission:
+                profile: bool = False, prefer_seen: bool = True) -> Mission:
     """Fly the coverage mission (see the module docstring).
 
     Args:
@@ -199,6 +278,8 @@ def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: b
             :func:`sims.quadcopter.mjx_plant`, Bubble Bath corridors); tests pass
             ``jaxguide.control.Linear()``, :func:`sims.quadcopter.rigid_plant` and ``"box"`` for a cheap loop.
         animate: keep the explored set of every 5th chunk and write ``mission_top.gif`` (with out_dir).
+        prefer_seen: goals by :func:`choose_goal` (seen-accessible first); False: the plain
+            :func:`jaxguide.select_goal` (the behaviour before; for comparisons).
         profile: after the mission, time every stage alone on the inputs of the last flown chunk
             (:func:`sims.mission_profile.profile_stages`): ``Mission.profile``, and ``profile.json`` plus a
             ``profile`` entry in ``metrics.json`` (with out_dir).
@@ -386,7 +467,7 @@ def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: b
                 break
             tg = time.perf_counter()
             gm, d2 = _goal_map(world, active_exclusions())
-            goal = select_goal(gm, r, v, params, d2=d2)
+            goal, access = choose_goal(gm, d2, r, v, params, seen_free() if prefer_seen else None)
             prof["goals"] += time.perf_counter() - tg
             if goal.status & int(Status.MAPPED):
                 waiting = [i for i, e in enumerate(excluded) if e[2] and int(explored.sum()) - e[3] < revisit]
@@ -407,7 +488,7 @@ def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: b
                 continue
             goals.append(gp)
             goal_t.append(t_sim)
-            log("goal", point=gp.round(3).tolist(), partition=int(goal.partition))
+            log("goal", point=gp.round(3).tolist(), partition=int(goal.partition), access=access)
             n_e0 = int(explored.sum())
             tp = time.perf_counter()
             bias = monitor(world, r, gp)

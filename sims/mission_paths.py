@@ -81,3 +81,47 @@ def layer_distance(occupied: np.ndarray, origin, voxel, pos: np.ndarray) -> np.n
         m = idx[:, 2] == k
         out[m] = dt[idx[m, 0], idx[m, 1]]
     return out
+
+
+def seen_access(free: np.ndarray, seen: np.ndarray, start, z_tol: int, near: int = 3) -> np.ndarray | None:
+    """bool[nx, ny, nz]: the voxels a goal may lie in to be *seen-accessible* from the UAV's voxel ``start``
+    (None when neither ``start`` nor any voxel of ``free & seen`` within ``near`` voxels of it is free:
+    no preference then).
+
+    R = the UAV's voxel and the 26-connected components of ``free & seen`` (space the camera has seen,
+    with the planner clearance) that come within ``near`` voxels of it (the forward camera does not see
+    the UAV's own column); H = the voxels of ``free`` connected to R within their own horizontal layer
+    (8-connected in x, y: unseen space that a flight along the layer meets head-on, where the forward
+    camera sees walls before reaching them); the result is (R | H) dilated by ``z_tol`` voxels up and
+    down, within ``free`` (a goal that far above or below is in the camera's vertical reach, +-fov_v / 2,
+    from a distance).  What it leaves out is reached only by climbing or descending through unseen space,
+    e.g. a second floor seen from the first through an unseen ceiling (Remark 3.1 counts it free), which
+    the forward camera cannot see until the UAV is under it.
+    """
+    from scipy import ndimage
+
+    free = np.asarray(free, bool)
+    s = np.clip(np.asarray(start, int), 0, np.array(free.shape) - 1)
+    fs = free & np.asarray(seen, bool)
+    lab, _ = ndimage.label(fs, structure=np.ones((3, 3, 3), bool))
+    lo, hi = np.maximum(s - near, 0), s + near + 1
+    ids = np.unique(lab[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]])
+    comp = np.isin(lab, ids[ids > 0])
+    comp[tuple(s)] |= free[tuple(s)]
+    if not comp.any():
+        return None
+    acc = comp.copy()
+    for k in np.flatnonzero(comp.any(axis=(0, 1))):
+        lab2, _ = ndimage.label(free[:, :, k], structure=np.ones((3, 3), bool))
+        keep = np.unique(lab2[comp[:, :, k]])
+        acc[:, :, k] |= np.isin(lab2, keep[keep > 0])
+    if z_tol > 0:
+        acc = ndimage.maximum_filter1d(acc, size=2 * int(z_tol) + 1, axis=2, mode="constant", cval=False)
+    return acc & free
+
+
+def goal_voxel(free_pts: np.ndarray, lo, hi, voxel) -> np.ndarray:
+    """The voxel :func:`jaxguide.select_goal` snaps a partition's barycentre to: the free voxel nearest
+    the centre of the box [lo, hi) (the same formula, so both agree on every partition)."""
+    c2 = np.asarray(lo).astype(np.int64) + np.asarray(hi) - 1
+    return free_pts[np.argmin((((2 * free_pts - c2) ** 2) * np.asarray(voxel, float) ** 2).sum(axis=1))]

@@ -1,0 +1,67 @@
+"""The mission's goal choice: seen-accessible goals first (:func:`sims.mission.choose_goal`,
+:func:`sims.mission_paths.seen_access`)."""
+
+import numpy as np
+from scipy import ndimage
+
+import jaxguide as jg
+from jaxguide.voxels import make_map
+from sims import camera, mission, scenarios
+from sims.mission_paths import _goal_map, seen_access
+
+
+def _two_floor(shape=(30, 20, 24)):
+    """A box with a slab at z index 11-12 and a 4 x 4 voxel hole at x 24-27, y 8-11."""
+    occ = np.zeros(shape, bool)
+    occ[0], occ[-1], occ[:, 0], occ[:, -1], occ[:, :, 0], occ[:, :, -1] = (True,) * 6
+    occ[:, :, 11:13] = True
+    occ[24:28, 8:12, 11:13] = False
+    return occ
+
+
+def test_seen_access_layers_not_unseen_ceilings():
+    occ = _two_floor()
+    free = ~occ  # nothing explored: every unexplored voxel is free (Remark 3.1)
+    seen = np.zeros(occ.shape, bool)
+    seen[1:8, 1:8, 3:8] = True  # a seen pocket around the UAV on the first floor
+    acc = seen_access(free, seen, (4, 4, 5), z_tol=0)
+    assert acc[4, 4, 5] and acc[25, 15, 5] and acc[25, 15, 3]  # along the seen layers, through unseen space
+    assert not acc[:, :, 8:].any()  # the unseen layers above: not reached by climbing through unseen space
+    acc1 = seen_access(free, seen, (4, 4, 5), z_tol=2)
+    assert acc1[:, :, 8:10].any() and not acc1[:, :, 10:].any()
+    # the stairwell seen: the seen space climbs through the hole, and the second floor's layers open
+    seen[24:28, 8:12, 3:20] = True
+    seen[1:28, 1:12, 3:8] = True
+    acc2 = seen_access(free, seen, (4, 4, 5), z_tol=0)
+    assert acc2[5, 15, 16] and acc2[5, 15, 19]
+    # the UAV's own column unseen: the seen components near it seed R; nothing seen and not free: None
+    assert seen_access(free, seen, (4, 4, 2), z_tol=0)[4, 4, 2]
+    assert seen_access(np.zeros(occ.shape, bool), seen, (4, 4, 5), z_tol=0) is None
+
+
+def test_choose_goal_prefers_the_first_floor_while_the_ceiling_is_unseen():
+    """two_story at its first frame: the plain Algorithm 3.1 goal is on the second floor (through the unseen
+    first-floor ceiling; what the mission flew before choose_goal), the seen-accessible one on the first."""
+    p = jg.TACTICAL
+    sc = scenarios.get("two_story")
+    occ = np.asarray(sc.map.occupied)
+    vm = make_map(occ, np.zeros(occ.shape, bool), origin=sc.map.origin, voxel=sc.map.voxel)
+    x0 = np.zeros(12)
+    x0[0:3] = sc.start
+    ex = np.asarray(camera.observe(vm, x0[None], p)[0])
+    gm, d2 = _goal_map(jg.World.from_map(vm.replace(explored=ex), p), [])
+    seen = ndimage.minimum_filter1d(ndimage.maximum_filter(ex, size=3, mode="nearest"), size=2 * mission.SEEN_Z + 1,
+                                    axis=2, mode="nearest")
+    g0, a0 = mission.choose_goal(gm, d2, sc.start, np.zeros(3), p, None)
+    assert a0 == "plain" and g0.point[2] > 3.4  # second floor (slab z in [3.0, 3.4] m)
+    plain = jg.select_goal(gm, sc.start, np.zeros(3), p, d2=d2)
+    np.testing.assert_array_equal(g0.point, plain.point)
+    g1, a1 = mission.choose_goal(gm, d2, sc.start, np.zeros(3), p, seen)
+    assert a1 == "seen" and g1.point[2] < 3.0 and jg.ok(g1.status)
+    assert g1.partition != g0.partition and g1.tried >= 1
+    # nothing seen-accessible qualifies (all but the second floor's layers counted explored): the plain goal
+    ex2 = ex.copy()
+    ex2[:, :, :17] = True
+    gm2, d22 = _goal_map(jg.World.from_map(vm.replace(explored=ex2), p), [])
+    g2, a2 = mission.choose_goal(gm2, d22, sc.start, np.zeros(3), p, seen)
+    assert a2 == "any" and g2.point[2] > 3.4
