@@ -52,7 +52,9 @@ reachable qualifying partition remains, exclusions included); ``TIME_LIMIT`` (si
 occupied voxel box, checked at physics rate after every chunk: the mission stops, flagged);
 ``DIVERGED`` (the closed loop's DIVERGED bit).  Exclusion: a partition is excluded (its box counts as
 explored for goal selection only: ``select_goal`` sees explored | excluded boxes, with O unchanged) when
-its goal voxel was explored before the flight to it started, when the planner fails, or when its goal
+its goal voxel was explored before the flight to it started (:func:`choose_goal` first moves such a goal
+to the partition's nearest unexplored free voxel, so this happens only to a partition without one), when
+the planner fails, or when its goal
 was detected while the explored count grew by fewer than :data:`MIN_GAIN` voxels since the goal was
 chosen (``min_gain``); and, *temporarily*, when its goal stalled (no seen path ahead, or not detected
 within :data:`GOAL_TIMEOUT`): such an exclusion lapses once :data:`REVISIT_SHARE` of all voxels has been
@@ -160,51 +162,67 @@ def retarget(state, traj, world, psi_f=None):
     )  # fmt: skip
 
 
-def choose_goal(gm, d2, r, v, params: Params, seen=None) -> tuple[Goal, str]:
-    """Algorithm 3.1's goal, preferring one the UAV can reach through space its camera can see.
+def choose_goal(gm, d2, r, v, params: Params, seen=None, relocate: bool = True) -> tuple[Goal, str]:
+    """Algorithm 3.1's goal, preferring one the UAV can reach through space its camera can see, and never
+    a voxel already explored while its partition has unexplored free voxels.
 
     :func:`jaxguide.select_goal` takes, among the qualifying partitions ordered by their distance to the
     blend point (3.1), the first whose barycentre is *accessible* (greedy A* on the free space with the
-    planner clearance, unexplored voxels free by Remark 3.1).  On a two-story map that makes a
-    second-floor partition accessible from the first floor through the unseen first-floor ceiling: the
-    path climbs into space the forward camera cannot see, the frontier cut stops the UAV under it, and
-    it searches the ceiling for the stairwell until the goal stalls (70 s tactical, 91 + 64 s reckless on
-    ``two_story`` seed 0, 300 s missions, before this rule).  So the mission reads "accessible" as
-    *seen-accessible* first: the same candidates in the same order, the first whose goal voxel lies in
-    :func:`sims.mission_paths.seen_access` (seen space, unseen space along its horizontal layers, and
-    :data:`ACCESS_Z` above or below) and in the start's free component; only when no qualifying
-    partition is seen-accessible is the plain rule's goal taken (so this never ends a mission early:
-    MAPPED and NO_REACHABLE_GOAL are the plain rule's).  A second floor becomes seen-accessible once the
-    camera has seen the stair (the seen space then climbs it).
+    planner clearance, unexplored voxels free by Remark 3.1).  Two readings change that here:
+
+    - **seen-accessible first** (``seen`` given): on a two-story map a second-floor partition is
+      accessible from the first floor through the unseen first-floor ceiling: the path climbs into space
+      the forward camera cannot see, the frontier cut stops the UAV under it, and it searches the ceiling
+      for the stairwell until the goal stalls (70 s tactical, 91 + 64 s reckless on ``two_story`` seed 0,
+      300 s missions, before this rule).  So "accessible" is read as *seen-accessible* first: the same
+      candidates in the same order, the first whose goal voxel lies in
+      :func:`sims.mission_paths.seen_access` (seen space, unseen space along its horizontal layers, and
+      :data:`ACCESS_Z` above or below) and in the start's free component.  A second floor becomes
+      seen-accessible once the camera has seen the stair (the seen space then climbs it).
+    - **an unexplored goal voxel** (``relocate``): the barycentre's voxel may already be explored while
+      its partition is not (Algorithm 3.1 would "detect" it at once and choose it again); the mission
+      used to exclude such a partition for good, which on ``two_story`` ended a 600 s tactical mission
+      MAPPED at 331 s with 92.0 % of the observable voxels (28 partitions excluded so, among them
+      leaves 56 % explored).  The goal is then the partition's free unexplored voxel nearest its
+      barycentre (same metric as the snap), in the start's free component; a partition without one is
+      passed over (and excluded by the mission when it is the plain rule's only choice).
+
+    Only when no candidate passes is the plain rule's goal returned (so this never ends a mission
+    early: MAPPED and NO_REACHABLE_GOAL are the plain rule's).
 
     Args:
         gm, d2: the goal map and its distance field (:func:`sims.mission_paths._goal_map`).
         r, v: f[3] UAV position (m) and velocity (m/s).
         params: the mission's Params.
-        seen: bool[nx, ny, nz], voxels a path may enter (the mission's frontier mask); None: the plain rule.
+        seen: bool[nx, ny, nz], voxels a path may enter (the mission's frontier mask); None: no
+            seen-accessible preference.
+        relocate: move an explored goal voxel to the partition's nearest unexplored free voxel.
 
     Returns:
-        (:class:`jaxguide.goals.Goal`, ``"seen"`` | ``"any"`` | ``"plain"``): ``"plain"`` when ``seen`` is
-        None or the UAV's voxel is not in it, ``"any"`` when no qualifying partition is seen-accessible.
+        (:class:`jaxguide.goals.Goal`, access): ``"seen"`` (seen-accessible), ``"any"`` (none
+        seen-accessible: the first passing candidate, or the plain goal) or ``"plain"`` (no seen
+        preference: ``seen`` None or the UAV's voxel not in it).
     """
     from scipy import ndimage
 
     from jaxguide.planning.graph import free_mask
 
     goal = select_goal(gm, r, v, params, d2=d2)
-    if seen is None or not ok(goal.status):
+    if (seen is None and not relocate) or not ok(goal.status):
         return goal, "plain"
     free = np.asarray(free_mask(np.asarray(d2), clearance(params)))
+    explored = np.asarray(gm.explored, bool)
     voxel = np.asarray(gm.voxel, float)
     origin = np.asarray(gm.origin, float)
     s = np.floor((np.asarray(r, float) - origin) / voxel + 0.5).astype(int)
-    acc = seen_access(free, seen, s, int(round(ACCESS_Z / float(voxel[2]))))
-    if acc is None:
-        return goal, "plain"
-    if acc[tuple(np.asarray(goal.voxel))]:
-        return goal, "seen"
+    acc = None if seen is None else seen_access(free, seen, s, int(round(ACCESS_Z / float(voxel[2]))))
+    kind = "plain" if acc is None else "seen"
+    gv0 = tuple(np.asarray(goal.voxel))
+    if (acc is None or acc[gv0]) and (not relocate or not explored[gv0]):
+        return goal, kind
     lab, _ = ndimage.label(free, structure=np.ones((3, 3, 3), bool))
-    acc &= lab == lab[tuple(np.clip(s, 0, np.array(free.shape) - 1))]
+    comp = lab == lab[tuple(np.asarray(goal.voxel))]  # the start's free component (the plain goal is in it)
+    target = comp & ~explored if relocate else comp
     g = params.guidance
     part = goal.part
     rk = rank_goals(part.counts, part.leaf, jnp.asarray(origin), np.asarray(r, float), np.asarray(v, float),
@@ -215,11 +233,21 @@ def choose_goal(gm, d2, r, v, params: Params, seen=None) -> tuple[Goal, str]:
                              np.round(np.asarray(rk.d_box)[cand] / tie)))]
     lo, hi, _ = node_boxes(part.counts.shape, part.counts.depth)
     pts = np.argwhere(free)
+    first = None
     for n, i in enumerate(order, 1):
         gv = goal_voxel(pts, lo[i], hi[i], voxel)
-        if acc[tuple(gv)]:
-            return goal._replace(point=origin + gv * voxel, voxel=gv, partition=int(i), tried=n), "seen"
-    return goal, "any"
+        if not comp[tuple(gv)]:
+            continue
+        if relocate and explored[tuple(gv)]:
+            box = target[lo[i][0]:hi[i][0], lo[i][1]:hi[i][1], lo[i][2]:hi[i][2]]
+            if not box.any():
+                continue
+            gv = goal_voxel(np.argwhere(box) + lo[i], lo[i], hi[i], voxel)
+        g_i = goal._replace(point=origin + gv * voxel, voxel=gv, partition=int(i), tried=n)
+        if acc is None or acc[tuple(gv)]:
+            return g_i, kind
+        first = g_i if first is None else first
+    return (first if first is not None else goal), "any"
 
 
 def start_pose(sc: scenarios.Scenario, params: Params, seed: int = 0):

@@ -65,3 +65,30 @@ def test_choose_goal_prefers_the_first_floor_while_the_ceiling_is_unseen():
     gm2, d22 = _goal_map(jg.World.from_map(vm.replace(explored=ex2), p), [])
     g2, a2 = mission.choose_goal(gm2, d22, sc.start, np.zeros(3), p, seen)
     assert a2 == "any" and g2.point[2] > 3.4
+
+
+def test_choose_goal_moves_an_explored_barycentre_voxel_inside_its_partition():
+    """The plain goal's voxel explored while its partition is not: the goal moves to the partition's nearest
+    unexplored free voxel (the mission used to exclude such a partition for good, ending MAPPED early)."""
+    p = jg.TACTICAL
+    occ = np.zeros((30, 25, 20), bool)
+    occ[0], occ[-1], occ[:, 0], occ[:, -1], occ[:, :, 0], occ[:, :, -1] = (True,) * 6
+    ex = np.zeros(occ.shape, bool)
+    r, v = np.array([1.0, 1.0, 1.0]), np.zeros(3)
+    m = make_map(occ, ex, voxel=0.2)
+    gm, d2 = _goal_map(jg.World.from_map(m, p), [])
+    g0 = jg.select_goal(gm, r, v, p, d2=d2)
+    ex[tuple(g0.voxel)] = True  # one voxel: below mu4, the partition is unchanged
+    m = make_map(occ, ex, voxel=0.2)
+    gm, d2 = _goal_map(jg.World.from_map(m, p), [])
+    plain = jg.select_goal(gm, r, v, p, d2=d2)
+    assert plain.partition == g0.partition and ex[tuple(plain.voxel)]  # what the mission met: excluded for good
+    g_old, a_old = mission.choose_goal(gm, d2, r, v, p, None, relocate=False)
+    np.testing.assert_array_equal(g_old.voxel, plain.voxel)
+    g1, a1 = mission.choose_goal(gm, d2, r, v, p, None)
+    lo, hi, _ = jg.goals.node_boxes(plain.part.counts.shape, plain.part.counts.depth)
+    b = np.asarray(g1.voxel)
+    assert a1 == "plain" and g1.partition == plain.partition and not ex[tuple(b)]
+    assert np.all(b >= lo[plain.partition]) and np.all(b < hi[plain.partition])
+    assert np.abs(b - np.asarray(plain.voxel)).max() == 1  # the nearest unexplored voxel: a neighbour
+    np.testing.assert_allclose(g1.point, np.asarray(m.origin) + b * 0.2)
