@@ -46,20 +46,23 @@ The loop (host Python: it is sequential; every numeric stage is its own jitted c
    began (the Hurwitz law of (3.17) alone), never the failed solve's elastic solution; and psi_f is
    governed (``yaw_margin`` = :data:`YAW_MARGIN`): within psi_max - YAW_MARGIN of the measured yaw.
 
-Stop rules (``Mission.status``, a name, never an exception): ``MAPPED``; ``NO_REACHABLE_GOAL`` (no
-reachable qualifying partition remains, exclusions included); ``TIME_LIMIT`` (simulated time >=
-``time_limit``, default :data:`TIME_LIMIT` = 300 s); ``COLLISION`` (the UAV sphere touches a true
-occupied voxel box, checked at physics rate after every chunk: the mission stops, flagged);
-``DIVERGED`` (the closed loop's DIVERGED bit).  Exclusion: a partition is excluded (its box counts as
-explored for goal selection only: ``select_goal`` sees explored | excluded boxes, with O unchanged) when
+Stop rules (``Mission.status``, a name, never an exception): ``MAPPED`` (Algorithm 3.1 on the true explored
+set: no partition's explored ratio is below mu1; with mu1 = 0.9 the root alone is left undivided once 90 %
+of *all* voxels are explored, which on ``two_story``, 4.49 % unobservable, is 94.2 % of the observable
+ones); ``NO_REACHABLE_GOAL`` (no reachable qualifying partition remains, exclusions included);
+``TIME_LIMIT`` (simulated time >= ``time_limit``, default :data:`TIME_LIMIT` = 300 s); ``COLLISION`` (the
+UAV sphere touches a true occupied voxel box, checked at physics rate after every chunk: the mission stops, flagged);
+``DIVERGED`` (the closed loop's DIVERGED bit).  Exclusion: a partition is excluded (no goal may lie in its box:
+:func:`choose_goal` passes over or moves such goals; the map ``select_goal`` partitions is the true one) when
 its goal voxel was explored before the flight to it started (:func:`choose_goal` first moves such a goal
 to the partition's nearest unexplored free voxel, so this happens only to a partition without one), when
 the planner fails, or when its goal
 was detected while the explored count grew by fewer than :data:`MIN_GAIN` voxels since the goal was
 chosen (``min_gain``); and, *temporarily*, when its goal stalled (no seen path ahead, or not detected
 within :data:`GOAL_TIMEOUT`): such an exclusion lapses once :data:`REVISIT_SHARE` of all voxels has been
-explored since, and all of them lapse when MAPPED would otherwise end a mission whose map grew since the
-last such re-admission (a stalled second-floor goal is retried once the camera may have seen the stairs).
+explored since, and all of them lapse when the exclusions would otherwise end a mission (no candidate
+left) whose map grew since the last such re-admission (a stalled second-floor goal is retried once the
+camera may have seen the stairs).
 
 Seeds: ``seed=0`` starts at the scenario's r0 with yaw 0; another seed draws the start voxel from the
 free space reachable from r0 (with the planner clearance) and a yaw in [-pi, pi) from
@@ -162,7 +165,8 @@ def retarget(state, traj, world, psi_f=None):
     )  # fmt: skip
 
 
-def choose_goal(gm, d2, r, v, params: Params, seen=None, relocate: bool = True) -> tuple[Goal, str]:
+def choose_goal(gm, d2, r, v, params: Params, seen=None, relocate: bool = True,
+                excluded=()) -> tuple[Goal, str]:
     """Algorithm 3.1's goal, preferring one the UAV can reach through space its camera can see, and never
     a voxel already explored while its partition has unexplored free voxels.
 
@@ -187,8 +191,17 @@ def choose_goal(gm, d2, r, v, params: Params, seen=None, relocate: bool = True) 
       barycentre (same metric as the snap), in the start's free component; a partition without one is
       passed over (and excluded by the mission when it is the plain rule's only choice).
 
-    Only when no candidate passes is the plain rule's goal returned (so this never ends a mission
-    early: MAPPED and NO_REACHABLE_GOAL are the plain rule's).
+    - **exclusions filter candidates** (``excluded``: boxes [lo, hi)): a goal voxel inside an excluded box
+      moves like an explored one (to the nearest unexplored free voxel of its partition outside every
+      excluded box), or the partition is passed over.  The mission used to count excluded boxes as
+      explored in the map ``select_goal`` partitions, which also raised the root's explored ratio: on
+      ``two_story`` (tactical, 600 s) MAPPED came at 89.4 % of all voxels explored, below mu1 = 0.9,
+      because two excluded boxes of 4356 voxels each counted as explored.  Now MAPPED is Algorithm 3.1's
+      rule on the true explored set.
+
+    MAPPED and the plain rule's NO_REACHABLE_GOAL are returned as they are; when no candidate passes, the
+    plain goal comes back with status NO_REACHABLE_GOAL and access ``"excluded"`` (every reachable
+    qualifying partition excluded or without a free unexplored voxel).
 
     Args:
         gm, d2: the goal map and its distance field (:func:`sims.mission_paths._goal_map`).
@@ -197,18 +210,19 @@ def choose_goal(gm, d2, r, v, params: Params, seen=None, relocate: bool = True) 
         seen: bool[nx, ny, nz], voxels a path may enter (the mission's frontier mask); None: no
             seen-accessible preference.
         relocate: move an explored goal voxel to the partition's nearest unexplored free voxel.
+        excluded: sequence of (lo int[3], hi int[3]) voxel boxes no goal may lie in.
 
     Returns:
         (:class:`jaxguide.goals.Goal`, access): ``"seen"`` (seen-accessible), ``"any"`` (none
-        seen-accessible: the first passing candidate, or the plain goal) or ``"plain"`` (no seen
-        preference: ``seen`` None or the UAV's voxel not in it).
+        seen-accessible: the first passing candidate), ``"plain"`` (no seen preference: ``seen`` None or
+        the UAV's voxel not in it) or ``"excluded"`` (none passes; status NO_REACHABLE_GOAL).
     """
     from scipy import ndimage
 
     from jaxguide.planning.graph import free_mask
 
     goal = select_goal(gm, r, v, params, d2=d2)
-    if (seen is None and not relocate) or not ok(goal.status):
+    if (seen is None and not relocate and not len(excluded)) or not ok(goal.status):
         return goal, "plain"
     free = np.asarray(free_mask(np.asarray(d2), clearance(params)))
     explored = np.asarray(gm.explored, bool)
@@ -217,12 +231,15 @@ def choose_goal(gm, d2, r, v, params: Params, seen=None, relocate: bool = True) 
     s = np.floor((np.asarray(r, float) - origin) / voxel + 0.5).astype(int)
     acc = None if seen is None else seen_access(free, seen, s, int(round(ACCESS_Z / float(voxel[2]))))
     kind = "plain" if acc is None else "seen"
+    exc = np.zeros(free.shape, bool)
+    for lo_e, hi_e in excluded:
+        exc[lo_e[0]:hi_e[0], lo_e[1]:hi_e[1], lo_e[2]:hi_e[2]] = True
     gv0 = tuple(np.asarray(goal.voxel))
-    if (acc is None or acc[gv0]) and (not relocate or not explored[gv0]):
+    if (acc is None or acc[gv0]) and (not relocate or not explored[gv0]) and not exc[gv0]:
         return goal, kind
     lab, _ = ndimage.label(free, structure=np.ones((3, 3, 3), bool))
     comp = lab == lab[tuple(np.asarray(goal.voxel))]  # the start's free component (the plain goal is in it)
-    target = comp & ~explored if relocate else comp
+    target = comp & ~exc & (~explored if relocate else True)
     g = params.guidance
     part = goal.part
     rk = rank_goals(part.counts, part.leaf, jnp.asarray(origin), np.asarray(r, float), np.asarray(v, float),
@@ -238,7 +255,7 @@ def choose_goal(gm, d2, r, v, params: Params, seen=None, relocate: bool = True) 
         gv = goal_voxel(pts, lo[i], hi[i], voxel)
         if not comp[tuple(gv)]:
             continue
-        if relocate and explored[tuple(gv)]:
+        if exc[tuple(gv)] or (relocate and explored[tuple(gv)]):
             box = target[lo[i][0]:hi[i][0], lo[i][1]:hi[i][1], lo[i][2]:hi[i][2]]
             if not box.any():
                 continue
@@ -247,7 +264,9 @@ def choose_goal(gm, d2, r, v, params: Params, seen=None, relocate: bool = True) 
         if acc is None or acc[tuple(gv)]:
             return g_i, kind
         first = g_i if first is None else first
-    return (first if first is not None else goal), "any"
+    if first is None:
+        return goal._replace(status=int(Status.NO_REACHABLE_GOAL)), "excluded"
+    return first, "any"
 
 
 def start_pose(sc: scenarios.Scenario, params: Params, seed: int = 0):
@@ -494,10 +513,14 @@ def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: b
                 log("max_goals")
                 break
             tg = time.perf_counter()
-            gm, d2 = _goal_map(world, active_exclusions())
-            goal, access = choose_goal(gm, d2, r, v, params, seen_free() if prefer_seen else None)
+            gm, d2 = _goal_map(world, [])  # the true explored set: MAPPED is Algorithm 3.1's rule on it
+            goal, access = choose_goal(gm, d2, r, v, params, seen_free() if prefer_seen else None,
+                                       excluded=active_exclusions())
             prof["goals"] += time.perf_counter() - tg
             if goal.status & int(Status.MAPPED):
+                status = "MAPPED"
+                break
+            if access == "excluded":  # every reachable qualifying partition is excluded
                 waiting = [i for i, e in enumerate(excluded) if e[2] and int(explored.sum()) - e[3] < revisit]
                 if waiting and int(explored.sum()) > n_readmit:  # the map grew since: try the stalled ones again
                     n_readmit = int(explored.sum())
@@ -505,7 +528,7 @@ def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: b
                         excluded[i] = (*excluded[i][:3], -revisit)
                     log("readmit", partitions=len(waiting))
                     continue
-                status = "MAPPED"
+                status = "NO_REACHABLE_GOAL"
                 break
             if not ok(goal.status):
                 status = "NO_REACHABLE_GOAL"

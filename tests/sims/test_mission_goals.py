@@ -92,3 +92,29 @@ def test_choose_goal_moves_an_explored_barycentre_voxel_inside_its_partition():
     assert np.all(b >= lo[plain.partition]) and np.all(b < hi[plain.partition])
     assert np.abs(b - np.asarray(plain.voxel)).max() == 1  # the nearest unexplored voxel: a neighbour
     np.testing.assert_allclose(g1.point, np.asarray(m.origin) + b * 0.2)
+
+
+def test_exclusions_filter_goals_and_do_not_count_as_explored():
+    """An excluded box used to count as explored in the map select_goal partitions: it lifted the root's
+    explored ratio to mu1 and ended the mission MAPPED (on two_story at 89.4 % of all voxels).  Now the
+    partition is the true one and the excluded box only keeps goals out."""
+    p = jg.TACTICAL
+    occ = np.zeros((30, 25, 20), bool)
+    occ[0], occ[-1], occ[:, 0], occ[:, -1], occ[:, :, 0], occ[:, :, -1] = (True,) * 6
+    ex = np.ones(occ.shape, bool)
+    ex[0:10, 0:10, 0:10] = False  # A: 1000 voxels, excluded
+    ex[20:28, 15:23, 5:15] = False  # B: 640 voxels: 89 % explored in all, 95.7 % with A counted explored
+    world = jg.World.from_map(make_map(occ, ex, voxel=0.2), p)
+    r, v = np.array([3.0, 1.0, 1.0]), np.zeros(3)
+    box = (np.array([0, 0, 0]), np.array([10, 10, 10]))
+    gm_old, d2 = _goal_map(world, [box])
+    assert jg.select_goal(gm_old, r, v, p, d2=d2).status & int(jg.Status.MAPPED)  # the old rule: mapped
+    gm, d2 = _goal_map(world, [])
+    g, a = mission.choose_goal(gm, d2, r, v, p, None, excluded=[box])
+    assert jg.ok(g.status) and a == "plain"
+    b = np.asarray(g.voxel)
+    assert not ex[tuple(b)] and not np.all(b < 10)  # unexplored, outside the excluded box: in B
+    assert np.all(b >= [20, 15, 5]) and np.all(b < [28, 23, 15])
+    # everything unexplored excluded: no candidate passes (the mission then re-admits or ends NO_REACHABLE_GOAL)
+    g2, a2 = mission.choose_goal(gm, d2, r, v, p, None, excluded=[box, (np.array([20, 15, 5]), np.array([28, 23, 15]))])
+    assert a2 == "excluded" and g2.status == int(jg.Status.NO_REACHABLE_GOAL)
