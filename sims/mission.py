@@ -83,7 +83,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxguide.goals import Goal, node_boxes, rank_goals, select_goal
+from jaxguide.goals import Goal, leaves_from_counts, node_boxes, rank_goals, select_goal
 from jaxguide.params import ParameterError, Params, clearance, preset, validate
 from jaxguide.status import Status, ok
 from jaxguide.voxels import make_map, world_to_index
@@ -166,7 +166,7 @@ def retarget(state, traj, world, psi_f=None):
 
 
 def choose_goal(gm, d2, r, v, params: Params, seen=None, relocate: bool = True,
-                excluded=()) -> tuple[Goal, str]:
+                excluded=(), divide_root: bool = False) -> tuple[Goal, str]:
     """Algorithm 3.1's goal, preferring one the UAV can reach through space its camera can see, and never
     a voxel already explored while its partition has unexplored free voxels.
 
@@ -199,7 +199,16 @@ def choose_goal(gm, d2, r, v, params: Params, seen=None, relocate: bool = True,
       because two excluded boxes of 4356 voxels each counted as explored.  Now MAPPED is Algorithm 3.1's
       rule on the true explored set.
 
-    MAPPED and the plain rule's NO_REACHABLE_GOAL are returned as they are; when no candidate passes, the
+    - **the root divided** (``divide_root``, off by default): Algorithm 3.2 leaves the root undivided once
+      its explored ratio reaches mu1, so Algorithm 3.1 reports MAPPED at 90 % of *all* voxels (mu1 = 0.9),
+      94.2 % of the observable ones on ``two_story``, whatever remains unexplored in one corner; the
+      chapter's missions end at 96.5-97.2 % of all voxels, past that rule.  With ``divide_root`` a MAPPED
+      answer is re-examined with the root divided (its children judged by Algorithm 3.2's rules as
+      usual): MAPPED only when none of those partitions qualifies.  A deviation from the printed stop
+      rule, so an option.
+
+    MAPPED and the plain rule's NO_REACHABLE_GOAL are returned as they are (MAPPED: when no candidate
+    passes with ``divide_root``); when no candidate passes, the
     plain goal comes back with status NO_REACHABLE_GOAL and access ``"excluded"`` (every reachable
     qualifying partition excluded or without a free unexplored voxel).
 
@@ -211,6 +220,7 @@ def choose_goal(gm, d2, r, v, params: Params, seen=None, relocate: bool = True,
             seen-accessible preference.
         relocate: move an explored goal voxel to the partition's nearest unexplored free voxel.
         excluded: sequence of (lo int[3], hi int[3]) voxel boxes no goal may lie in.
+        divide_root: re-examine MAPPED with the root divided (above).
 
     Returns:
         (:class:`jaxguide.goals.Goal`, access): ``"seen"`` (seen-accessible), ``"any"`` (none
@@ -222,7 +232,14 @@ def choose_goal(gm, d2, r, v, params: Params, seen=None, relocate: bool = True,
     from jaxguide.planning.graph import free_mask
 
     goal = select_goal(gm, r, v, params, d2=d2)
-    if (seen is None and not relocate and not len(excluded)) or not ok(goal.status):
+    mapped = None
+    if divide_root and goal.status & int(Status.MAPPED) and goal.part is not None:
+        t = goal.part.counts
+        t2 = dataclasses.replace(t, n_explored=(jnp.zeros_like(t.n_explored[0]),) + tuple(t.n_explored[1:]))
+        g_ = params.guidance
+        p2 = leaves_from_counts(t2, g_.mu1, g_.mu3, g_.mu4, g_.mu5)._replace(counts=t2)
+        mapped, goal = goal, goal._replace(part=p2, status=int(Status.SOLVED))
+    if mapped is None and ((seen is None and not relocate and not len(excluded)) or not ok(goal.status)):
         return goal, "plain"
     free = np.asarray(free_mask(np.asarray(d2), clearance(params)))
     explored = np.asarray(gm.explored, bool)
@@ -235,10 +252,18 @@ def choose_goal(gm, d2, r, v, params: Params, seen=None, relocate: bool = True,
     for lo_e, hi_e in excluded:
         exc[lo_e[0]:hi_e[0], lo_e[1]:hi_e[1], lo_e[2]:hi_e[2]] = True
     gv0 = tuple(np.asarray(goal.voxel))
-    if (acc is None or acc[gv0]) and (not relocate or not explored[gv0]) and not exc[gv0]:
+    if mapped is None and (acc is None or acc[gv0]) and (not relocate or not explored[gv0]) and not exc[gv0]:
         return goal, kind
     lab, _ = ndimage.label(free, structure=np.ones((3, 3, 3), bool))
-    comp = lab == lab[tuple(np.asarray(goal.voxel))]  # the start's free component (the plain goal is in it)
+    if mapped is None:
+        s0 = tuple(np.asarray(goal.voxel))  # the plain goal is in the start's free component
+    else:  # the start voxel, snapped to the nearest free one as select_goal does
+        pf = np.argwhere(free)
+        if not len(pf):
+            return mapped, "plain"
+        inside = np.all((s >= 0) & (s < np.array(free.shape)))
+        s0 = tuple(s) if inside and free[tuple(s)] else tuple(pf[np.argmin(np.linalg.norm((pf - s) * voxel, axis=1))])
+    comp = lab == lab[s0]  # the start's free component
     target = comp & ~exc & (~explored if relocate else True)
     g = params.guidance
     part = goal.part
@@ -265,6 +290,8 @@ def choose_goal(gm, d2, r, v, params: Params, seen=None, relocate: bool = True,
             return g_i, kind
         first = g_i if first is None else first
     if first is None:
+        if mapped is not None:
+            return mapped, "plain"
         return goal._replace(status=int(Status.NO_REACHABLE_GOAL)), "excluded"
     return first, "any"
 
@@ -302,7 +329,7 @@ def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: b
                 progress: bool = True, out_dir=None,
                 plots: bool = True, observable_cache: bool = True, prior_explored=None,
                 animate: bool = False, controller=None, plant=None, corridors: str = "bubble_bath",
-                profile: bool = False, prefer_seen: bool = True) -> Mission:
+                profile: bool = False, prefer_seen: bool = True, divide_root: bool = False) -> Mission:
     """Fly the coverage mission (see the module docstring).
 
     Args:
@@ -325,6 +352,8 @@ def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: b
             :func:`sims.quadcopter.mjx_plant`, Bubble Bath corridors); tests pass
             ``jaxguide.control.Linear()``, :func:`sims.quadcopter.rigid_plant` and ``"box"`` for a cheap loop.
         animate: keep the explored set of every 5th chunk and write ``mission_top.gif`` (with out_dir).
+        divide_root: MAPPED only when no partition qualifies with the root divided (:func:`choose_goal`;
+            off: Algorithm 3.1's rule, MAPPED once 90 % of all voxels are explored at mu1 = 0.9).
         prefer_seen: goals by :func:`choose_goal` (seen-accessible first); False: the plain
             :func:`jaxguide.select_goal` (the behaviour before; for comparisons).
         profile: after the mission, time every stage alone on the inputs of the last flown chunk
@@ -515,7 +544,7 @@ def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: b
             tg = time.perf_counter()
             gm, d2 = _goal_map(world, [])  # the true explored set: MAPPED is Algorithm 3.1's rule on it
             goal, access = choose_goal(gm, d2, r, v, params, seen_free() if prefer_seen else None,
-                                       excluded=active_exclusions())
+                                       excluded=active_exclusions(), divide_root=divide_root)
             prof["goals"] += time.perf_counter() - tg
             if goal.status & int(Status.MAPPED):
                 status = "MAPPED"

@@ -118,3 +118,25 @@ def test_exclusions_filter_goals_and_do_not_count_as_explored():
     # everything unexplored excluded: no candidate passes (the mission then re-admits or ends NO_REACHABLE_GOAL)
     g2, a2 = mission.choose_goal(gm, d2, r, v, p, None, excluded=[box, (np.array([20, 15, 5]), np.array([28, 23, 15]))])
     assert a2 == "excluded" and g2.status == int(jg.Status.NO_REACHABLE_GOAL)
+
+
+def test_divide_root_looks_past_the_roots_mapped_ratio():
+    """92 % of the map explored: Algorithm 3.2 leaves the root undivided and Algorithm 3.1 says MAPPED, with
+    one octant 59 % unexplored; divide_root (an option) finds a goal there, and MAPPED once no partition
+    below the root has a free unexplored voxel."""
+    p = jg.TACTICAL
+    occ = np.zeros((30, 25, 20), bool)
+    occ[0], occ[-1], occ[:, 0], occ[:, -1], occ[:, :, 0], occ[:, :, -1] = (True,) * 6
+    ex = np.ones(occ.shape, bool)
+    ex[16:29, 13:24, 11:19] = False  # 1144 voxels, 7.6 % of all, in the octant x >= 15, y >= 12, z >= 10
+    r, v = np.array([1.0, 1.0, 1.0]), np.zeros(3)
+    gm, d2 = _goal_map(jg.World.from_map(make_map(occ, ex, voxel=0.2), p), [])
+    g0, a0 = mission.choose_goal(gm, d2, r, v, p, None)
+    assert g0.status & int(jg.Status.MAPPED) and a0 == "plain"
+    g1, a1 = mission.choose_goal(gm, d2, r, v, p, None, divide_root=True)
+    assert jg.ok(g1.status) and not ex[tuple(np.asarray(g1.voxel))]
+    assert np.all(np.asarray(g1.voxel) >= [15, 12, 10])
+    ex[16:29, 13:24, 11:17] = True  # what is left lies within the clearance of the roof: no free goal voxel
+    gm, d2 = _goal_map(jg.World.from_map(make_map(occ, ex, voxel=0.2), p), [])
+    g2, _ = mission.choose_goal(gm, d2, r, v, p, None, divide_root=True)
+    assert g2.status & int(jg.Status.MAPPED)
