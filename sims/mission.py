@@ -50,7 +50,7 @@ Stop rules (``Mission.status``, a name, never an exception): ``MAPPED`` (Algorit
 set: no partition's explored ratio is below mu1; with mu1 = 0.9 the root alone is left undivided once 90 %
 of *all* voxels are explored, which on ``two_story``, 4.49 % unobservable, is 94.2 % of the observable
 ones); ``NO_REACHABLE_GOAL`` (no reachable qualifying partition remains, exclusions included);
-``TIME_LIMIT`` (simulated time >= ``time_limit``, default :data:`TIME_LIMIT` = 300 s); ``COLLISION`` (the
+``TIME_LIMIT`` (simulated time >= ``time_limit``, default :data:`TIME_LIMIT` = 600 s); ``COLLISION`` (the
 UAV sphere touches a true occupied voxel box, checked at physics rate after every chunk: the mission stops, flagged);
 ``DIVERGED`` (the closed loop's DIVERGED bit).  Exclusion: a partition is excluded (no goal may lie in its box:
 :func:`choose_goal` passes over or moves such goals; the map ``select_goal`` partitions is the true one) when
@@ -106,7 +106,11 @@ from sims.mission_report import version as _version
 __all__ = ["TIME_LIMIT", "MIN_GAIN", "END_STATUSES", "MissionError", "MissionMetrics", "Mission", "retarget",
            "run_mission", "start_pose", "params_hash", "choose_goal"]
 
-TIME_LIMIT = 300.0  #: default simulated time limit (s)
+#: default simulated time limit (s): a guard, the mission ends MAPPED before it; on ``two_story`` (seed 0) both
+#: presets end MAPPED at 520-540 s since the goal rules of :func:`choose_goal` (was 300 s, the chapter's
+#: mission times being 262.7 s reckless and 216-309 s tactical: it cut both presets at 84 %).  The CLI's
+#: ``--time-limit`` has its own default (jaxguide/cli.py)
+TIME_LIMIT = 600.0
 SEEN_Z = 3  #: voxels above and below a path voxel that must be seen (0.6 m at 0.2 m: radius + margin)
 #: rad: a new trajectory whose first psi_f is farther from the yaw starts with a turn in place (1 rad: a
 #: 45-degree grid heading is flown, not turned to; was 0.5 rad, which turned in place before ~60 of the
