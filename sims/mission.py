@@ -66,8 +66,9 @@ camera may have seen the stairs).
 
 Seeds: ``seed=0`` starts at the scenario's r0 with yaw 0; another seed draws the start voxel from the
 free space reachable from r0 (with the planner clearance) and a yaw in [-pi, pi) from
-``numpy.random.default_rng(seed)``.  Everything else is deterministic, so the same seed gives the same
-metrics (the timings apart).
+``numpy.random.default_rng(seed)``.  Everything else is deterministic except the Replanner's repair-or-fresh
+choice, which its CostModel predicts from measured milliseconds: with ``replan_choice`` forced the same seed
+gives the same metrics (the timings apart); unforced, an equal-cost path found the other way may differ.
 """
 
 from __future__ import annotations
@@ -333,7 +334,8 @@ def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: b
                 progress: bool = True, out_dir=None,
                 plots: bool = True, observable_cache: bool = True, prior_explored=None,
                 animate: bool = False, controller=None, plant=None, corridors: str = "bubble_bath",
-                profile: bool = False, prefer_seen: bool = True, divide_root: bool = False) -> Mission:
+                profile: bool = False, prefer_seen: bool = True, divide_root: bool = False,
+                replan_choice: str | None = None) -> Mission:
     """Fly the coverage mission (see the module docstring).
 
     Args:
@@ -356,6 +358,10 @@ def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: b
             :func:`sims.quadcopter.mjx_plant`, Bubble Bath corridors); tests pass
             ``jaxguide.control.Linear()``, :func:`sims.quadcopter.rigid_plant` and ``"box"`` for a cheap loop.
         animate: keep the explored set of every 5th chunk and write ``mission_top.gif`` (with out_dir).
+        replan_choice: None (the Replanner's CostModel predicts repair or fresh A* from measured
+            milliseconds: the fastest, but the choice follows the machine's load, and an equal-cost path
+            found the other way can differ, so the flight is not bit-reproducible), or "repair" / "fresh"
+            (forced: the same seed gives the same metrics; the slow same-seed test uses "repair").
         divide_root: MAPPED only when no partition qualifies with the root divided (:func:`choose_goal`;
             off: Algorithm 3.1's rule, MAPPED once 90 % of all voxels are explored at mu1 = 0.9).
         prefer_seen: goals by :func:`choose_goal` (seen-accessible first); False: the plain
@@ -420,7 +426,9 @@ def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: b
     radius = float(params.vehicle.radius)
     rows_m = (L_max - 4) * float(params.guidance.n_t) * dT * float(params.guidance.nominal_speed)
     monitor = SafetyMonitor(params)
-    cost_model, planners = CostModel(), []
+    if replan_choice not in (None, "repair", "fresh"):
+        raise MissionError(f"replan_choice must be None, 'repair' or 'fresh', got {replan_choice!r}")
+    cost_model, planners = CostModel(force=replan_choice), []
     prof = dict.fromkeys(("goals", "planner", "schedule", "closed_loop", "camera", "map_update",
                           "collision_check"), 0.0)
 

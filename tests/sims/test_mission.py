@@ -196,7 +196,9 @@ def test_cli_mission_start_without_clearance(capsys, tmp_path):
 
 @pytest.mark.slow
 def test_small_mission_to_its_end_and_same_seed_same_metrics(tmp_path):
-    kw = dict(small=True, time_limit=60.0, progress=False)
+    # replan_choice forced: the CostModel's timing-driven repair/fresh choice made two unforced runs differ
+    # (explored 0.71821 against 0.71823 of observable, same seed)
+    kw = dict(small=True, time_limit=60.0, progress=False, replan_choice="repair")
     a = mission.run_mission("two_story", "tactical", out_dir=tmp_path, **kw)
     m = a.metrics
     assert m.status in mission.END_STATUSES
@@ -232,7 +234,7 @@ def test_mission_loop_on_a_tiny_map_cheap_controller(tmp_path):
     from sims import quadcopter as quad
 
     kw = dict(params=P, time_limit=25.0, progress=False, chunk=10, L_max=64, controller=Linear(),
-              plant=quad.rigid_plant(P.vehicle), corridors="box", observable_cache=False)
+              plant=quad.rigid_plant(P.vehicle), corridors="box", observable_cache=False, replan_choice="repair")
     a = mission.run_mission(_tiny_scenario(), out_dir=tmp_path, profile=True, **kw)
     m = a.metrics
     pr = a.profile  # every stage timed alone on the last chunk's inputs
