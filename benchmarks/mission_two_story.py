@@ -1,8 +1,8 @@
 """The two_story coverage mission (issue 16's acceptance run), both presets one after the other, one JSON line
 each appended to ``benchmarks/results/mission_two_story.jsonl``.
 
-    python benchmarks/mission_two_story.py [--presets tactical reckless] [--seed 0] [--time-limit 600]
-                                           [--divide-root] [--label TEXT] [--out-dir DIR]
+    python benchmarks/mission_two_story.py [--presets tactical reckless] [--seed 0] [--time-limit 900]
+                                           [--divide-root default|on|off] [--label TEXT] [--out-dir DIR]
 
 Each line: the commit, a label, the mission's metrics (explored / observable and / all, time, distance, distance
 to O and to walls, max roll / pitch and their limits, not-ok MPC steps, hover fallbacks, collision, status,
@@ -45,22 +45,24 @@ def run(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--presets", nargs="+", default=["tactical", "reckless"])
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--time-limit", type=float, default=600.0)
-    ap.add_argument("--divide-root", action="store_true")
+    ap.add_argument("--time-limit", type=float, default=900.0)
+    ap.add_argument("--divide-root", choices=["default", "on", "off"], default="default",
+                    help="run_mission's divide_root: its default (sims.mission.DIVIDE_ROOT), on or off")
     ap.add_argument("--label", default="")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "mission_two_story.jsonl"))
     ap.add_argument("--out-dir", default=None)
     a = ap.parse_args(argv)
-    from sims.mission import run_mission
+    from sims.mission import DIVIDE_ROOT, run_mission
 
+    divide_root = DIVIDE_ROOT if a.divide_root == "default" else a.divide_root == "on"
     commit = _commit()
     dirty = bool(os.popen(f"git -C {ROOT} status --porcelain --untracked-files=no").read().strip())
     for preset in a.presets:
         out_dir = None if a.out_dir is None else pathlib.Path(a.out_dir) / preset
         m = run_mission("two_story", preset, seed=a.seed, time_limit=a.time_limit, progress=False, out_dir=out_dir,
-                        divide_root=a.divide_root)
+                        divide_root=divide_root)
         d = m.metrics.to_dict()
-        row = {"commit": commit + ("+dirty" if dirty else ""), "label": a.label, "divide_root": a.divide_root,
+        row = {"commit": commit + ("+dirty" if dirty else ""), "label": a.label, "divide_root": divide_root,
                **{k: d[k] for k in KEYS},
                "machine": f"{os.cpu_count()}-core {platform.machine()} CPU, JAX_PLATFORMS=cpu, shared"}
         with open(a.out, "a") as f:

@@ -47,10 +47,11 @@ The loop (host Python: it is sequential; every numeric stage is its own jitted c
    governed (``yaw_margin`` = :data:`YAW_MARGIN`): within psi_max - YAW_MARGIN of the measured yaw.
 
 Stop rules (``Mission.status``, a name, never an exception): ``MAPPED`` (Algorithm 3.1 on the true explored
-set: no partition's explored ratio is below mu1; with mu1 = 0.9 the root alone is left undivided once 90 %
-of *all* voxels are explored, which on ``two_story``, 4.49 % unobservable, is 94.2 % of the observable
-ones); ``NO_REACHABLE_GOAL`` (no reachable qualifying partition remains, exclusions included);
-``TIME_LIMIT`` (simulated time >= ``time_limit``, default :data:`TIME_LIMIT` = 600 s); ``COLLISION`` (the
+set: no partition's explored ratio is below mu1, judged with the root divided (:data:`DIVIDE_ROOT`): the
+printed rule leaves the root undivided once 90 % of *all* voxels are explored (mu1 = 0.9), which on
+``two_story``, 4.49 % unobservable, is 94.2 % of the observable ones, while the chapter's missions end at
+96.5-97.2 %); ``NO_REACHABLE_GOAL`` (no reachable qualifying partition remains, exclusions included);
+``TIME_LIMIT`` (simulated time >= ``time_limit``, default :data:`TIME_LIMIT` = 900 s); ``COLLISION`` (the
 UAV sphere touches a true occupied voxel box, checked at physics rate after every chunk: the mission stops, flagged);
 ``DIVERGED`` (the closed loop's DIVERGED bit).  Exclusion: a partition is excluded (no goal may lie in its box:
 :func:`choose_goal` passes over or moves such goals; the map ``select_goal`` partitions is the true one) when
@@ -108,10 +109,10 @@ __all__ = ["TIME_LIMIT", "MIN_GAIN", "END_STATUSES", "MissionError", "MissionMet
            "run_mission", "start_pose", "params_hash", "choose_goal"]
 
 #: default simulated time limit (s): a guard, the mission ends MAPPED before it; on ``two_story`` (seed 0) both
-#: presets end MAPPED at 520-540 s since the goal rules of :func:`choose_goal` (was 300 s, the chapter's
-#: mission times being 262.7 s reckless and 216-309 s tactical: it cut both presets at 84 %).  The CLI's
-#: ``--time-limit`` has its own default (jaxguide/cli.py)
-TIME_LIMIT = 600.0
+#: presets end MAPPED at 538-548 s with the goal rules of :func:`choose_goal` and 594 s (tactical) with
+#: :data:`DIVIDE_ROOT` (was 300 s, the chapter's mission times being 262.7 s reckless and 216-309 s
+#: tactical: it cut both presets at 84 %).  The CLI's ``--time-limit`` has its own default (jaxguide/cli.py)
+TIME_LIMIT = 900.0
 SEEN_Z = 3  #: voxels above and below a path voxel that must be seen (0.6 m at 0.2 m: radius + margin)
 #: rad: a new trajectory whose first psi_f is farther from the yaw starts with a turn in place (1 rad: a
 #: 45-degree grid heading is flown, not turned to; was 0.5 rad, which turned in place before ~60 of the
@@ -133,6 +134,10 @@ REVISIT_SHARE = 0.02
 #: barycentre need not share a layer with the seen space; 1.0 m put the first goal of two_story inside the
 #: unseen first-floor slab, whose middle voxel no ray reaches)
 ACCESS_Z = 0.4
+#: default of ``run_mission(divide_root=)``: MAPPED only when no partition qualifies with the root divided
+#: (:func:`choose_goal`); Algorithm 3.2's own root rule ends the mission at mu1 = 90 % of all voxels, 94.2 % of
+#: the observable ones on two_story (tactical seed 0: MAPPED at 538 s, 94.75 %; with it: 594 s, 97.67 %)
+DIVIDE_ROOT = True
 END_STATUSES = ("MAPPED", "NO_REACHABLE_GOAL", "TIME_LIMIT", "COLLISION", "DIVERGED")
 
 
@@ -204,13 +209,14 @@ def choose_goal(gm, d2, r, v, params: Params, seen=None, relocate: bool = True,
       because two excluded boxes of 4356 voxels each counted as explored.  Now MAPPED is Algorithm 3.1's
       rule on the true explored set.
 
-    - **the root divided** (``divide_root``, off by default): Algorithm 3.2 leaves the root undivided once
-      its explored ratio reaches mu1, so Algorithm 3.1 reports MAPPED at 90 % of *all* voxels (mu1 = 0.9),
-      94.2 % of the observable ones on ``two_story``, whatever remains unexplored in one corner; the
-      chapter's missions end at 96.5-97.2 % of all voxels, past that rule.  With ``divide_root`` a MAPPED
-      answer is re-examined with the root divided (its children judged by Algorithm 3.2's rules as
-      usual): MAPPED only when none of those partitions qualifies.  A deviation from the printed stop
-      rule, so an option.
+    - **the root divided** (``divide_root``; :func:`run_mission` turns it on by default): Algorithm 3.2
+      leaves the root undivided once its explored ratio reaches mu1, so Algorithm 3.1 reports MAPPED at
+      90 % of *all* voxels (mu1 = 0.9), 94.2 % of the observable ones on ``two_story``, whatever remains
+      unexplored in one corner; the chapter's missions end at 96.5-97.2 % of all voxels, past that rule.
+      With ``divide_root`` a MAPPED answer is re-examined with the root divided (its children judged by
+      Algorithm 3.2's rules as usual): MAPPED only when none of those partitions qualifies.  A deviation
+      from the printed stop rule (the SPEC: "the map is mapped when none qualifies"), stated here and at
+      :data:`DIVIDE_ROOT`.
 
     MAPPED and the plain rule's NO_REACHABLE_GOAL are returned as they are (MAPPED: when no candidate
     passes with ``divide_root``); when no candidate passes, the
@@ -334,7 +340,7 @@ def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: b
                 progress: bool = True, out_dir=None,
                 plots: bool = True, observable_cache: bool = True, prior_explored=None,
                 animate: bool = False, controller=None, plant=None, corridors: str = "bubble_bath",
-                profile: bool = False, prefer_seen: bool = True, divide_root: bool = False,
+                profile: bool = False, prefer_seen: bool = True, divide_root: bool = DIVIDE_ROOT,
                 replan_choice: str | None = None) -> Mission:
     """Fly the coverage mission (see the module docstring).
 
@@ -363,7 +369,8 @@ def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: b
             found the other way can differ, so the flight is not bit-reproducible), or "repair" / "fresh"
             (forced: the same seed gives the same metrics; the slow same-seed test uses "repair").
         divide_root: MAPPED only when no partition qualifies with the root divided (:func:`choose_goal`;
-            off: Algorithm 3.1's rule, MAPPED once 90 % of all voxels are explored at mu1 = 0.9).
+            default :data:`DIVIDE_ROOT`; False: Algorithm 3.1's printed rule, MAPPED once 90 % of all voxels
+            are explored at mu1 = 0.9).
         prefer_seen: goals by :func:`choose_goal` (seen-accessible first); False: the plain
             :func:`jaxguide.select_goal` (the behaviour before; for comparisons).
         profile: after the mission, time every stage alone on the inputs of the last flown chunk
