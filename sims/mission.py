@@ -198,7 +198,8 @@ def choose_goal(gm, d2, r, v, params: Params, seen=None, relocate: bool = True,
       used to exclude such a partition for good, which on ``two_story`` ended a 600 s tactical mission
       MAPPED at 331 s with 92.0 % of the observable voxels (28 partitions excluded so, among them
       leaves 56 % explored).  The goal is then the partition's free unexplored voxel nearest its
-      barycentre (same metric as the snap), in the start's free component; a partition without one is
+      barycentre (same metric as the snap), in the start's free component and at least the planner
+      clearance from the grid's border (outside counts as occupied); a partition without one is
       passed over (and excluded by the mission when it is the plain rule's only choice).
 
     - **exclusions filter candidates** (``excluded``: boxes [lo, hi)): a goal voxel inside an excluded box
@@ -262,8 +263,15 @@ def choose_goal(gm, d2, r, v, params: Params, seen=None, relocate: bool = True,
     exc = np.zeros(free.shape, bool)
     for lo_e, hi_e in excluded:
         exc[lo_e[0]:hi_e[0], lo_e[1]:hi_e[1], lo_e[2]:hi_e[2]] = True
+    # a goal keeps the planner clearance from the grid's border, which counts as occupied (the map files'
+    # rule): the unexplored voxels left in a mostly explored partition are often the unseen shell itself (a
+    # roof voxel as the moved goal flew reckless two_story into the roof at 575 s, min clearance 0.20 m)
+    k = np.ceil(clearance(params) / voxel - 1e-9).astype(int)
+    inner = np.zeros(free.shape, bool)
+    inner[k[0]:free.shape[0] - k[0], k[1]:free.shape[1] - k[1], k[2]:free.shape[2] - k[2]] = True
     gv0 = tuple(np.asarray(goal.voxel))
-    if mapped is None and (acc is None or acc[gv0]) and (not relocate or not explored[gv0]) and not exc[gv0]:
+    if (mapped is None and (acc is None or acc[gv0]) and (not relocate or not explored[gv0]) and not exc[gv0]
+            and inner[gv0]):
         return goal, kind
     lab, _ = ndimage.label(free, structure=np.ones((3, 3, 3), bool))
     if mapped is None:
@@ -275,7 +283,7 @@ def choose_goal(gm, d2, r, v, params: Params, seen=None, relocate: bool = True,
         inside = np.all((s >= 0) & (s < np.array(free.shape)))
         s0 = tuple(s) if inside and free[tuple(s)] else tuple(pf[np.argmin(np.linalg.norm((pf - s) * voxel, axis=1))])
     comp = lab == lab[s0]  # the start's free component
-    target = comp & ~exc & (~explored if relocate else True)
+    target = comp & ~exc & (~explored if relocate else True) & inner
     g = params.guidance
     part = goal.part
     rk = rank_goals(part.counts, part.leaf, jnp.asarray(origin), np.asarray(r, float), np.asarray(v, float),
@@ -291,7 +299,7 @@ def choose_goal(gm, d2, r, v, params: Params, seen=None, relocate: bool = True,
         gv = goal_voxel(pts, lo[i], hi[i], voxel)
         if not comp[tuple(gv)]:
             continue
-        if exc[tuple(gv)] or (relocate and explored[tuple(gv)]):
+        if exc[tuple(gv)] or (relocate and explored[tuple(gv)]) or not inner[tuple(gv)]:
             box = target[lo[i][0]:hi[i][0], lo[i][1]:hi[i][1], lo[i][2]:hi[i][2]]
             if not box.any():
                 continue

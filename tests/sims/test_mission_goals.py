@@ -92,7 +92,15 @@ def test_choose_goal_moves_an_explored_barycentre_voxel_inside_its_partition():
     assert np.all(b >= lo[plain.partition]) and np.all(b < hi[plain.partition])
     assert np.abs(b - np.asarray(plain.voxel)).max() == 1  # the nearest unexplored voxel: a neighbour
     np.testing.assert_allclose(g1.point, np.asarray(m.origin) + b * 0.2)
-
+    # the unexplored voxels left near the grid's top only (the border counts as occupied): no moved goal
+    # within the clearance of it (a roof voxel as the goal flew reckless two_story into the roof)
+    ex = np.ones(occ.shape, bool)
+    ex[:, :, 17:] = False
+    gm, d2 = _goal_map(jg.World.from_map(make_map(np.zeros_like(occ), ex, voxel=0.2), p), [])
+    plain3 = jg.select_goal(gm, r, v, p, d2=d2)
+    assert jg.ok(plain3.status) and plain3.voxel[2] >= 17  # the plain rule's goal: within the margin
+    g3, a3 = mission.choose_goal(gm, d2, r, v, p, None)
+    assert a3 == "excluded" or np.asarray(g3.voxel)[2] < 17
 
 def test_exclusions_filter_goals_and_do_not_count_as_explored():
     """An excluded box used to count as explored in the map select_goal partitions: it lifted the root's
