@@ -56,7 +56,8 @@ def run(argv=None) -> int:
 
     divide_root = DIVIDE_ROOT if a.divide_root == "default" else a.divide_root == "on"
     commit = _commit()
-    dirty = bool(os.popen(f"git -C {ROOT} status --porcelain --untracked-files=no").read().strip())
+    dirty = bool(os.popen(f"git -C {ROOT} status --porcelain --untracked-files=no -- . ':!benchmarks/results'")
+                 .read().strip())  # the results file itself does not make the code dirty
     for preset in a.presets:
         out_dir = None if a.out_dir is None else pathlib.Path(a.out_dir) / preset
         m = run_mission("two_story", preset, seed=a.seed, time_limit=a.time_limit, progress=False, out_dir=out_dir,
