@@ -7,7 +7,9 @@
 The loop (host Python: it is sequential; every numeric stage is its own jitted call):
 
 1. **see** from r0: one camera frame (:mod:`sims.camera`) at the start pose; ``World.update``.
-2. **goal** (Algorithm 3.1, :func:`jaxguide.select_goal`) on the current World from the measured r, v.
+2. **goal** (Algorithm 3.1, :func:`jaxguide.select_goal`) on the current World from the measured r, v,
+   preferring a *seen-accessible* partition (:func:`choose_goal`: not reached by climbing through unseen
+   space, such as a second floor through an unseen ceiling).
    MAPPED ends the mission (``MAPPED``); NO_REACHABLE_GOAL ends it (``NO_REACHABLE_GOAL``).  A goal
    whose voxel is already explored is skipped and its partition excluded (below).
 3. **plan**: Algorithm 3.3 (:class:`jaxguide.planning.safety.SafetyMonitor`: the danger cylinder while
@@ -44,23 +46,30 @@ The loop (host Python: it is sequential; every numeric stage is its own jitted c
    began (the Hurwitz law of (3.17) alone), never the failed solve's elastic solution; and psi_f is
    governed (``yaw_margin`` = :data:`YAW_MARGIN`): within psi_max - YAW_MARGIN of the measured yaw.
 
-Stop rules (``Mission.status``, a name, never an exception): ``MAPPED``; ``NO_REACHABLE_GOAL`` (no
-reachable qualifying partition remains, exclusions included); ``TIME_LIMIT`` (simulated time >=
-``time_limit``, default :data:`TIME_LIMIT` = 300 s); ``COLLISION`` (the UAV sphere touches a true
-occupied voxel box, checked at physics rate after every chunk: the mission stops, flagged);
-``DIVERGED`` (the closed loop's DIVERGED bit).  Exclusion: a partition is excluded (its box counts as
-explored for goal selection only: ``select_goal`` sees explored | excluded boxes, with O unchanged) when
-its goal voxel was explored before the flight to it started, when the planner fails, or when its goal
+Stop rules (``Mission.status``, a name, never an exception): ``MAPPED`` (Algorithm 3.1 on the true explored
+set: no partition's explored ratio is below mu1, judged with the root divided (:data:`DIVIDE_ROOT`): the
+printed rule leaves the root undivided once 90 % of *all* voxels are explored (mu1 = 0.9), which on
+``two_story``, 4.49 % unobservable, is 94.2 % of the observable ones, while the chapter's missions end at
+96.5-97.2 %); ``NO_REACHABLE_GOAL`` (no reachable qualifying partition remains, exclusions included);
+``TIME_LIMIT`` (simulated time >= ``time_limit``, default :data:`TIME_LIMIT` = 900 s); ``COLLISION`` (the
+UAV sphere touches a true occupied voxel box, checked at physics rate after every chunk: the mission stops, flagged);
+``DIVERGED`` (the closed loop's DIVERGED bit).  Exclusion: a partition is excluded (no goal may lie in its box:
+:func:`choose_goal` passes over or moves such goals; the map ``select_goal`` partitions is the true one) when
+its goal voxel was explored before the flight to it started (:func:`choose_goal` first moves such a goal
+to the partition's nearest unexplored free voxel, so this happens only to a partition without one), when
+the planner fails, or when its goal
 was detected while the explored count grew by fewer than :data:`MIN_GAIN` voxels since the goal was
 chosen (``min_gain``); and, *temporarily*, when its goal stalled (no seen path ahead, or not detected
 within :data:`GOAL_TIMEOUT`): such an exclusion lapses once :data:`REVISIT_SHARE` of all voxels has been
-explored since, and all of them lapse when MAPPED would otherwise end a mission whose map grew since the
-last such re-admission (a stalled second-floor goal is retried once the camera may have seen the stairs).
+explored since, and all of them lapse when the exclusions would otherwise end a mission (no candidate
+left) whose map grew since the last such re-admission (a stalled second-floor goal is retried once the
+camera may have seen the stairs).
 
 Seeds: ``seed=0`` starts at the scenario's r0 with yaw 0; another seed draws the start voxel from the
 free space reachable from r0 (with the planner clearance) and a yaw in [-pi, pi) from
-``numpy.random.default_rng(seed)``.  Everything else is deterministic, so the same seed gives the same
-metrics (the timings apart).
+``numpy.random.default_rng(seed)``.  Everything else is deterministic except the Replanner's repair-or-fresh
+choice, which its CostModel predicts from measured milliseconds: with ``replan_choice`` forced the same seed
+gives the same metrics (the timings apart); unforced, an equal-cost path found the other way may differ.
 """
 
 from __future__ import annotations
@@ -76,20 +85,34 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxguide.goals import node_boxes, select_goal
+from jaxguide.goals import Goal, leaves_from_counts, node_boxes, rank_goals, select_goal
 from jaxguide.params import ParameterError, Params, clearance, preset, validate
 from jaxguide.status import Status, ok
 from jaxguide.voxels import make_map, world_to_index
 from jaxguide.world import World
 from sims import camera, scenarios
-from sims.mission_paths import _blocked, _cut, _frontier, _goal_map, _heading, _wrap, layer_distance  # noqa: F401
+from sims.mission_paths import (  # noqa: F401
+    _blocked,
+    _cut,
+    _frontier,
+    _goal_map,
+    _heading,
+    _wrap,
+    goal_voxel,
+    layer_distance,
+    seen_access,
+)
 from sims.mission_report import Mission, MissionMetrics, params_hash
 from sims.mission_report import version as _version
 
 __all__ = ["TIME_LIMIT", "MIN_GAIN", "END_STATUSES", "MissionError", "MissionMetrics", "Mission", "retarget",
-           "run_mission", "start_pose", "params_hash"]
+           "run_mission", "start_pose", "params_hash", "choose_goal"]
 
-TIME_LIMIT = 300.0  #: default simulated time limit (s)
+#: default simulated time limit (s): a guard, the mission ends MAPPED before it; on ``two_story`` (seed 0) both
+#: presets end MAPPED at 538-548 s with the goal rules of :func:`choose_goal` and 594 s (tactical) with
+#: :data:`DIVIDE_ROOT` (was 300 s, the chapter's mission times being 262.7 s reckless and 216-309 s
+#: tactical: it cut both presets at 84 %).  The CLI's ``--time-limit`` has its own default (jaxguide/cli.py)
+TIME_LIMIT = 900.0
 SEEN_Z = 3  #: voxels above and below a path voxel that must be seen (0.6 m at 0.2 m: radius + margin)
 #: rad: a new trajectory whose first psi_f is farther from the yaw starts with a turn in place (1 rad: a
 #: 45-degree grid heading is flown, not turned to; was 0.5 rad, which turned in place before ~60 of the
@@ -106,6 +129,15 @@ MIN_GAIN = 50  #: explored voxels a goal must add between its choice and its det
 #: explored since (the camera may have seen the way by then), and all lapse when MAPPED would end a mission
 #: whose map grew since the last such re-admission
 REVISIT_SHARE = 0.02
+#: m: a seen-accessible goal (:func:`choose_goal`) may lie this far above or below the space reached from
+#: the UAV through seen space and along unseen horizontal layers (two voxels: a partition's snapped
+#: barycentre need not share a layer with the seen space; 1.0 m put the first goal of two_story inside the
+#: unseen first-floor slab, whose middle voxel no ray reaches)
+ACCESS_Z = 0.4
+#: default of ``run_mission(divide_root=)``: MAPPED only when no partition qualifies with the root divided
+#: (:func:`choose_goal`); Algorithm 3.2's own root rule ends the mission at mu1 = 90 % of all voxels, 94.2 % of
+#: the observable ones on two_story (tactical seed 0: MAPPED at 538 s, 94.75 %; with it: 594 s, 97.67 %)
+DIVIDE_ROOT = True
 END_STATUSES = ("MAPPED", "NO_REACHABLE_GOAL", "TIME_LIMIT", "COLLISION", "DIVERGED")
 
 
@@ -143,6 +175,146 @@ def retarget(state, traj, world, psi_f=None):
     )  # fmt: skip
 
 
+def choose_goal(gm, d2, r, v, params: Params, seen=None, relocate: bool = True,
+                excluded=(), divide_root: bool = False) -> tuple[Goal, str]:
+    """Algorithm 3.1's goal, preferring one the UAV can reach through space its camera can see, and never
+    a voxel already explored while its partition has unexplored free voxels.
+
+    :func:`jaxguide.select_goal` takes, among the qualifying partitions ordered by their distance to the
+    blend point (3.1), the first whose barycentre is *accessible* (greedy A* on the free space with the
+    planner clearance, unexplored voxels free by Remark 3.1).  Two readings change that here:
+
+    - **seen-accessible first** (``seen`` given): on a two-story map a second-floor partition is
+      accessible from the first floor through the unseen first-floor ceiling: the path climbs into space
+      the forward camera cannot see, the frontier cut stops the UAV under it, and it searches the ceiling
+      for the stairwell until the goal stalls (70 s tactical, 91 + 64 s reckless on ``two_story`` seed 0,
+      300 s missions, before this rule).  So "accessible" is read as *seen-accessible* first: the same
+      candidates in the same order, the first whose goal voxel lies in
+      :func:`sims.mission_paths.seen_access` (seen space, unseen space along its horizontal layers, and
+      :data:`ACCESS_Z` above or below) and in the start's free component.  A second floor becomes
+      seen-accessible once the camera has seen the stair (the seen space then climbs it).
+    - **an unexplored goal voxel** (``relocate``): the barycentre's voxel may already be explored while
+      its partition is not (Algorithm 3.1 would "detect" it at once and choose it again); the mission
+      used to exclude such a partition for good, which on ``two_story`` ended a 600 s tactical mission
+      MAPPED at 331 s with 92.0 % of the observable voxels (28 partitions excluded so, among them
+      leaves 56 % explored).  The goal is then the partition's free unexplored voxel nearest its
+      barycentre (same metric as the snap), in the start's free component and at least the planner
+      clearance from the grid's border (outside counts as occupied); a partition without one is
+      passed over (and excluded by the mission when it is the plain rule's only choice).
+
+    - **exclusions filter candidates** (``excluded``: boxes [lo, hi)): a goal voxel inside an excluded box
+      moves like an explored one (to the nearest unexplored free voxel of its partition outside every
+      excluded box), or the partition is passed over.  The mission used to count excluded boxes as
+      explored in the map ``select_goal`` partitions, which also raised the root's explored ratio: on
+      ``two_story`` (tactical, 600 s) MAPPED came at 89.4 % of all voxels explored, below mu1 = 0.9,
+      because two excluded boxes of 4356 voxels each counted as explored.  Now MAPPED is Algorithm 3.1's
+      rule on the true explored set.
+
+    - **the root divided** (``divide_root``; :func:`run_mission` turns it on by default): Algorithm 3.2
+      leaves the root undivided once its explored ratio reaches mu1, so Algorithm 3.1 reports MAPPED at
+      90 % of *all* voxels (mu1 = 0.9), 94.2 % of the observable ones on ``two_story``, whatever remains
+      unexplored in one corner; the chapter's missions end at 96.5-97.2 % of all voxels, past that rule.
+      With ``divide_root`` a MAPPED answer is re-examined with the root divided (its children judged by
+      Algorithm 3.2's rules as usual): MAPPED only when none of those partitions qualifies.  A deviation
+      from the printed stop rule (the SPEC: "the map is mapped when none qualifies"), stated here and at
+      :data:`DIVIDE_ROOT`.
+
+    MAPPED and the plain rule's NO_REACHABLE_GOAL are returned as they are (MAPPED: when no candidate
+    passes with ``divide_root``); when no candidate passes, the
+    plain goal comes back with status NO_REACHABLE_GOAL and access ``"excluded"`` (every reachable
+    qualifying partition excluded or without a free unexplored voxel).
+
+    Args:
+        gm, d2: the goal map and its distance field (:func:`sims.mission_paths._goal_map`).
+        r, v: f[3] UAV position (m) and velocity (m/s).
+        params: the mission's Params.
+        seen: bool[nx, ny, nz], voxels a path may enter (the mission's frontier mask); None: no
+            seen-accessible preference.
+        relocate: move an explored goal voxel to the partition's nearest unexplored free voxel.
+        excluded: sequence of (lo int[3], hi int[3]) voxel boxes no goal may lie in.
+        divide_root: re-examine MAPPED with the root divided (above).
+
+    Returns:
+        (:class:`jaxguide.goals.Goal`, access): ``"seen"`` (seen-accessible), ``"any"`` (none
+        seen-accessible: the first passing candidate), ``"plain"`` (no seen preference: ``seen`` None or
+        the UAV's voxel not in it) or ``"excluded"`` (none passes; status NO_REACHABLE_GOAL).
+    """
+    from scipy import ndimage
+
+    from jaxguide.planning.graph import free_mask
+
+    goal = select_goal(gm, r, v, params, d2=d2)
+    mapped = None
+    if divide_root and goal.status & int(Status.MAPPED) and goal.part is not None:
+        t = goal.part.counts
+        t2 = dataclasses.replace(t, n_explored=(jnp.zeros_like(t.n_explored[0]),) + tuple(t.n_explored[1:]))
+        g_ = params.guidance
+        p2 = leaves_from_counts(t2, g_.mu1, g_.mu3, g_.mu4, g_.mu5)._replace(counts=t2)
+        mapped, goal = goal, goal._replace(part=p2, status=int(Status.SOLVED))
+    if mapped is None and ((seen is None and not relocate and not len(excluded)) or not ok(goal.status)):
+        return goal, "plain"
+    free = np.asarray(free_mask(np.asarray(d2), clearance(params)))
+    explored = np.asarray(gm.explored, bool)
+    voxel = np.asarray(gm.voxel, float)
+    origin = np.asarray(gm.origin, float)
+    s = np.floor((np.asarray(r, float) - origin) / voxel + 0.5).astype(int)
+    acc = None if seen is None else seen_access(free, seen, s, int(round(ACCESS_Z / float(voxel[2]))))
+    kind = "plain" if acc is None else "seen"
+    exc = np.zeros(free.shape, bool)
+    for lo_e, hi_e in excluded:
+        exc[lo_e[0]:hi_e[0], lo_e[1]:hi_e[1], lo_e[2]:hi_e[2]] = True
+    # a goal keeps the planner clearance from the grid's border, which counts as occupied (the map files'
+    # rule): the unexplored voxels left in a mostly explored partition are often the unseen shell itself (a
+    # roof voxel as the moved goal flew reckless two_story into the roof at 575 s, min clearance 0.20 m)
+    k = np.ceil(clearance(params) / voxel - 1e-9).astype(int)
+    inner = np.zeros(free.shape, bool)
+    inner[k[0]:free.shape[0] - k[0], k[1]:free.shape[1] - k[1], k[2]:free.shape[2] - k[2]] = True
+    gv0 = tuple(np.asarray(goal.voxel))
+    if (mapped is None and (acc is None or acc[gv0]) and (not relocate or not explored[gv0]) and not exc[gv0]
+            and inner[gv0]):
+        return goal, kind
+    lab, _ = ndimage.label(free, structure=np.ones((3, 3, 3), bool))
+    if mapped is None:
+        s0 = tuple(np.asarray(goal.voxel))  # the plain goal is in the start's free component
+    else:  # the start voxel, snapped to the nearest free one as select_goal does
+        pf = np.argwhere(free)
+        if not len(pf):
+            return mapped, "plain"
+        inside = np.all((s >= 0) & (s < np.array(free.shape)))
+        s0 = tuple(s) if inside and free[tuple(s)] else tuple(pf[np.argmin(np.linalg.norm((pf - s) * voxel, axis=1))])
+    comp = lab == lab[s0]  # the start's free component
+    target = comp & ~exc & (~explored if relocate else True) & inner
+    g = params.guidance
+    part = goal.part
+    rk = rank_goals(part.counts, part.leaf, jnp.asarray(origin), np.asarray(r, float), np.asarray(v, float),
+                    g.mu1, g.mu2)
+    cand = np.flatnonzero(np.asarray(rk.qualifies))
+    tie = 1e-9  # jaxguide.goals._TIE: the same ordering as select_goal
+    order = cand[np.lexsort((cand, np.round(np.asarray(rk.d_bary)[cand] / tie),
+                             np.round(np.asarray(rk.d_box)[cand] / tie)))]
+    lo, hi, _ = node_boxes(part.counts.shape, part.counts.depth)
+    pts = np.argwhere(free)
+    first = None
+    for n, i in enumerate(order, 1):
+        gv = goal_voxel(pts, lo[i], hi[i], voxel)
+        if not comp[tuple(gv)]:
+            continue
+        if exc[tuple(gv)] or (relocate and explored[tuple(gv)]) or not inner[tuple(gv)]:
+            box = target[lo[i][0]:hi[i][0], lo[i][1]:hi[i][1], lo[i][2]:hi[i][2]]
+            if not box.any():
+                continue
+            gv = goal_voxel(np.argwhere(box) + lo[i], lo[i], hi[i], voxel)
+        g_i = goal._replace(point=origin + gv * voxel, voxel=gv, partition=int(i), tried=n)
+        if acc is None or acc[tuple(gv)]:
+            return g_i, kind
+        first = g_i if first is None else first
+    if first is None:
+        if mapped is not None:
+            return mapped, "plain"
+        return goal._replace(status=int(Status.NO_REACHABLE_GOAL)), "excluded"
+    return first, "any"
+
+
 def start_pose(sc: scenarios.Scenario, params: Params, seed: int = 0):
     """(r0 f[3] m, yaw rad) of a seed (see the module docstring); MissionError if r0 lacks clearance."""
     reach = camera.reachable_free(sc.map, sc.start, params)
@@ -176,7 +348,8 @@ def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: b
                 progress: bool = True, out_dir=None,
                 plots: bool = True, observable_cache: bool = True, prior_explored=None,
                 animate: bool = False, controller=None, plant=None, corridors: str = "bubble_bath",
-                profile: bool = False) -> Mission:
+                profile: bool = False, prefer_seen: bool = True, divide_root: bool = DIVIDE_ROOT,
+                replan_choice: str | None = None) -> Mission:
     """Fly the coverage mission (see the module docstring).
 
     Args:
@@ -199,6 +372,15 @@ def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: b
             :func:`sims.quadcopter.mjx_plant`, Bubble Bath corridors); tests pass
             ``jaxguide.control.Linear()``, :func:`sims.quadcopter.rigid_plant` and ``"box"`` for a cheap loop.
         animate: keep the explored set of every 5th chunk and write ``mission_top.gif`` (with out_dir).
+        replan_choice: None (the Replanner's CostModel predicts repair or fresh A* from measured
+            milliseconds: the fastest, but the choice follows the machine's load, and an equal-cost path
+            found the other way can differ, so the flight is not bit-reproducible), or "repair" / "fresh"
+            (forced: the same seed gives the same metrics; the slow same-seed test uses "repair").
+        divide_root: MAPPED only when no partition qualifies with the root divided (:func:`choose_goal`;
+            default :data:`DIVIDE_ROOT`; False: Algorithm 3.1's printed rule, MAPPED once 90 % of all voxels
+            are explored at mu1 = 0.9).
+        prefer_seen: goals by :func:`choose_goal` (seen-accessible first); False: the plain
+            :func:`jaxguide.select_goal` (the behaviour before; for comparisons).
         profile: after the mission, time every stage alone on the inputs of the last flown chunk
             (:func:`sims.mission_profile.profile_stages`): ``Mission.profile``, and ``profile.json`` plus a
             ``profile`` entry in ``metrics.json`` (with out_dir).
@@ -259,7 +441,9 @@ def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: b
     radius = float(params.vehicle.radius)
     rows_m = (L_max - 4) * float(params.guidance.n_t) * dT * float(params.guidance.nominal_speed)
     monitor = SafetyMonitor(params)
-    cost_model, planners = CostModel(), []
+    if replan_choice not in (None, "repair", "fresh"):
+        raise MissionError(f"replan_choice must be None, 'repair' or 'fresh', got {replan_choice!r}")
+    cost_model, planners = CostModel(force=replan_choice), []
     prof = dict.fromkeys(("goals", "planner", "schedule", "closed_loop", "camera", "map_update",
                           "collision_check"), 0.0)
 
@@ -385,10 +569,14 @@ def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: b
                 log("max_goals")
                 break
             tg = time.perf_counter()
-            gm, d2 = _goal_map(world, active_exclusions())
-            goal = select_goal(gm, r, v, params, d2=d2)
+            gm, d2 = _goal_map(world, [])  # the true explored set: MAPPED is Algorithm 3.1's rule on it
+            goal, access = choose_goal(gm, d2, r, v, params, seen_free() if prefer_seen else None,
+                                       excluded=active_exclusions(), divide_root=divide_root)
             prof["goals"] += time.perf_counter() - tg
             if goal.status & int(Status.MAPPED):
+                status = "MAPPED"
+                break
+            if access == "excluded":  # every reachable qualifying partition is excluded
                 waiting = [i for i, e in enumerate(excluded) if e[2] and int(explored.sum()) - e[3] < revisit]
                 if waiting and int(explored.sum()) > n_readmit:  # the map grew since: try the stalled ones again
                     n_readmit = int(explored.sum())
@@ -396,7 +584,7 @@ def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: b
                         excluded[i] = (*excluded[i][:3], -revisit)
                     log("readmit", partitions=len(waiting))
                     continue
-                status = "MAPPED"
+                status = "NO_REACHABLE_GOAL"
                 break
             if not ok(goal.status):
                 status = "NO_REACHABLE_GOAL"
@@ -407,7 +595,7 @@ def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: b
                 continue
             goals.append(gp)
             goal_t.append(t_sim)
-            log("goal", point=gp.round(3).tolist(), partition=int(goal.partition))
+            log("goal", point=gp.round(3).tolist(), partition=int(goal.partition), access=access)
             n_e0 = int(explored.sum())
             tp = time.perf_counter()
             bias = monitor(world, r, gp)
