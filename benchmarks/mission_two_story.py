@@ -25,7 +25,8 @@ sys.path.insert(0, str(ROOT))
 KEYS = ["scenario", "preset", "seed", "status", "time_limit_s", "explored_of_observable", "explored_of_all",
         "unobservable_share", "explored_voxels", "observable_voxels", "total_voxels", "mission_time_s",
         "distance_flown_m", "mean_distance_to_O_m", "std_distance_to_O_m", "mean_distance_to_walls_m",
-        "std_distance_to_walls_m", "mean_speed_mps", "std_speed_mps", "max_roll_deg", "max_pitch_deg",
+        "std_distance_to_walls_m", "mean_distance_to_known_O_m", "std_distance_to_known_O_m", "mean_speed_mps",
+        "std_speed_mps", "max_roll_deg", "max_pitch_deg",
         "roll_limit_deg", "pitch_limit_deg", "not_ok_mpc_steps", "mpc_steps", "hover_fallbacks", "collision",
         "min_clearance_m", "voxels_per_s", "goal_points", "goals_detected", "excluded_partitions", "replans",
         "compile_time_s", "wall_time_s", "cpu_time_s", "real_time_factor", "load_average", "params_hash"]

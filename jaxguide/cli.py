@@ -116,6 +116,7 @@ def _cmd_mission(args) -> int:
     print(f"jaxguide mission: scenario {sc.name!r}{' (small)' if args.small else ''}, preset {args.preset!r}, "
           f"seed {args.seed}, time limit {args.time_limit:g} s simulated")
     ms = run_mission(sc, args.preset, seed=args.seed, time_limit=args.time_limit, params=params,
+                     replan_choice=None if args.replan == "auto" else args.replan,
                      progress=not args.no_progress, out_dir=args.out, prior_explored=prior, animate=args.animate,
                      profile=args.profile)
     m = ms.metrics
@@ -123,8 +124,9 @@ def _cmd_mission(args) -> int:
           f"observable voxels ({100 * m.explored_of_all:.2f}% of all; unobservable {100 * m.unobservable_share:.2f}%)"
           f", {m.voxels_per_s:.1f} voxels/s; goal points {m.goal_points}, replans {m.replans}")
     print(f"flown {m.distance_flown_m:.2f} m; distance to O mean {m.mean_distance_to_O_m:.2f} "
-          f"(std {m.std_distance_to_O_m:.2f}) m; speed {m.mean_speed_mps:.2f} ({m.std_speed_mps:.2f}) m/s; max pitch / "
-          f"roll {m.max_pitch_deg:.2f} / {m.max_roll_deg:.2f} deg; min clearance {m.min_clearance_m:.3f} m"
+          f"(std {m.std_distance_to_O_m:.2f}) m, to O as known then {m.mean_distance_to_known_O_m:.2f} "
+          f"({m.std_distance_to_known_O_m:.2f}) m; speed {m.mean_speed_mps:.2f} ({m.std_speed_mps:.2f}) m/s; "
+          f"max pitch / roll {m.max_pitch_deg:.2f} / {m.max_roll_deg:.2f} deg; min clearance {m.min_clearance_m:.3f} m"
           f"{' COLLISION' if m.collision else ''}")
     print(f"wall {m.wall_time_s:.1f} s (compile ~{m.compile_time_s:.1f} s), cpu {m.cpu_time_s:.1f} s, real-time "
           f"factor {m.real_time_factor:.2f} (load {m.load_average})")
@@ -271,7 +273,13 @@ def build_parser() -> argparse.ArgumentParser:
     mp.add_argument("--start", type=float, nargs=3, metavar=("X", "Y", "Z"), default=None, help="start (m)")
     mp.add_argument("--params", default=None, help="a parameter file (Params.to_json)")
     mp.add_argument("--out", default="jaxguide_mission", help="output folder (default ./jaxguide_mission)")
-    mp.add_argument("--time-limit", type=float, default=300.0, help="simulated seconds (default 300)")
+    # = sims.mission.TIME_LIMIT (a test checks), literal here: parsing must not import JAX
+    mp.add_argument("--time-limit", type=float, default=900.0,
+                    help="simulated seconds (default 900, a guard: two_story ends MAPPED at 520-600 s)")
+    mp.add_argument("--replan", choices=["auto", "repair", "fresh"], default="auto",
+                    help="auto (default): the Replanner picks a D* Lite repair or a fresh A* by measured CPU time "
+                         "(equal costs; two runs may differ where equal-cost paths tie); repair or fresh: forced, "
+                         "the same seed gives the same metrics.json bit for bit")
     mp.add_argument("--small", action="store_true", help="the scenario's small variant")
     mp.add_argument("--animate", action="store_true", help="also write mission_top.gif")
     mp.add_argument("--profile", action="store_true",

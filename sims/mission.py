@@ -91,6 +91,7 @@ from jaxguide.status import Status, ok
 from jaxguide.voxels import make_map, world_to_index
 from jaxguide.world import World
 from sims import camera, scenarios
+from sims.metrics import distance_to_known_obstacles
 from sims.mission_paths import (  # noqa: F401
     _blocked,
     _cut,
@@ -432,6 +433,8 @@ def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: b
     explored, _ = camera.observe(vm, x0[None], params)
     world = World.from_map(vm.replace(explored=np.asarray(explored)), params)
     explored = np.asarray(explored)
+    # when each voxel was first explored (s; the end of the chunk whose frames saw it): O as known at time t
+    explored_at = np.where(explored, 0.0, np.inf)
     plant = quad.mjx_plant(params.vehicle) if plant is None else plant
     loop = ClosedLoop(plant, MPC() if controller is None else controller, corridors=corridors, record_physics=True,
                       fallback="hover", yaw_margin=YAW_MARGIN)
@@ -501,6 +504,7 @@ def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: b
         fx, fv = cam.frames(rec.x, g0)
         explored, _ = camera.observe(world.map.replace(occupied=occ, explored=explored), fx, params, valid=fv)
         explored = np.asarray(explored)
+        explored_at[explored & np.isinf(explored_at)] = t_sim
         t2 = time.perf_counter()
         prof["camera"] += t2 - t1
         world = world.update(explored_new=explored)
@@ -687,6 +691,9 @@ def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: b
     speed = np.linalg.norm(x[:, 6:9], axis=1) if len(x) else np.zeros(0)
     d_w = layer_distance(occ, sc.map.origin, sc.map.voxel, x[:, 0:3]) if len(x) else np.zeros(0)
     d_w = d_w[np.isfinite(d_w)]
+    d_k = distance_to_known_obstacles(x[:, 0:3], t, occ, explored_at, sc.map.origin, sc.map.voxel) if len(x) else \
+        np.zeros(0)
+    d_k = d_k[np.isfinite(d_k)]
     compile_s = max(chunk_wall[0] - float(np.median(chunk_wall[1:])), 0.0) if len(chunk_wall) > 1 else (
         chunk_wall[0] if chunk_wall else 0.0)
     f = lambda a, fn: float(fn(a)) if len(a) else float("nan")  # noqa: E731
@@ -703,6 +710,7 @@ def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: b
         distance_flown_m=float(np.linalg.norm(np.diff(x[:, 0:3], axis=0), axis=1).sum()) if len(x) > 1 else 0.0,
         mean_distance_to_O_m=f(d_c, np.mean), std_distance_to_O_m=f(d_c, np.std),
         mean_distance_to_walls_m=f(d_w, np.mean), std_distance_to_walls_m=f(d_w, np.std),
+        mean_distance_to_known_O_m=f(d_k, np.mean), std_distance_to_known_O_m=f(d_k, np.std),
         mean_speed_mps=f(speed, np.mean), std_speed_mps=f(speed, np.std),
         max_roll_deg=f(np.degrees(np.abs(x[:, 3])), np.max), max_pitch_deg=f(np.degrees(np.abs(x[:, 4])), np.max),
         roll_limit_deg=float(np.degrees(veh.phi_max)), pitch_limit_deg=float(np.degrees(veh.theta_max)),

@@ -61,6 +61,10 @@ class MissionMetrics:
     mean_distance_to_walls_m: float  #: to the true occupied centres in the UAV's own horizontal layer (no floor
     #: or ceiling), physics rate: how close the UAV flies to walls and furniture
     std_distance_to_walls_m: float
+    mean_distance_to_known_O_m: float  #: to O as known at the time (occupied AND explored by then: the set the
+    #: guidance sees, Remark 3.1; the chapter's "distance from the obstacles' set O"), physics rate, samples
+    #: while O was empty left out
+    std_distance_to_known_O_m: float
     mean_speed_mps: float
     std_speed_mps: float
     max_roll_deg: float

@@ -193,3 +193,22 @@ def test_real_small_flight(tmp_path):
     assert (tmp_path / "o" / "metrics.json").exists()
     assert "Failed to import" not in r.stdout + r.stderr
     assert not math.isnan(float(r.stdout.split("flown ")[1].split(" m")[0]))
+
+
+def test_mission_defaults_match_the_library_and_replan_reaches_run_mission(monkeypatch, tmp_path):
+    """The parser's literal --time-limit default is sims.mission.TIME_LIMIT; --replan maps to replan_choice."""
+    from sims import mission
+
+    args = cli.build_parser().parse_args(["mission"])
+    assert args.time_limit == mission.TIME_LIMIT and args.replan == "auto"
+    seen = {}
+
+    def fake(sc, preset, **kw):
+        seen.update(kw)
+        raise SystemExit(0)
+
+    monkeypatch.setattr(mission, "run_mission", fake)
+    for flag, want in (("auto", None), ("repair", "repair"), ("fresh", "fresh")):
+        with pytest.raises(SystemExit):
+            cli.main(["mission", "--small", "--replan", flag, "--out", str(tmp_path / flag)])
+        assert seen["replan_choice"] == want
