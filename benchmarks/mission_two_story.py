@@ -2,7 +2,7 @@
 each appended to ``benchmarks/results/mission_two_story.jsonl``.
 
     python benchmarks/mission_two_story.py [--presets tactical reckless] [--seed 0] [--time-limit 900]
-                                           [--divide-root default|on|off] [--label TEXT] [--out-dir DIR]
+                                           [--divide-root default|on|off] [--label TEXT] [--out-dir DIR] [--quick]
 
 Each line: the commit, a label, the mission's metrics (explored / observable and / all, time, distance, distance
 to O and to walls, max roll / pitch and their limits, not-ok MPC steps, hover fallbacks, collision, status,
@@ -52,6 +52,8 @@ def run(argv=None) -> int:
     ap.add_argument("--label", default="")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "mission_two_story.jsonl"))
     ap.add_argument("--out-dir", default=None)
+    ap.add_argument("--quick", action="store_true",
+                    help="CI smoke run: the small two_story, tactical, 20 s simulated; prints its line, writes nothing")
     a = ap.parse_args(argv)
     from sims.mission import DIVIDE_ROOT, run_mission
 
@@ -59,16 +61,18 @@ def run(argv=None) -> int:
     commit = _commit()
     dirty = bool(os.popen(f"git -C {ROOT} status --porcelain --untracked-files=no -- . ':!benchmarks/results'")
                  .read().strip())  # the results file itself does not make the code dirty
-    for preset in a.presets:
-        out_dir = None if a.out_dir is None else pathlib.Path(a.out_dir) / preset
-        m = run_mission("two_story", preset, seed=a.seed, time_limit=a.time_limit, progress=False, out_dir=out_dir,
-                        divide_root=divide_root)
+    presets, limit = (["tactical"], 20.0) if a.quick else (a.presets, a.time_limit)
+    for preset in presets:
+        out_dir = None if a.out_dir is None or a.quick else pathlib.Path(a.out_dir) / preset
+        m = run_mission("two_story", preset, small=a.quick, seed=a.seed, time_limit=limit, progress=False,
+                        out_dir=out_dir, divide_root=divide_root)
         d = m.metrics.to_dict()
         row = {"commit": commit + ("+dirty" if dirty else ""), "label": a.label, "divide_root": divide_root,
                **{k: d[k] for k in KEYS},
                "machine": f"{os.cpu_count()}-core {platform.machine()} CPU, JAX_PLATFORMS=cpu, shared"}
-        with open(a.out, "a") as f:
-            f.write(json.dumps(row) + "\n")
+        if not a.quick:
+            with open(a.out, "a") as f:
+                f.write(json.dumps(row) + "\n")
         print(json.dumps({k: row[k] for k in ("preset", "status", "explored_of_observable", "mission_time_s",
                                               "wall_time_s", "cpu_time_s", "load_average")}), flush=True)
     return 0
