@@ -21,6 +21,9 @@ import sys
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+from missions import _commit  # noqa: E402  (one git-hash helper for both mission benchmarks)
 
 KEYS = ["scenario", "preset", "seed", "status", "time_limit_s", "explored_of_observable", "explored_of_all",
         "unobservable_share", "explored_voxels", "observable_voxels", "total_voxels", "mission_time_s",
@@ -30,16 +33,6 @@ KEYS = ["scenario", "preset", "seed", "status", "time_limit_s", "explored_of_obs
         "roll_limit_deg", "pitch_limit_deg", "not_ok_mpc_steps", "mpc_steps", "hover_fallbacks", "collision",
         "min_clearance_m", "voxels_per_s", "goal_points", "goals_detected", "excluded_partitions", "replans",
         "compile_time_s", "wall_time_s", "cpu_time_s", "real_time_factor", "load_average", "params_hash"]
-
-
-def _commit() -> str:
-    import subprocess
-
-    try:
-        return subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                              timeout=10).stdout.strip() or "unknown"
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
 
 
 def run(argv=None) -> int:
