@@ -160,7 +160,8 @@ def distance_to_known_obstacles(points, t, occupied, explored_at, origin, voxel)
     when = te[tuple(idx.T)]
     order = np.argsort(when, kind="stable")
     idx, when = idx[order], when[order]
-    centres = np.asarray(origin, float) + (idx + 0.5) * np.broadcast_to(np.asarray(voxel, float), (3,))
+    # VoxelMap's convention: origin is the centre of voxel (0, 0, 0) (jaxguide.voxels.world_to_index)
+    centres = np.asarray(origin, float) + idx * np.broadcast_to(np.asarray(voxel, float), (3,))
     # n_known[i]: how many O voxels were known at t[i]; samples with the same count share one tree
     n_known = np.searchsorted(when, t, side="right")
     out = np.full(len(p), np.inf)

@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from jaxguide.voxels import VoxelMap, world_to_index
 from sims.metrics import distance_to_known_obstacles
 
 
@@ -21,7 +22,9 @@ def test_distance_to_known_obstacles_is_brute_force_over_the_known_set():
     origin, voxel = np.array([-0.2, 0.1, 0.0]), np.array([0.3, 0.4, 0.5])
     got = distance_to_known_obstacles(p, t, occ, te, origin, voxel)
     idx = np.argwhere(occ)
-    c = origin + (idx + 0.5) * voxel
+    c = origin + idx * voxel  # VoxelMap: origin is the centre of voxel (0, 0, 0)
+    m = VoxelMap(occupied=occ, explored=np.ones_like(occ), origin=origin, voxel=voxel)
+    np.testing.assert_array_equal(np.asarray(world_to_index(m, c)), idx)  # the library's own convention
     for i in range(200):
         known = te[tuple(idx.T)] <= t[i]
         want = np.min(np.linalg.norm(c[known] - p[i], axis=1)) if known.any() else np.inf
