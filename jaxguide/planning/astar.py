@@ -2,14 +2,35 @@
 
 Minimize f = g + h over paths of graph voxels (free voxels farther than the planner clearance
 from O), with the cost-to-come g of (3.3), edge u -> v costing kappa(d2(v, O)) ||r_v - r_u|| (or
-the biased length (3.6) inside Algorithm 3.3's danger set), and the consistent heuristic (3.4)
-h(v) = mu8 ||r_v - goal||.  Because h is consistent no closed node is reopened, and the first
-time the goal leaves the queue its cost is optimal.  Ties in f go to the smaller h (deeper node).
+the biased length (3.6) inside Algorithm 3.3's danger set).
+
+Heuristic: h(v) = mu8 D(v, goal), D the length of a shortest lattice path of the neighbourhood in
+metres: for 26-connectivity and cubic voxels of edge e the "3D octile" distance e (a + (sqrt 2 - 1)
+b + (sqrt 3 - sqrt 2) c), with a >= b >= c the sorted |voxel steps| to the goal (c cube diagonals,
+b - c face diagonals, a - b axis steps); for 6-connectivity the Manhattan distance sum |d_i| e_i
+(any voxels); otherwise (18-connectivity, 26 with non-cubic voxels) the Euclidean distance of (3.4).
+Each is consistent: every edge costs w L >= mu8 L (w = kappa >= mu8, and the biased length LD >= L,
+M, M1 >= 1), and D(u) <= L(u, v) + D(v) (D is a shortest-path distance of a lattice whose edges are
+the graph's, with their plain lengths).  D >= the Euclidean distance, so it expands fewer nodes
+than (3.4) (4x fewer on the office map) and the cost stays optimal: no closed node is reopened and
+the first time the goal leaves the queue its cost is optimal.
+
+Frontier: buckets of width ``BUCKET_WIDTH`` x the shortest edge length on the key f (bucket index
+floor(f / width), monotone in f).  With h consistent the popped f never decreases, so only the
+current bucket is ordered: an exact D-ary heap on (f, h), ties in f going to the smaller h (the
+deeper node), ties in both in heap order; later buckets are unsorted lists in a circular array
+(entries of a later lap stay in their list when it is scanned).  An entry pushed below the current
+bucket (by rounding) joins the heap, where it is the minimum.  Pops therefore follow the same
+(f, h) order as one heap over everything.  Lazy deletion: a better g pushes a new entry; dead
+entries (closed node, or f no longer g + h) are dropped when popped, when a list is scanned, and
+when a full heap or pool is compacted.
 
 The search runs in a numba kernel over the flat padded grid of :mod:`jaxguide.planning._core`.
 """
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 from numba import njit
@@ -29,66 +50,95 @@ from jaxguide.planning._core import (
 __all__ = ["astar", "astar_grid"]
 
 
+# heuristic modes (see the module docstring)
+H_EUCLID, H_OCTILE, H_MANHATTAN = 0, 1, 2
+C1, C2 = math.sqrt(2.0) - 1.0, math.sqrt(3.0) - math.sqrt(2.0)
+D = 4  # heap arity: half the depth of a binary heap, the four children share a cache line or two
+
+
+def heuristic_mode(grid: Grid) -> int:
+    """The tightest consistent heuristic for the grid's neighbourhood and voxels (module docstring)."""
+    K = grid.offs.size
+    if K == 6:
+        return H_MANHATTAN
+    if K == 26 and grid.voxel[0] == grid.voxel[1] == grid.voxel[2]:
+        return H_OCTILE
+    return H_EUCLID
+
+
 @njit(cache=True, inline="always")
-def _hless(f, h, i, j):
-    return f[i] < f[j] or (f[i] == f[j] and h[i] < h[j])
+def _h(mode, dx, dy, dz, vx, vy, vz, mu8):
+    """h = mu8 * D for the integer offset (dx, dy, dz) to the goal."""
+    if mode == H_OCTILE:
+        a, b, c = abs(dx), abs(dy), abs(dz)
+        if a < b:
+            a, b = b, a
+        if b < c:
+            b, c = c, b
+            if a < b:
+                a, b = b, a
+        return mu8 * vx * (a + C1 * b + C2 * c)
+    if mode == H_MANHATTAN:
+        return mu8 * (abs(dx) * vx + abs(dy) * vy + abs(dz) * vz)
+    ex, ey, ez = dx * vx, dy * vy, dz * vz
+    return mu8 * np.sqrt(ex * ex + ey * ey + ez * ez)
 
 
-# a 4-ary heap (half the depth of a binary one; the four children share a cache line or two): about
-# 20 % less CPU per search than the binary heap on the office and random maps, same keys, same order
-
-
-@njit(cache=True)
-def _up(hf, hh, hnode, pos, i):
-    fi, hi, ni = hf[i], hh[i], hnode[i]
-    while i > 0:
-        p = (i - 1) >> 2
-        if fi < hf[p] or (fi == hf[p] and hi < hh[p]):
-            hf[i], hh[i], hnode[i] = hf[p], hh[p], hnode[p]
-            pos[hnode[i]] = i
-            i = p
-        else:
-            break
-    hf[i], hh[i], hnode[i] = fi, hi, ni
-    pos[ni] = i
-
-
-@njit(cache=True)
-def _down(hf, hh, hnode, pos, n):
-    fi, hi, ni = hf[0], hh[0], hnode[0]
-    i = 0
+@njit(cache=True, inline="always")
+def _sift_down(af, an, H, i, n):
+    """Heap order (f, then h = H[node]) restored below slot i of the n-entry heap af/an."""
+    fi, ni = af[i], an[i]
+    hi = H[ni]
     while True:
-        c = 4 * i + 1
+        c = D * i + 1
         if c >= n:
             break
         b = c
-        for j in range(c + 1, min(c + 4, n)):
-            if _hless(hf, hh, j, b):
+        for j in range(c + 1, min(c + D, n)):
+            if af[j] < af[b] or (af[j] == af[b] and H[an[j]] < H[an[b]]):
                 b = j
-        if hf[b] < fi or (hf[b] == fi and hh[b] < hi):
-            hf[i], hh[i], hnode[i] = hf[b], hh[b], hnode[b]
-            pos[hnode[i]] = i
+        if af[b] < fi or (af[b] == fi and H[an[b]] < hi):
+            af[i], an[i] = af[b], an[b]
             i = b
         else:
             break
-    hf[i], hh[i], hnode[i] = fi, hi, ni
-    pos[ni] = i
+    af[i], an[i] = fi, ni
+
+
+@njit(cache=True, inline="always")
+def _heapify(af, an, H, n):
+    for r in range((n - 2) // D, -1, -1):
+        _sift_down(af, an, H, r, n)
+
+
+@njit(cache=True, inline="always")
+def _live(f, x, g, H, closed):
+    """An entry (f, x) is live iff x is open and f is its current key (pushes strictly lower g)."""
+    return not closed[x] and f == g[x] + H[x]
 
 
 @njit(cache=True)
-def _astar_kernel(w, danger, offs, ioffs, L, LD, s, t, nyz, nz, vx, vy, vz, mu8):
-    """A* with a 4-ary heap whose keys (f, h) are stored in heap order (cache-friendly sifts)."""
+def _astar_kernel(w, danger, offs, ioffs, L, LD, s, t, nyz, nz, vx, vy, vz, mu8, mode, invd, B, A, P):
+    """A* with a bucketed frontier; returns (cost, path lins, expanded, compactions).
+
+    invd: 1 / bucket width; B: bucket count (a power of two); A, P: capacities of the current bucket's
+    heap and of the pool of future entries (each must exceed the number of graph nodes).
+    """
     N = w.size
     g = np.full(N, np.inf)
+    H = np.empty(N)  # h of every node reached
     parent = np.empty(N, np.int32)
-    pos = np.empty(N, np.int32)  # valid only while g < inf; -1 once closed
-    hf = np.empty(N)
-    hh = np.empty(N)
-    hnode = np.empty(N, np.int32)
+    closed = np.zeros(N, np.bool_)
+    af = np.empty(A)  # the current bucket: an exact (f, h) D-ary heap, lazy deletion
+    an = np.empty(A, np.int32)
+    pf = np.empty(P)  # future buckets: singly linked lists of pool entries (f, node)
+    pn = np.empty(P, np.int32)
+    pnext = np.empty(P, np.int32)
+    head = np.full(B, -1, np.int32)
+    mask = B - 1
+    free, top, nfut, compactions = -1, 0, 0, 0  # pool: free list, bump pointer, entries in use
     K = offs.size
-    ox = ioffs[:, 0].copy()
-    oy = ioffs[:, 1].copy()
-    oz = ioffs[:, 2].copy()
+    ox, oy, oz = ioffs[:, 0].copy(), ioffs[:, 1].copy(), ioffs[:, 2].copy()
     tx = t // nyz
     ty = (t - tx * nyz) // nz
     tz = t - tx * nyz - ty * nz
@@ -96,22 +146,48 @@ def _astar_kernel(w, danger, offs, ioffs, L, LD, s, t, nyz, nz, vx, vy, vz, mu8)
     sy = (s - sx * nyz) // nz
     sz = s - sx * nyz - sy * nz
     g[s] = 0.0
-    ex, ey, ez = (sx - tx) * vx, (sy - ty) * vy, (sz - tz) * vz
-    hf[0] = mu8 * np.sqrt(ex * ex + ey * ey + ez * ez)
-    hh[0] = hf[0]
-    hnode[0] = s
-    pos[s] = 0
+    H[s] = _h(mode, sx - tx, sy - ty, sz - tz, vx, vy, vz, mu8)
+    af[0], an[0] = H[s], s
     n = 1
+    cb = np.int64(H[s] * invd)  # the current bucket's index: floor(f / width)
     expanded = 0
     found = False
-    while n > 0:
-        u = hnode[0]
-        pos[u] = -1
+    while True:
+        if n == 0:  # the next non-empty bucket: its live entries of this index go to the heap
+            while n == 0 and nfut > 0:
+                cb += 1
+                sl = cb & mask
+                q = head[sl]
+                head[sl] = -1
+                while q >= 0:
+                    nq = pnext[q]
+                    x, fq = pn[q], pf[q]
+                    keep = False
+                    if _live(fq, x, g, H, closed):
+                        if np.int64(fq * invd) == cb:
+                            af[n], an[n] = fq, x
+                            n += 1
+                        else:  # a later lap of the circular bucket array
+                            keep = True
+                    if keep:
+                        pnext[q] = head[sl]
+                        head[sl] = q
+                    else:
+                        pnext[q] = free
+                        free = q
+                        nfut -= 1
+                    q = nq
+            if n == 0:
+                break
+            _heapify(af, an, H, n)
+        u = an[0]
         n -= 1
         if n > 0:
-            hf[0], hh[0], hnode[0] = hf[n], hh[n], hnode[n]
-            pos[hnode[0]] = 0
-            _down(hf, hh, hnode, pos, n)
+            af[0], an[0] = af[n], an[n]
+            _sift_down(af, an, H, 0, n)
+        if closed[u]:
+            continue
+        closed[u] = True
         if u == t:
             found = True
             break
@@ -127,30 +203,68 @@ def _astar_kernel(w, danger, offs, ioffs, L, LD, s, t, nyz, nz, vx, vy, vz, mu8)
             if wv == np.inf:
                 continue
             ng = gu + wv * (LD[k] if (du and danger[v]) else L[k])
-            if ng < g[v]:
-                if g[v] == np.inf:
-                    ex = (ux + ox[k] - tx) * vx
-                    ey = (uy + oy[k] - ty) * vy
-                    ez = (uz + oz[k] - tz) * vz
-                    hv = mu8 * np.sqrt(ex * ex + ey * ey + ez * ez)
-                    g[v] = ng
-                    parent[v] = u
-                    hf[n] = ng + hv
-                    hh[n] = hv
-                    hnode[n] = v
-                    pos[v] = n
-                    n += 1
-                    _up(hf, hh, hnode, pos, n - 1)
+            gv = g[v]
+            if ng < gv:
+                if closed[v]:  # only by rounding: h is consistent
+                    continue
+                if gv == np.inf:
+                    hv = _h(mode, ux + ox[k] - tx, uy + oy[k] - ty, uz + oz[k] - tz, vx, vy, vz, mu8)
+                    H[v] = hv
                 else:
-                    i = pos[v]
-                    if i < 0:  # closed (only reachable by rounding: h is consistent)
-                        continue
-                    g[v] = ng
-                    parent[v] = u
-                    hf[i] = ng + hh[i]
-                    _up(hf, hh, hnode, pos, i)
+                    hv = H[v]
+                g[v] = ng
+                parent[v] = u
+                fv = ng + hv
+                bv = np.int64(fv * invd)
+                if bv <= cb:  # into the heap (bv < cb only by rounding: it is the minimum then)
+                    if n == A:  # drop dead entries (live ones < the graph's node count <= A)
+                        m = 0
+                        for q in range(n):
+                            if _live(af[q], an[q], g, H, closed):
+                                af[m], an[m] = af[q], an[q]
+                                m += 1
+                        n = m
+                        _heapify(af, an, H, n)
+                        compactions += 1
+                    i = n
+                    n += 1
+                    while i > 0:
+                        p = (i - 1) // D
+                        if fv < af[p] or (fv == af[p] and hv < H[an[p]]):
+                            af[i], an[i] = af[p], an[p]
+                            i = p
+                        else:
+                            break
+                    af[i], an[i] = fv, v
+                else:  # into bucket bv's list
+                    if free < 0 and top == P:  # drop dead entries from every list
+                        for sl in range(B):
+                            q = head[sl]
+                            head[sl] = -1
+                            while q >= 0:
+                                nq = pnext[q]
+                                if _live(pf[q], pn[q], g, H, closed):
+                                    pnext[q] = head[sl]
+                                    head[sl] = q
+                                else:
+                                    pnext[q] = free
+                                    free = q
+                                    nfut -= 1
+                                q = nq
+                        compactions += 1
+                    if free >= 0:
+                        q = free
+                        free = pnext[q]
+                    else:
+                        q = top
+                        top += 1
+                    pf[q], pn[q] = fv, v
+                    sl = bv & mask
+                    pnext[q] = head[sl]
+                    head[sl] = q
+                    nfut += 1
     if not found:
-        return np.inf, np.empty(0, np.int64), expanded
+        return np.inf, np.empty(0, np.int64), expanded, compactions
     m = 1
     v = t
     while v != s:
@@ -161,7 +275,29 @@ def _astar_kernel(w, danger, offs, ioffs, L, LD, s, t, nyz, nz, vx, vy, vz, mu8)
     for i in range(m - 1, -1, -1):
         out[i] = v
         v = parent[v]
-    return g[t], out, expanded
+    return g[t], out, expanded, compactions
+
+
+#: bucket width / the shortest edge length (measured on the office and random maps: 0.05-1 all
+#: beat the single heap on the 300k map; 0.2 also on the small office searches)
+BUCKET_WIDTH = 0.2
+
+
+def search(grid: Grid, s: int, t: int, *, width: float = BUCKET_WIDTH, capacity: int | None = None):
+    """The raw kernel on a prepared grid: (cost, path lins, expanded, compactions).
+
+    ``capacity`` (default: the padded grid's voxel count + 1) bounds the heap and the pool; it must
+    exceed the number of graph nodes (a test lowers it to exercise the compactions).
+    """
+    vx, vy, vz = (float(v) for v in grid.voxel)
+    nyz, nz = grid.pshape[1] * grid.pshape[2], grid.pshape[2]
+    lmin = float(grid.L.min())
+    cmax = float(max(grid.L.max(), grid.LD.max()))  # w <= 1: f of a push <= popped f + 2 cmax
+    delta = width * lmin
+    B = 1 << max(1, math.ceil(math.log2(2.0 * cmax / delta + 3.0)))
+    cap = grid.w.size + 1 if capacity is None else int(capacity)
+    return _astar_kernel(grid.w, grid.danger, grid.offs, grid.ioffs, grid.L, grid.LD, s, t, nyz, nz, vx, vy, vz,
+                         grid.mu[2], heuristic_mode(grid), 1.0 / delta, B, cap, cap)
 
 
 def astar_grid(grid: Grid, s: int, t: int, status: int = 0) -> Path:
@@ -170,11 +306,7 @@ def astar_grid(grid: Grid, s: int, t: int, status: int = 0) -> Path:
     Raises:
         UnreachableGoalError: no path (the error's ``status`` has Status.UNREACHABLE).
     """
-    vx, vy, vz = (float(v) for v in grid.voxel)
-    nyz, nz = grid.pshape[1] * grid.pshape[2], grid.pshape[2]
-    cost, lins, expanded = _astar_kernel(
-        grid.w, grid.danger, grid.offs, grid.ioffs, grid.L, grid.LD, s, t, nyz, nz, vx, vy, vz, grid.mu[2]
-    )
+    cost, lins, expanded, _ = search(grid, s, t)
     if not np.isfinite(cost):
         raise UnreachableGoalError(
             f"goal voxel {tuple(int(i) for i in grid.unlin(t))} is unreachable from start voxel "
