@@ -122,7 +122,8 @@ def _astar_kernel(w, danger, offs, ioffs, L, LD, s, t, nyz, nz, vx, vy, vz, mu8,
     """A* with a bucketed frontier; returns (cost, path lins, expanded, compactions).
 
     invd: 1 / bucket width; B: bucket count (a power of two); A, P: capacities of the current bucket's
-    heap and of the pool of future entries (each must exceed the number of graph nodes).
+    heap and of the pool of future entries; expanded = -1 if live entries overflow one of them (the
+    number of graph nodes + 1 is always enough).
     """
     N = w.size
     g = np.full(N, np.inf)
@@ -226,6 +227,8 @@ def _astar_kernel(w, danger, offs, ioffs, L, LD, s, t, nyz, nz, vx, vy, vz, mu8,
                         n = m
                         _heapify(af, an, H, n)
                         compactions += 1
+                        if n == A:
+                            return np.inf, np.empty(0, np.int64), -1, compactions
                     i = n
                     n += 1
                     while i > 0:
@@ -252,6 +255,8 @@ def _astar_kernel(w, danger, offs, ioffs, L, LD, s, t, nyz, nz, vx, vy, vz, mu8,
                                     nfut -= 1
                                 q = nq
                         compactions += 1
+                        if free < 0:
+                            return np.inf, np.empty(0, np.int64), -1, compactions
                     if free >= 0:
                         q = free
                         free = pnext[q]
@@ -283,18 +288,22 @@ def _astar_kernel(w, danger, offs, ioffs, L, LD, s, t, nyz, nz, vx, vy, vz, mu8,
 BUCKET_WIDTH = 0.2
 
 
-def search(grid: Grid, s: int, t: int, *, width: float = BUCKET_WIDTH, capacity: int | None = None):
+def search(grid: Grid, s: int, t: int, *, width: float = BUCKET_WIDTH, capacity: int | None = None,
+           buckets: int | None = None):
     """The raw kernel on a prepared grid: (cost, path lins, expanded, compactions).
 
-    ``capacity`` (default: the padded grid's voxel count + 1) bounds the heap and the pool; it must
-    exceed the number of graph nodes (a test lowers it to exercise the compactions).
+    ``capacity`` (default: the padded grid's voxel count + 1, always enough) bounds the heap and the
+    pool, ``buckets`` (a power of two) overrides the bucket count; tests lower both to exercise the
+    compactions and the entries of a later lap.  expanded = -1: the capacity was too small.
     """
     vx, vy, vz = (float(v) for v in grid.voxel)
     nyz, nz = grid.pshape[1] * grid.pshape[2], grid.pshape[2]
     lmin = float(grid.L.min())
     cmax = float(max(grid.L.max(), grid.LD.max()))  # w <= 1: f of a push <= popped f + 2 cmax
     delta = width * lmin
-    B = 1 << max(1, math.ceil(math.log2(2.0 * cmax / delta + 3.0)))
+    B = 1 << max(1, math.ceil(math.log2(2.0 * cmax / delta + 3.0))) if buckets is None else int(buckets)
+    if B < 1 or B & (B - 1):
+        raise ValueError(f"buckets must be a power of two, got {B}")
     cap = grid.w.size + 1 if capacity is None else int(capacity)
     return _astar_kernel(grid.w, grid.danger, grid.offs, grid.ioffs, grid.L, grid.LD, s, t, nyz, nz, vx, vy, vz,
                          grid.mu[2], heuristic_mode(grid), 1.0 / delta, B, cap, cap)
