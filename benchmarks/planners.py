@@ -20,6 +20,9 @@ from the start and the goal), and time
   runs of a map and preset) against a fresh ``astar`` call on the same World
   (``front_door_given_world``, ``astar_given_world``, the choices); ``--front-door-only`` runs
   just that comparison into ``results/planners_front_door.jsonl``;
+* ``--astar-only``: just ``astar`` (full call), ``astar_search`` and dijkstra3d's A* on the same
+  fields, in rotating order, into ``results/planners_astar.jsonl`` (issue 20's "A* search <=
+  dijkstra3d's A*": process CPU medians and their ratios);
 * peers on the same graph: dijkstra3d with field = kappa * v_min (inf off the graph), anisotropy =
   voxel / v_min (its edge weight is field[destination] * the neighbour distance in anisotropy
   units, so this is exactly (3.3)), in A* (``compass=True``) and plain Dijkstra mode, its
@@ -62,6 +65,7 @@ from jaxguide.planning import (
     resolve_endpoints,
 )
 from jaxguide.reference import planning_numpy as ref
+from jaxguide.status import ok
 from sims import scenarios
 
 RESULTS = FsPath(__file__).resolve().parent / "results"
@@ -388,6 +392,95 @@ def run_front_door(name, m, start, goal, ns, ahead_ns, runs, seed, sink=None):
                 sink.flush()
 
 
+def run_astar_only(name, m, start, goal, ns, ahead_ns, runs, seed, sink=None):
+    """A* alone against dijkstra3d's A* on the same weights (issue 20: "A* search <= dijkstra3d's A*").
+
+    Per run, on one new field (obstacles as in :func:`run_map`): ``astar`` (full call: weights +
+    search), ``astar_search`` (``astar_grid`` on the prepared graph) and ``d3d_astar`` (given
+    field = kappa v_min, as in :func:`run_map`), in a rotating order so that none always runs first on
+    the same caches.  One JSON line per case: process CPU ms medians, the ratios of medians ours /
+    d3d (< 1: ours is faster), the largest per-run ratio, expanded nodes, loadavg.
+    """
+    vox = np.asarray(m.voxel, float)
+    O0 = np.asarray(m.occupied, bool) & np.asarray(m.explored, bool)
+    vmin = float(vox.min())
+    aniso = tuple(float(v) for v in vox / vmin)
+    org = np.asarray(m.origin, float)
+    for pname, p in PRESETS.items():
+        clear = jaxguide.clearance(p)
+        mus = tuple(float(getattr(p.guidance, q)) for q in ("mu6", "mu7", "mu8"))
+        uav_len = 2.0 * float(p.vehicle.radius)
+        base = astar(edt(O0, vox), start, goal, p)
+        si, ti = base.indices[0], base.indices[-1]
+        rng = np.random.default_rng(seed)
+        for n in [("anywhere", k) for k in ns] + [("ahead", k) for k in ahead_ns]:
+            ahead = n[0] == "ahead"
+            C = {k: [] for k in ("astar", "astar_search", "d3d_astar")}
+            W = {k: [] for k in C}
+            expanded, diff, placed = [], [], []
+            for r in range(runs):
+                cubes, k = obstacle_cubes(rng, base.indices, n[1], vox, m.shape, si, ti, uav_len, ahead)
+                placed.append(k)
+                O = O0.copy()
+                if len(cubes):
+                    O[tuple(cubes.T)] = True
+                d2 = edt(O, vox)
+                try:
+                    grid = build_grid(d2, O, vox, org, p)
+                    s, tt, st = resolve_endpoints(grid, start, goal)
+                except PlanningError:
+                    continue
+                field = np.where(d2 > clear, kappa(d2, *mus), np.inf) * vmin
+                s3, t3 = (tuple(int(i) for i in grid.unlin(x)) for x in (s, tt))
+                def search(grid=grid, s=s, tt=tt, st=st):
+                    try:
+                        return astar_grid(grid, s, tt, st)
+                    except PlanningError:
+                        return None
+
+                calls = [("astar", lambda: astar(d2, start, goal, p, throw=False)),  # noqa: B023
+                         ("astar_search", search),
+                         ("d3d_astar", lambda: dijkstra3d.dijkstra(field, s3, t3, connectivity=26,  # noqa: B023
+                                                                   compass=True, anisotropy=aniso))]
+                out = {}
+                for key, fn in calls[r % 3:] + calls[:r % 3]:
+                    out[key], t = timed(fn)
+                    W[key].append(t)
+                    C[key].append(_CPU["last"])
+                if out["astar_search"] is None or not ok(out["astar"].status):
+                    for key in C:
+                        C[key].pop()
+                        W[key].pop()
+                    continue
+                expanded.append(out["astar_search"].expanded)
+                diff.append((d3d_cost(out["d3d_astar"], d2, vox, p, clear) - out["astar_search"].cost)
+                            / out["astar_search"].cost)
+            cpu = {k: stats(v)["median"] for k, v in C.items()}
+            per_run = np.asarray(C["astar_search"]) / np.maximum(np.asarray(C["d3d_astar"]), 1e-9)
+            line = {
+                "bench": "planners_astar",
+                "case": {"map": name, "shape": list(m.shape), "preset": pname, "n_obstacles": n[1],
+                         "placement": "1.2-3 m ahead of the start" if ahead else "anywhere on the path",
+                         "runs": len(C["astar"]), "placed_mean": float(np.mean(placed)) if placed else 0.0},
+                "cpu_ms_median": cpu,
+                "wall_ms_median": {k: stats(v)["median"] for k, v in W.items()},
+                "ratio_cpu": {
+                    "astar_search_over_d3d_astar": (cpu["astar_search"] / cpu["d3d_astar"]
+                                                    if cpu["astar_search"] and cpu["d3d_astar"] else None),
+                    "astar_over_d3d_astar": (cpu["astar"] / cpu["d3d_astar"]
+                                             if cpu["astar"] and cpu["d3d_astar"] else None),
+                    "astar_search_over_d3d_astar_max_run": float(per_run.max()) if len(per_run) else None,
+                },
+                "expanded_median": float(np.median(expanded)) if expanded else None,
+                "d3d_cost_rel_excess_max": float(np.max(diff)) if diff else None,
+                "loadavg": list(os.getloadavg()), "machine": machine(),
+            }
+            print(json.dumps(line), flush=True)
+            if sink is not None:
+                sink.write(json.dumps(line) + "\n")
+                sink.flush()
+
+
 def plot(times_by, name, pname, ns, path, ahead=False):
     import matplotlib
 
@@ -418,6 +511,8 @@ def main(argv=None):
                     help="obstacle counts of the anywhere rows: a range a-b or a comma list (default 0-12)")
     ap.add_argument("--front-door-only", action="store_true",
                     help="only the front door vs a fresh A* (writes results/planners_front_door.jsonl)")
+    ap.add_argument("--astar-only", action="store_true",
+                    help="only A* (full call and search) vs dijkstra3d's A* (writes results/planners_astar.jsonl)")
     args = ap.parse_args(argv)
     t_compile = warmup()
     print(json.dumps({"bench": "planners", "case": {"what": "numba kernel load/compile (cache=True)"},
@@ -434,6 +529,14 @@ def main(argv=None):
             any_ns = tuple(int(x) for x in args.anywhere.split(","))
         ns, ahead_ns, runs = any_ns, tuple(range(1, 13)), args.runs
         scipy_runs, d3r = min(3, runs), min(10, runs)
+    if args.astar_only:
+        sink = None if args.quick else open(RESULTS / "planners_astar.jsonl", "w")
+        for name, sc in maps:
+            m = sc.map.replace(explored=np.ones(sc.map.shape, bool))
+            run_astar_only(name, m, sc.start, sc.goal, ns, ahead_ns, runs, 0, sink)
+        if sink is not None:
+            sink.close()
+        return 0
     if args.front_door_only:
         sink = None if args.quick else open(RESULTS / "planners_front_door.jsonl", "w")
         for name, sc in maps:
