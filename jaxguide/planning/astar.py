@@ -112,9 +112,9 @@ def _heapify(af, an, H, n):
 
 
 @njit(cache=True, inline="always")
-def _live(f, x, g, H, closed):
-    """An entry (f, x) is live iff x is open and f is its current key (pushes strictly lower g)."""
-    return not closed[x] and f == g[x] + H[x]
+def _live(f, x, g, H, state):
+    """An entry (f, x) is live iff x is not closed and f is its current key (pushes strictly lower g)."""
+    return state[x] != 2 and f == g[x] + H[x]
 
 
 @njit(cache=True)
@@ -126,10 +126,12 @@ def _astar_kernel(w, danger, offs, ioffs, L, LD, s, t, nyz, nz, vx, vy, vz, mu8,
     number of graph nodes + 1 is always enough).
     """
     N = w.size
-    g = np.full(N, np.inf)
+    g = np.empty(N)  # read only where state > 0
     H = np.empty(N)  # h of every node reached
     parent = np.empty(N, np.int32)
-    closed = np.zeros(N, np.bool_)
+    state = np.empty(N, np.uint8)  # 0 new, 1 open, 2 closed or off the graph: one byte per neighbour test
+    for i in range(N):
+        state[i] = 2 if w[i] == np.inf else 0
     af = np.empty(A)  # the current bucket: an exact (f, h) D-ary heap, lazy deletion
     an = np.empty(A, np.int32)
     pf = np.empty(P)  # future buckets: singly linked lists of pool entries (f, node)
@@ -147,11 +149,14 @@ def _astar_kernel(w, danger, offs, ioffs, L, LD, s, t, nyz, nz, vx, vy, vz, mu8,
     sy = (s - sx * nyz) // nz
     sz = s - sx * nyz - sy * nz
     g[s] = 0.0
+    if state[s] == 0:
+        state[s] = 1
     H[s] = _h(mode, sx - tx, sy - ty, sz - tz, vx, vy, vz, mu8)
     af[0], an[0] = H[s], s
     n = 1
     cb = np.int64(H[s] * invd)  # the current bucket's index: floor(f / width)
     expanded = 0
+    rnyz, rnz = 1.0 / nyz, 1.0 / nz  # coordinates by multiplication, not integer division
     found = False
     while True:
         if n == 0:  # the next non-empty bucket: its live entries of this index go to the heap
@@ -164,7 +169,7 @@ def _astar_kernel(w, danger, offs, ioffs, L, LD, s, t, nyz, nz, vx, vy, vz, mu8,
                     nq = pnext[q]
                     x, fq = pn[q], pf[q]
                     keep = False
-                    if _live(fq, x, g, H, closed):
+                    if _live(fq, x, g, H, state):
                         if np.int64(fq * invd) == cb:
                             af[n], an[n] = fq, x
                             n += 1
@@ -186,88 +191,88 @@ def _astar_kernel(w, danger, offs, ioffs, L, LD, s, t, nyz, nz, vx, vy, vz, mu8,
         if n > 0:
             af[0], an[0] = af[n], an[n]
             _sift_down(af, an, H, 0, n)
-        if closed[u]:
+        if state[u] == 2:
             continue
-        closed[u] = True
+        state[u] = 2
         if u == t:
             found = True
             break
         expanded += 1
         gu = g[u]
         du = danger[u]
-        ux = u // nyz
-        uy = (u - ux * nyz) // nz
-        uz = u - ux * nyz - uy * nz
+        ux = np.int64((u + 0.5) * rnyz)  # exact: u / nyz is >= 0.5 / nyz from an integer
+        r = u - ux * nyz
+        uy = np.int64((r + 0.5) * rnz)
+        uz = r - uy * nz
         for k in range(K):
             v = u + offs[k]
-            wv = w[v]
-            if wv == np.inf:
+            sv = state[v]
+            if sv == 2:  # off the graph, or closed (an improvement only by rounding: h is consistent)
                 continue
-            ng = gu + wv * (LD[k] if (du and danger[v]) else L[k])
-            gv = g[v]
-            if ng < gv:
-                if closed[v]:  # only by rounding: h is consistent
+            ng = gu + w[v] * (LD[k] if (du and danger[v]) else L[k])
+            if sv == 0:
+                hv = _h(mode, ux + ox[k] - tx, uy + oy[k] - ty, uz + oz[k] - tz, vx, vy, vz, mu8)
+                H[v] = hv
+                state[v] = 1
+            else:
+                if not ng < g[v]:
                     continue
-                if gv == np.inf:
-                    hv = _h(mode, ux + ox[k] - tx, uy + oy[k] - ty, uz + oz[k] - tz, vx, vy, vz, mu8)
-                    H[v] = hv
-                else:
-                    hv = H[v]
-                g[v] = ng
-                parent[v] = u
-                fv = ng + hv
-                bv = np.int64(fv * invd)
-                if bv <= cb:  # into the heap (bv < cb only by rounding: it is the minimum then)
-                    if n == A:  # drop dead entries (live ones < the graph's node count <= A)
-                        m = 0
-                        for q in range(n):
-                            if _live(af[q], an[q], g, H, closed):
-                                af[m], an[m] = af[q], an[q]
-                                m += 1
-                        n = m
-                        _heapify(af, an, H, n)
-                        compactions += 1
-                        if n == A:
-                            return np.inf, np.empty(0, np.int64), -1, compactions
-                    i = n
-                    n += 1
-                    while i > 0:
-                        p = (i - 1) // D
-                        if fv < af[p] or (fv == af[p] and hv < H[an[p]]):
-                            af[i], an[i] = af[p], an[p]
-                            i = p
-                        else:
-                            break
-                    af[i], an[i] = fv, v
-                else:  # into bucket bv's list
-                    if free < 0 and top == P:  # drop dead entries from every list
-                        for sl in range(B):
-                            q = head[sl]
-                            head[sl] = -1
-                            while q >= 0:
-                                nq = pnext[q]
-                                if _live(pf[q], pn[q], g, H, closed):
-                                    pnext[q] = head[sl]
-                                    head[sl] = q
-                                else:
-                                    pnext[q] = free
-                                    free = q
-                                    nfut -= 1
-                                q = nq
-                        compactions += 1
-                        if free < 0:
-                            return np.inf, np.empty(0, np.int64), -1, compactions
-                    if free >= 0:
-                        q = free
-                        free = pnext[q]
+                hv = H[v]
+            g[v] = ng
+            parent[v] = u
+            fv = ng + hv
+            bv = np.int64(fv * invd)
+            if bv <= cb:  # into the heap (bv < cb only by rounding: it is the minimum then)
+                if n == A:  # drop dead entries (live ones < the graph's node count <= A)
+                    m = 0
+                    for q in range(n):
+                        if _live(af[q], an[q], g, H, state):
+                            af[m], an[m] = af[q], an[q]
+                            m += 1
+                    n = m
+                    _heapify(af, an, H, n)
+                    compactions += 1
+                    if n == A:
+                        return np.inf, np.empty(0, np.int64), -1, compactions
+                i = n
+                n += 1
+                while i > 0:
+                    p = (i - 1) // D
+                    if fv < af[p] or (fv == af[p] and hv < H[an[p]]):
+                        af[i], an[i] = af[p], an[p]
+                        i = p
                     else:
-                        q = top
-                        top += 1
-                    pf[q], pn[q] = fv, v
-                    sl = bv & mask
-                    pnext[q] = head[sl]
-                    head[sl] = q
-                    nfut += 1
+                        break
+                af[i], an[i] = fv, v
+            else:  # into bucket bv's list
+                if free < 0 and top == P:  # drop dead entries from every list
+                    for sl in range(B):
+                        q = head[sl]
+                        head[sl] = -1
+                        while q >= 0:
+                            nq = pnext[q]
+                            if _live(pf[q], pn[q], g, H, state):
+                                pnext[q] = head[sl]
+                                head[sl] = q
+                            else:
+                                pnext[q] = free
+                                free = q
+                                nfut -= 1
+                            q = nq
+                    compactions += 1
+                    if free < 0:
+                        return np.inf, np.empty(0, np.int64), -1, compactions
+                if free >= 0:
+                    q = free
+                    free = pnext[q]
+                else:
+                    q = top
+                    top += 1
+                pf[q], pn[q] = fv, v
+                sl = bv & mask
+                pnext[q] = head[sl]
+                head[sl] = q
+                nfut += 1
     if not found:
         return np.inf, np.empty(0, np.int64), expanded, compactions
     m = 1
@@ -283,9 +288,9 @@ def _astar_kernel(w, danger, offs, ioffs, L, LD, s, t, nyz, nz, vx, vy, vz, mu8,
     return g[t], out, expanded, compactions
 
 
-#: bucket width / the shortest edge length (measured on the office and random maps: 0.05-1 all
-#: beat the single heap on the 300k map; 0.2 also on the small office searches)
-BUCKET_WIDTH = 0.2
+#: bucket width / the shortest edge length (measured on the office and random maps: 0.05-1 all beat
+#: one heap on the 300k map, 0.05-0.1 by a few % more than 0.2-0.5, on the office searches too)
+BUCKET_WIDTH = 0.1
 
 
 def search(grid: Grid, s: int, t: int, *, width: float = BUCKET_WIDTH, capacity: int | None = None,
@@ -378,3 +383,4 @@ def astar(
         return astar_grid(grid, s, t, status)
 
     return guarded(throw, run)
+
