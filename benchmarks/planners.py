@@ -503,12 +503,21 @@ def plot(times_by, name, pname, ns, path, ahead=False):
     plt.close(fig)
 
 
+def _counts(spec: str) -> tuple:
+    if "-" in spec:
+        a, b = (int(x) for x in spec.split("-"))
+        return tuple(range(a, b + 1))
+    return tuple(int(x) for x in spec.split(","))
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="small maps, few runs (< 60 s, no files)")
     ap.add_argument("--runs", type=int, default=50)
     ap.add_argument("--anywhere", type=str, default="0-12",
                     help="obstacle counts of the anywhere rows: a range a-b or a comma list (default 0-12)")
+    ap.add_argument("--ahead", type=str, default="1-12",
+                    help="obstacle counts of the ahead rows: a range a-b or a comma list (default 1-12)")
     ap.add_argument("--front-door-only", action="store_true",
                     help="only the front door vs a fresh A* (writes results/planners_front_door.jsonl)")
     ap.add_argument("--astar-only", action="store_true",
@@ -522,12 +531,7 @@ def main(argv=None):
         ns, ahead_ns, runs, scipy_runs, d3r = (0, 1, 4), (1, 4), 3, 1, 2
     else:
         maps = [("office", scenarios.office()), ("random300k", scenarios.random_cubes(0))]
-        if "-" in args.anywhere:
-            a, b = (int(x) for x in args.anywhere.split("-"))
-            any_ns = tuple(range(a, b + 1))
-        else:
-            any_ns = tuple(int(x) for x in args.anywhere.split(","))
-        ns, ahead_ns, runs = any_ns, tuple(range(1, 13)), args.runs
+        ns, ahead_ns, runs = _counts(args.anywhere), _counts(args.ahead), args.runs
         scipy_runs, d3r = min(3, runs), min(10, runs)
     if args.astar_only:
         sink = None if args.quick else open(RESULTS / "planners_astar.jsonl", "w")

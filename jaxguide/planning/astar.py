@@ -23,7 +23,10 @@ deeper node), ties in both in heap order; later buckets are unsorted lists in a 
 bucket (by rounding) joins the heap, where it is the minimum.  Pops therefore follow the same
 (f, h) order as one heap over everything.  Lazy deletion: a better g pushes a new entry; dead
 entries (closed node, or f no longer g + h) are dropped when popped, when a list is scanned, and
-when a full heap or pool is compacted.
+when a full heap or pool is compacted.  One state byte per voxel (new, open, closed or off the
+graph) is the only array a neighbour test reads before the edge cost; g and h are read for open
+nodes only.  Measured against dijkstra3d's A* on the same weights: ``benchmarks/planners.py
+--astar-only`` (``results/planners_astar.jsonl``).
 
 The search runs in a numba kernel over the flat padded grid of :mod:`jaxguide.planning._core`.
 """
