@@ -32,8 +32,8 @@ from types import SimpleNamespace
 
 import numpy as np
 
-__all__ = ["CLASSES", "obstacle_distances", "segment_bounds", "segment_stats", "summary", "kappa_minimum",
-           "path_profile"]
+__all__ = ["CLASSES", "obstacle_distances", "segment_bounds", "segment_stats", "summary", "breakdown",
+           "kappa_minimum", "path_profile"]
 
 CLASSES = ("floor", "ceiling", "wall")
 
@@ -110,7 +110,7 @@ def _mean(a) -> float:
     return float(a.mean()) if len(a) else float("nan")
 
 
-def segment_stats(t, x, goal_t, goals, occupied, origin, voxel, end_time=None, events=None) -> list[dict]:
+def segment_stats(t, x, goal_t, goals, occupied, origin, voxel, end_time=None, events=None, dist=None) -> list[dict]:
     """Per-segment statistics of a mission trajectory (see the module docstring).
 
     Args:
@@ -136,7 +136,7 @@ def segment_stats(t, x, goal_t, goals, occupied, origin, voxel, end_time=None, e
     if len(goals) != len(np.asarray(goal_t).ravel()):
         raise ValueError(f"goals [{len(goals)}, 3] need goal_t [{len(goals)}]")
     r = x[:, 0:3]
-    dist = obstacle_distances(occupied, origin, voxel, r)
+    dist = obstacle_distances(occupied, origin, voxel, r) if dist is None else dist
     step = np.r_[0.0, np.linalg.norm(np.diff(r, axis=0), axis=1)] if len(r) else np.zeros(0)
     speed = np.linalg.norm(x[:, 6:9], axis=1)
     how = [None] * len(goals)
@@ -176,6 +176,22 @@ def summary(segments: list[dict]) -> dict:
         out[k] = float((v[ok] * w[ok]).sum() / w[ok].sum()) if ok.any() else float("nan")
     out["nearest_share"] = {c: float(sum(s["nearest_share"][c] * s["samples"] for s in segments) / max(w.sum(), 1))
                             for c in CLASSES}
+    return out
+
+
+def breakdown(dist: dict, d_star: float, masks: dict | None = None) -> dict:
+    """How a trajectory's distance to O is made (samples: time shares): its percentiles (5, 25, 50, 75, 95),
+    the share within 0.2 m of ``d_star``, and per nearest class (and per named bool[T] mask, e.g. a
+    storey) the time share and the mean distances to O, to the floor below and to walls."""
+    d = np.asarray(dist["d_O"], float)
+    out: dict = {"d_O_percentiles_m": [float(v) for v in np.percentile(d, [5, 25, 50, 75, 95])] if len(d) else [],
+                 "share_within_0.2_m_of_d_star": float(np.mean(np.abs(d - d_star) <= 0.2)) if len(d) else 0.0}
+    groups = {c: dist["nearest"] == n for n, c in enumerate(CLASSES)} | dict(masks or {})
+    for name, m in groups.items():
+        m = np.asarray(m, bool)
+        out[name] = dict(share=float(m.mean()) if len(m) else 0.0, mean_distance_to_O_m=_mean(d[m]),
+                         mean_height_above_floor_m=_mean(dist["d_floor"][m]),
+                         mean_distance_to_walls_m=_mean(dist["d_walls"][m]))
     return out
 
 
