@@ -1,14 +1,15 @@
 """Per-segment statistics of the two_story coverage mission (issue 16's "distance to O" item), both presets.
 
     python benchmarks/mission_segments.py [--presets tactical reckless] [--seed 0] [--time-limit 900]
-                                          [--arrays-dir DIR] [--out FILE] [--top 8] [--quick]
+                                          [--replan auto|repair|fresh] [--arrays-dir DIR] [--label TEXT]
+                                          [--out FILE] [--append] [--top 8] [--quick]
 
 For each preset: the full two_story mission (seed 0, run_mission's defaults, as
 ``benchmarks/mission_two_story.py``), or its saved arrays when ``DIR/<preset>/mission.npz`` and
 ``metrics.json`` exist (a run without them writes them there when ``--arrays-dir`` is given), split into
 segments by :func:`sims.segments.segment_stats` (one per goal: from its choice to the next choice).
-Writes (overwrites) ``benchmarks/results/mission_two_story_segments.jsonl``: one ``"kind": "segment"``
-line per segment (preset, segment index, goal, how it ended, times, the per-segment stats) and one
+Writes (overwrites; ``--append`` appends) ``benchmarks/results/mission_two_story_segments.jsonl``: one
+``"kind": "segment"`` line per segment (preset, segment index, goal, how it ended, times, the per-segment stats) and one
 ``"kind": "summary"`` line per preset (the segments' time means, the mission's own metrics for a check,
 the kappa minimum d* found on a grid, and the tactical A* path of open two_story rooms on the fully known
 map, read like a trajectory), each with the commit and the load average.  Prints a markdown table.
@@ -62,7 +63,8 @@ def _mission(preset: str, a) -> tuple[dict, list, dict, str]:
     from sims.mission import run_mission
 
     m = run_mission("two_story", preset, small=a.quick, seed=a.seed, time_limit=20.0 if a.quick else a.time_limit,
-                    progress=False, out_dir=None if a.quick else d, plots=False)
+                    progress=False, out_dir=None if a.quick else d, plots=False,
+                    replan_choice=None if a.replan == "auto" else a.replan)
     return m.arrays, m.events, m.metrics.to_dict(), "run"
 
 
@@ -92,6 +94,10 @@ def run(argv=None) -> int:
     ap.add_argument("--presets", nargs="+", default=["tactical", "reckless"])
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--time-limit", type=float, default=900.0)
+    ap.add_argument("--replan", choices=["auto", "repair", "fresh"], default="auto",
+                    help="run_mission's replan_choice (auto: the CostModel's, load-dependent; forced: reproducible)")
+    ap.add_argument("--label", default="")
+    ap.add_argument("--append", action="store_true", help="append to --out instead of overwriting it")
     ap.add_argument("--arrays-dir", default=None, help="load DIR/<preset>/mission.npz + metrics.json if present, "
                     "else run the mission and save them there")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "mission_two_story_segments.jsonl"))
@@ -124,7 +130,8 @@ def run(argv=None) -> int:
                    "second floor": (x[:, 2] >= slab) & ~stair}
         paths = {name: path_profile(occ, org, vox, s, g, params) for name, (s, g) in rooms.items()}
         load = [round(v, 2) for v in os.getloadavg()]
-        common = {"commit": commit, "scenario": "two_story" + (" small" if a.quick else ""), "preset": preset,
+        common = {"commit": commit, "label": a.label, "replan": a.replan,
+                  "scenario": "two_story" + (" small" if a.quick else ""), "preset": preset,
                   "seed": a.seed, "time_limit_s": met["time_limit_s"], "arrays": source, "load_average": load}
         for s in segs:
             lines.append({"kind": "segment", **common, **s})
@@ -158,7 +165,7 @@ def run(argv=None) -> int:
         print(f"\ntactical segments with mean distance to O <= reckless mission mean - 0.5 m ({rk - 0.5:.2f} m): "
               f"{close or 'none'}; closest tactical segment {min(s['mean_distance_to_O_m'] for s in tac):.2f} m")
     if not a.quick:
-        with open(a.out, "w") as f:
+        with open(a.out, "a" if a.append else "w") as f:
             for row in lines:
                 f.write(json.dumps(_clean(row), allow_nan=False) + "\n")
         print(f"wrote {len(lines)} lines to {a.out}")
