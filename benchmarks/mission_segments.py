@@ -107,7 +107,15 @@ def run(argv=None) -> int:
     a = ap.parse_args(argv)
     import jaxguide
     from jaxguide.params import clearance
-    from sims.segments import breakdown, kappa_minimum, obstacle_distances, path_profile, segment_stats, summary
+    from sims.segments import (
+        breakdown,
+        kappa_minimum,
+        obstacle_distances,
+        pair_by_goal,
+        path_profile,
+        segment_stats,
+        summary,
+    )
 
     commit = _commit()
     presets = ["tactical"] if a.quick else a.presets
@@ -164,6 +172,17 @@ def run(argv=None) -> int:
         close = [s["segment"] for s in tac if s["mean_distance_to_O_m"] <= rk - 0.5]
         print(f"\ntactical segments with mean distance to O <= reckless mission mean - 0.5 m ({rk - 0.5:.2f} m): "
               f"{close or 'none'}; closest tactical segment {min(s['mean_distance_to_O_m'] for s in tac):.2f} m")
+        pairs = pair_by_goal(means["tactical"][0], means["reckless"][0])
+        if pairs:
+            diffs = [q["diff_distance_to_O_m"] for q in pairs]
+            print(f"segment pairs toward the same goal (within 1 m, both >= 5 s): {len(pairs)}; tactical minus "
+                  f"reckless distance to O min {min(diffs):.2f} / median {float(np.median(diffs)):.2f} / max "
+                  f"{max(diffs):.2f} m; tactical closer in {sum(d < 0 for d in diffs)}, >= 0.5 m closer in "
+                  f"{sum(d <= -0.5 for d in diffs)}")
+            for q in pairs[:3]:
+                print(f"  tactical {q['a']} {q['goal_a']} {q['a_distance_to_O_m']:.2f} m vs reckless {q['b']} "
+                      f"{q['goal_b']} {q['b_distance_to_O_m']:.2f} m")
+        lines.extend({"kind": "pair", "commit": commit, "label": a.label, **q} for q in pairs)
     if not a.quick:
         with open(a.out, "a" if a.append else "w") as f:
             for row in lines:

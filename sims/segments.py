@@ -32,7 +32,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
-__all__ = ["CLASSES", "obstacle_distances", "segment_bounds", "segment_stats", "summary", "breakdown",
+__all__ = ["CLASSES", "obstacle_distances", "segment_bounds", "segment_stats", "summary", "pair_by_goal", "breakdown",
            "kappa_minimum", "path_profile"]
 
 CLASSES = ("floor", "ceiling", "wall")
@@ -177,6 +177,25 @@ def summary(segments: list[dict]) -> dict:
     out["nearest_share"] = {c: float(sum(s["nearest_share"][c] * s["samples"] for s in segments) / max(w.sum(), 1))
                             for c in CLASSES}
     return out
+
+
+def pair_by_goal(a: list[dict], b: list[dict], max_goal_m: float = 1.0, min_duration_s: float = 5.0) -> list[dict]:
+    """Segments of two missions toward (about) the same goal: for each segment of ``a`` lasting at least
+    ``min_duration_s``, the segment of ``b`` whose goal is nearest, if within ``max_goal_m`` and lasting as
+    long; with ``diff_distance_to_O_m`` = a's mean distance to O minus b's.  Sorted by that difference."""
+    out = []
+    bb = [s for s in b if s["samples"] and s["duration_s"] >= min_duration_s]
+    for s in a:
+        if not s["samples"] or s["duration_s"] < min_duration_s or not bb:
+            continue
+        gap = [float(np.linalg.norm(np.subtract(r["goal"], s["goal"]))) for r in bb]
+        j = int(np.argmin(gap))
+        if gap[j] <= max_goal_m:
+            out.append(dict(a=s["segment"], b=bb[j]["segment"], goal_a=s["goal"], goal_b=bb[j]["goal"],
+                            goal_gap_m=gap[j], a_distance_to_O_m=s["mean_distance_to_O_m"],
+                            b_distance_to_O_m=bb[j]["mean_distance_to_O_m"],
+                            diff_distance_to_O_m=s["mean_distance_to_O_m"] - bb[j]["mean_distance_to_O_m"]))
+    return sorted(out, key=lambda p: p["diff_distance_to_O_m"])
 
 
 def breakdown(dist: dict, d_star: float, masks: dict | None = None) -> dict:

@@ -8,6 +8,7 @@ from sims.segments import (
     CLASSES,
     kappa_minimum,
     obstacle_distances,
+    pair_by_goal,
     path_profile,
     segment_bounds,
     segment_stats,
@@ -155,3 +156,15 @@ def test_open_room_path_flies_at_d_star_above_the_floor():
         assert pp["height_above_floor_median_m"] == pytest.approx(d_star, abs=1e-9)
         assert pp["nearest_share"]["floor"] > 0.8
         assert pp["walls_mean_m"] > 2.0
+
+
+def test_pair_by_goal_matches_the_nearest_long_enough_goal():
+    def seg(i, goal, dur, d):
+        return dict(segment=i, goal=goal, duration_s=dur, samples=10, mean_distance_to_O_m=d)
+
+    a = [seg(0, [0, 0, 0], 10, 1.2), seg(1, [5, 0, 0], 10, 1.1), seg(2, [9, 9, 9], 10, 1.0), seg(3, [0, 0, 0], 1, 0.1)]
+    b = [seg(0, [0.5, 0, 0], 10, 0.9), seg(1, [0.1, 0, 0], 2, 3.0), seg(2, [5, 0.8, 0], 6, 1.7)]
+    p = pair_by_goal(a, b)
+    assert [(q["a"], q["b"]) for q in p] == [(1, 2), (0, 0)]  # b's segment 1 is too short, a's 2 has no match
+    assert p[0]["diff_distance_to_O_m"] == pytest.approx(-0.6) and p[1]["diff_distance_to_O_m"] == pytest.approx(0.3)
+    assert pair_by_goal(a, b, max_goal_m=0.6) == p[1:]
