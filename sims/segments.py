@@ -98,6 +98,8 @@ def segment_bounds(t, goal_t, end_time=None) -> list[tuple[float, float, np.ndar
     if not len(g):
         return []
     end = float(t[-1]) if end_time is None and len(t) else float(end_time if end_time is not None else g[-1])
+    if g[-1] > end:  # a segment would end before it starts (negative duration)
+        raise ValueError(f"goal_t[-1] = {g[-1]} s lies after the segments' end {end} s (end_time or the last sample)")
     seg = np.searchsorted(g, t, side="right") - 1  # the last choice at or before each sample
     seg = np.maximum(seg, 0)
     return [(float(g[i]), float(g[i + 1]) if i + 1 < len(g) else end, np.flatnonzero(seg == i))
@@ -129,6 +131,10 @@ def segment_stats(t, x, goal_t, goals, occupied, origin, voxel, end_time=None, e
         ``nearest`` (a :data:`CLASSES` name, None without samples) and ``nearest_share`` {class: share}.
     """
     t = np.asarray(t, float).ravel()
+    if not len(t):
+        raise ValueError("t is empty: a trajectory of at least one sample is needed")
+    if np.any(np.diff(t) < 0):
+        raise ValueError("t must be non-decreasing")
     x = np.asarray(x, float).reshape(len(t), -1)
     if x.shape[1] < 9:
         raise ValueError(f"x needs >= 9 columns (r, angles, v), got {x.shape[1]}")

@@ -168,3 +168,23 @@ def test_pair_by_goal_matches_the_nearest_long_enough_goal():
     assert [(q["a"], q["b"]) for q in p] == [(1, 2), (0, 0)]  # b's segment 1 is too short, a's 2 has no match
     assert p[0]["diff_distance_to_O_m"] == pytest.approx(-0.6) and p[1]["diff_distance_to_O_m"] == pytest.approx(0.3)
     assert pair_by_goal(a, b, max_goal_m=0.6) == p[1:]
+
+
+def test_degenerate_segments_and_bad_input():
+    """Tied goal times give a zero-length segment (no samples: nan means, nearest None); a goal after the
+    end, an empty or unsorted trajectory raise named errors (a negative duration was returned before)."""
+    occ = np.zeros((5, 5, 5), bool)
+    occ[:, :, 0] = True
+    t = np.linspace(0.0, 2.0, 21)
+    x = np.zeros((21, 12))
+    x[:, 2] = 0.4
+    segs = segment_stats(t, x, [0.0, 0.0, 1.0], np.zeros((3, 3)), occ, (0, 0, 0), 0.2)
+    assert segs[0]["duration_s"] == 0.0 and segs[0]["samples"] == 0 and segs[0]["nearest"] is None
+    assert np.isnan(segs[0]["mean_distance_to_O_m"])
+    assert sum(s["samples"] for s in segs) == len(t) and all(s["duration_s"] >= 0 for s in segs)
+    with pytest.raises(ValueError, match="after the segments' end"):
+        segment_stats(t, x, [0.0, 5.0], np.zeros((2, 3)), occ, (0, 0, 0), 0.2)
+    with pytest.raises(ValueError, match="t is empty"):
+        segment_stats(np.zeros(0), np.zeros((0, 12)), [0.0], np.zeros((1, 3)), occ, (0, 0, 0), 0.2)
+    with pytest.raises(ValueError, match="t must be non-decreasing"):
+        segment_stats(t[::-1], x, [0.0], np.zeros((1, 3)), occ, (0, 0, 0), 0.2)
