@@ -20,8 +20,10 @@ The loop (host Python: it is sequential; every numeric stage is its own jitted c
 4. **schedule** (:func:`jaxguide.schedule`) into a trajectory of fixed ``L_max`` rows (a longer path is
    cut to its first ``(L_max - 4)`` rows' arclength and replanned when that end is reached).  Only the
    path's prefix through *seen* space is flown (**frontier cut**): it stops before the first waypoint
-   with a voxel within :data:`SEEN_Z` voxels above or below it that is neither explored nor next to an
-   explored voxel (the one-voxel tolerance bridges the gaps between rays).  Unexplored voxels count as
+   with an *unseen* voxel within :data:`SEEN_R` m or :data:`SEEN_Z` voxels above or below it
+   (:func:`sims.mission_paths.seen_safe`: neither explored nor swept by the UAV's sphere, nor a gap
+   between rays in free space: most neighbours seen, none a known obstacle; the former one-neighbour
+   tolerance let a climbing UAV touch an unseen cube voxel beside it).  Unexplored voxels count as
    free for the planner (Remark 3.1), but flying into
    space the camera has not seen is how a UAV whose camera looks forward meets a ceiling it never saw
    (a steep climb keeps the ceiling above the camera's +fov_v / 2); a frontier-cut trajectory is
@@ -99,10 +101,13 @@ from sims.mission_paths import (  # noqa: F401
     _frontier,
     _goal_map,
     _heading,
+    _scout,
     _wrap,
     goal_voxel,
     layer_distance,
+    mark_sphere,
     seen_access,
+    seen_safe,
 )
 from sims.mission_report import Mission, MissionMetrics, params_hash
 from sims.mission_report import version as _version
@@ -116,6 +121,9 @@ __all__ = ["TIME_LIMIT", "MIN_GAIN", "END_STATUSES", "MissionError", "MissionMet
 #: tactical: it cut both presets at 84 %).  The CLI's ``--time-limit`` has its own default (jaxguide/cli.py)
 TIME_LIMIT = 900.0
 SEEN_Z = 3  #: voxels above and below a path voxel that must be seen (0.6 m at 0.2 m: radius + margin)
+SEEN_R = 0.45  #: m: the ball around a flown path voxel that must hold no unseen voxel (UAV radius 0.3 + tracking)
+SCOUT_M = 1.0  #: m: the longest level scouting leg when a climb or descent ahead is unseen (see _scout)
+MAX_SCOUTS = 6  #: scouting legs per goal
 #: rad: a new trajectory whose first psi_f is farther from the yaw starts with a turn in place (1 rad: a
 #: 45-degree grid heading is flown, not turned to; was 0.5 rad, which turned in place before ~60 of the
 #: replanned paths of a 230 s two_story mission, about 14% of its time)
@@ -291,6 +299,11 @@ def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: b
     explored = np.asarray(explored)
     # when each voxel was first explored (s; the end of the chunk whose frames saw it): O as known at time t
     explored_at = np.where(explored, 0.0, np.inf)
+    # space known free without being seen: the start's clearance ball (validated on the true map by start_pose)
+    # and every voxel centre the UAV's sphere has covered without a collision (the frontier cut's seen set)
+    c0 = np.asarray(sc.map.origin, float) + np.asarray(world_to_index(sc.map, r0)) * np.asarray(sc.map.voxel, float)
+    swept = mark_sphere(np.zeros(occ.shape, bool), sc.map.origin, sc.map.voxel, np.asarray(r0, float)[None],
+                        clearance(params) - float(np.linalg.norm(np.asarray(r0, float) - c0)), strict=True)
     plant = quad.mjx_plant(params.vehicle) if plant is None else plant
     loop = ClosedLoop(plant, MPC() if controller is None else controller, corridors=corridors, record_physics=True,
                       fallback="hover", yaw_margin=YAW_MARGIN)
@@ -376,6 +389,8 @@ def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: b
             _, d_box = truth.distance_metrics(px[:, 0:3])
             if d_box.min() <= radius:
                 status = "COLLISION"
+            else:
+                mark_sphere(swept, sc.map.origin, sc.map.voxel, px[::10, 0:3], radius, boxes=True)
         prof["collision_check"] += time.perf_counter() - t3
         if int(np.asarray(st.status)) & int(Status.DIVERGED):
             status = status or "DIVERGED"
@@ -463,7 +478,7 @@ def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: b
             planners.append(planner)
             path = planner.plan()
             prof["planner"] += time.perf_counter() - tp
-            n_looks = 0
+            n_looks = n_scouts = 0
             # -- fly toward this goal ----------------------------------------------------------------------
             while status is None:
                 if not ok(path.status):
@@ -471,19 +486,24 @@ def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: b
                     break
                 pfull = np.asarray(path.waypoints, float)
                 pw, cut = _cut(pfull, rows_m)
-                pw, fcut = _frontier(pw, seen_free(), world.map)
-                if len(pw) < 2:  # nothing seen ahead: look along the path once, else give the goal up
+                safe = seen_safe(explored, occ, sc.map.voxel, SEEN_R, SEEN_Z, swept)
+                pw, fcut = _frontier(pw, safe, world.map)
+                replan = None
+                if len(pw) < 2:  # nothing seen ahead: look along the path, scout level toward it, or give up
                     head = _heading(pfull, r)
                     yaw = float(np.asarray(quad.plant_read(plant, state.plant))[5])
+                    leg = _scout(r, head, safe, world.host_field().d2, world.map, clear, SCOUT_M)
                     if head is not None and abs(_wrap(head - yaw)) > LOOK_TOL and n_looks < 2:
                         n_looks += 1
                         state, r, v = turn_to(state, r, head)
                         replan = "repair"
+                    elif leg is not None and n_scouts < MAX_SCOUTS:
+                        n_scouts += 1
+                        log("scout", length=round(float(np.linalg.norm(leg[-1] - leg[0])), 3))
+                        pw, fcut = leg, True
                     else:
                         exclude(goal, "no seen path ahead (unexplored space the camera cannot see)", True)
                         break
-                else:
-                    replan = None
                 if replan is None:
                     traj = traj_of(pw)
                     # turn in place first when the trajectory's first final yaw (3.12) is beyond TURN_TOL of

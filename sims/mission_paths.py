@@ -56,6 +56,28 @@ def _heading(path_w: np.ndarray, r, ahead: float = 0.6):
     return float(math.atan2(d[1], d[0]))
 
 
+def _scout(r, head, safe: np.ndarray, d2: np.ndarray, m: VoxelMap, clear: float, length: float = 1.0,
+           min_len: float = 0.4) -> np.ndarray | None:
+    """A level scouting leg f[n, 3] from r along the yaw ``head`` (rad), at most ``length`` m, through ``safe``
+    voxels at more than ``clear`` (m, ``d2``: the World's distance to O) from the known obstacles; None if
+    shorter than ``min_len`` m.  The forward camera cannot see the space just above or below the UAV
+    (+-fov_v / 2): a path that climbs or descends at once is cut there; a level leg lets the camera see that
+    space from a distance, after which the path is flown."""
+    if head is None:
+        return None
+    step = float(np.min(np.asarray(m.voxel, float)))
+    s = step * np.arange(1, int(length / step + 1e-9) + 1)
+    pts = np.asarray(r, float) + s[:, None] * np.array([math.cos(head), math.sin(head), 0.0])
+    i = np.asarray(world_to_index(m, pts))
+    inside = ((i >= 0) & (i < np.array(safe.shape))).all(axis=1)
+    i = np.clip(i, 0, np.array(safe.shape) - 1)
+    ok_ = inside & safe[tuple(i.T)] & (d2[tuple(i.T)] > clear)
+    n = int(np.argmin(ok_)) if not ok_.all() else len(ok_)
+    if n == 0 or s[n - 1] < min_len - 1e-9:
+        return None
+    return np.vstack([np.asarray(r, float)[None], pts[:n]])
+
+
 def _blocked(d2: np.ndarray, m: VoxelMap, waypoints: np.ndarray, clear: float) -> bool:
     i = np.asarray(world_to_index(m, waypoints))
     i = np.clip(i, 0, np.array(d2.shape) - 1)
@@ -81,6 +103,67 @@ def layer_distance(occupied: np.ndarray, origin, voxel, pos: np.ndarray) -> np.n
         m = idx[:, 2] == k
         out[m] = dt[idx[m, 0], idx[m, 1]]
     return out
+
+
+def seen_safe(explored: np.ndarray, occupied: np.ndarray, voxel, radius: float, column: int = 0,
+              known_free: np.ndarray | None = None) -> np.ndarray:
+    """bool[nx, ny, nz]: the voxels a flown path may enter: no *unseen* voxel within ``radius`` m (a ball) nor
+    within ``column`` voxels straight above or below.
+
+    A voxel is *seen* when it is explored or in ``known_free`` (space the UAV's sphere has occupied without a
+    collision, and the start's validated clearance ball); an unexplored voxel also counts as seen, as a gap
+    between the camera's rays, when more than half of its in-grid 26-neighbours are seen and none is a known
+    obstacle (O = occupied & explored).  The stop-26 collisions met unexplored occupied voxels that the
+    former one-neighbour tolerance passed: one with 13 explored neighbours, 2 of them known O, 0.3 m beside a
+    climbing UAV (outside the path voxel's column), one with 3, 0.4 m below a descending UAV.  The ball keeps the
+    UAV's sphere and its tracking error out of unseen voxels beside the path, the column the sphere out of
+    unseen floors and ceilings, which the forward camera sees only from a distance.  Distances are between
+    voxel centres, ``radius`` inclusive; outside the grid is not unseen.  Only the explored part of the true
+    ``occupied`` is read.
+    """
+    from scipy import ndimage
+
+    e = np.asarray(explored, bool)
+    k = np.asarray(occupied, bool) & e
+    seen = e if known_free is None else e | np.asarray(known_free, bool)
+    cube = np.ones((3, 3, 3), np.int32)
+    cube[1, 1, 1] = 0
+    n_seen = ndimage.convolve(seen.astype(np.int32), cube, mode="constant", cval=0)
+    n_grid = ndimage.convolve(np.ones(e.shape, np.int32), cube, mode="constant", cval=0)
+    near_k = ndimage.binary_dilation(k, structure=np.ones((3, 3, 3), bool))
+    unseen = ~seen & ((2 * n_seen <= n_grid) | near_k)
+    if not unseen.any():
+        return np.ones(e.shape, bool)
+    d = ndimage.distance_transform_edt(~unseen, sampling=np.broadcast_to(np.asarray(voxel, float), (3,)))
+    safe = d > float(radius) + 1e-9
+    if column > 0:  # the former rule: each voxel of the column explored, known free or next to one of those
+        loose = ~ndimage.binary_dilation(seen, structure=np.ones((3, 3, 3), bool))
+        safe &= ndimage.minimum_filter1d(~loose, size=2 * int(column) + 1, axis=2, mode="constant", cval=True)
+    return safe
+
+
+def mark_sphere(mask: np.ndarray, origin, voxel, points: np.ndarray, radius: float, strict: bool = False,
+                boxes: bool = False):
+    """Set ``mask`` (in place) at every voxel whose centre (``boxes``: whose box) lies within ``radius`` m of one
+    of ``points`` (f[n, 3] m; ``strict``: closer than ``radius``).  Voxel centres are at origin + index * voxel
+    (VoxelMap), boxes the voxel-sized cubes around them."""
+    vox = np.broadcast_to(np.asarray(voxel, float), (3,))
+    pts = np.asarray(points, float).reshape(-1, 3)
+    if not len(pts):
+        return mask
+    reach = np.ceil(radius / vox).astype(int) + 1
+    off = np.stack(np.meshgrid(*[np.arange(-r, r + 1) for r in reach], indexing="ij"), -1).reshape(-1, 3)
+    base = np.round((pts - np.asarray(origin, float)) / vox).astype(int)
+    idx = (base[:, None, :] + off[None]).reshape(-1, 3)
+    gap = np.abs((idx * vox + np.asarray(origin, float)) - np.repeat(pts, len(off), axis=0))
+    if boxes:  # distance from the point to the box: per axis, beyond the half-voxel
+        gap = np.maximum(gap - vox / 2, 0.0)
+    d2 = (gap**2).sum(axis=1)
+    inside = (d2 < radius**2) if strict else (d2 <= radius**2 + 1e-12)
+    inside &= ((idx >= 0) & (idx < np.array(mask.shape))).all(axis=1)
+    idx = idx[inside]
+    mask[idx[:, 0], idx[:, 1], idx[:, 2]] = True
+    return mask
 
 
 def seen_access(free: np.ndarray, seen: np.ndarray, start, z_tol: int, near: int = 3) -> np.ndarray | None:
