@@ -191,12 +191,14 @@ class _IncrementalBase:
             mem = np.isinf(w_c) != np.isinf(gr.w[ch])
             gr.w[ch] = w_c
             gr.free[lin] = ~hf.O.reshape(-1)[vox]
+            self._note(compared=int(vox.size))
         else:
             w_new = _padded_weights(hf.d2, gr.clearance, *gr.mu)
             ch = np.flatnonzero(w_new != gr.w).astype(np.int64)
             mem = np.isinf(w_new[ch]) != np.isinf(gr.w[ch])
             gr.w[:] = w_new
             gr.free[:] = pad(~hf.O, False).ravel()
+            self._note(compared=int(gr.w.size))
         self._d2 = hf.d2
         self.O = np.array(hf.O, dtype=bool)
         self.world = world
@@ -209,7 +211,8 @@ class _IncrementalBase:
 
     def _note(self, **kw):
         """Record per-call figures in :attr:`timing` (world_ms, install_ms, rekey_ms, search_ms, extract_ms,
-        changed, rekeyed, expanded: where a repair's work goes)."""
+        changed, rekeyed, expanded, compared (the voxels whose weights the install recomputed): where a
+        repair's work goes)."""
         t = getattr(self, "timing", None)
         if t is None:
             t = self.timing = {}
