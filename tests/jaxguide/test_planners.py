@@ -768,7 +768,7 @@ def test_replanner_costs_equal_fresh_astar(preset, force):
 def test_replanner_chooses_by_predicted_work():
     from jaxguide.planning.replan import CostModel, bucket_of
 
-    m = CostModel()
+    m = CostModel(clock="ms")  # the probe / median logic on measured ms (the work clock: test_replan.py)
     assert m.predict("0-25%") == (None, None)
     m.observe("repair", 100, 10.0, "0-25%")
     m.observe("fresh", 50, 2.0)

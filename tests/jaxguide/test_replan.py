@@ -1,4 +1,5 @@
-"""The front door's clock (CostModel.clock): the work figure makes the choices reproducible, ms does not."""
+"""The replanning front door: its clock (CostModel.clock: the work figure makes the choices reproducible,
+measured ms does not) and its work figure."""
 
 import numpy as np
 import planning_maps as maps  # registered by tests/conftest.py
@@ -46,11 +47,11 @@ def _sequence(monkeypatch, clock, noise_seed, preset="reckless", map_seed=5):
             ref = got.indices if len(got) > 2 else np.array([start_idx, amap.goal])
             c = ref[int(rng.integers(0, len(ref)))] + rng.integers(-1, 2, size=3)
             box = maps.block(np.clip(c, 0, np.asarray(O.shape) - 1), rng.integers(0, 2, size=3), O.shape)
-            box = box[~(np.all(box == start_idx, 1) | np.all(box == np.asarray(amap.goal), 1))]
             boxes.append(box)
             O = amap.O.copy()
             for b in boxes[-2:]:
                 O[tuple(b.T)] = True
+            O[tuple(start_idx)] = O[tuple(amap.goal)] = False  # the UAV's and the goal's voxels stay free
             got = rp.update(O)
         want = astar(rp.world, amap.world(start_idx), t, p, throw=False)
         assert ok(got.status) == ok(want.status)
@@ -91,7 +92,8 @@ def test_work_figure_of_the_counts(monkeypatch):
     assert {e["choice"] for e in entries} == {"repair", "fresh"}
     for e in entries:
         if e["choice"] == "repair":
-            want = r["expanded"] * e["expanded"] + r["changed"] * e["changed"] + r["compared"] * e["compared"] + r["call"]
+            want = (r["expanded"] * e["expanded"] + r["changed"] * e["changed"] + r["compared"] * e["compared"]
+                    + r["call"])
         else:
             want = f["expanded"] * e["expanded"] + f["voxels"] * e["voxels"] + f["call"]
         assert e["work_ms"] == pytest.approx(want, rel=1e-12) and e["work_ms"] > 0.0
@@ -100,10 +102,11 @@ def test_work_figure_of_the_counts(monkeypatch):
         else:
             assert e["voxels"] == 0 and e["compared"] >= e["changed"] >= 0
     # what the model holds are these figures, not the (noisy) readings
-    fresh = [seed["work_ms"]] + [e["work_ms"] for e in entries if e["choice"] == "fresh"]
+    done = [e for e in entries if np.isfinite(e["cost"])]  # a failed replan is not observed
+    fresh = [seed["work_ms"]] + [e["work_ms"] for e in done if e["choice"] == "fresh"]
     assert m.fresh_hist == fresh[-m.window:]
     for b, h in m.repair_hist.items():
-        assert h == [e["work_ms"] for e in entries if e["choice"] == "repair" and e["bucket"] == b][-m.window:]
+        assert h == [e["work_ms"] for e in done if e["choice"] == "repair" and e["bucket"] == b][-m.window:]
 
 
 def test_clock_validated():
@@ -114,3 +117,4 @@ def test_clock_validated():
         CostModel(force="fast")
     with pytest.raises(ValueError, match="needs work_ms"):
         CostModel().observe("fresh", 10, 1.0)
+
