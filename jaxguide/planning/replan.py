@@ -40,7 +40,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from jaxguide.params import Params
-from jaxguide.planning._core import Path, guarded
+from jaxguide.planning._core import Path, StartInObstacleError, guarded
 from jaxguide.planning.astar import astar
 from jaxguide.planning.dstar_lite import DStarLite
 
@@ -301,10 +301,27 @@ class Replanner:
         self._bucket = bucket_of(hit)
         self._pending = new
         if start is not None:
-            failed = guarded(self.throw, lambda: self.ds.set_anchor(start))
+            failed = guarded(self.throw, lambda: self._set_anchor(start))
             if failed is not None:
                 return failed
         return self._replan()
+
+    def _set_anchor(self, start) -> None:
+        """Record the UAV's voxel at start float[3] (m), checked against the current World's O: with a
+        World pending (after fresh searches) the D* Lite state's O is older, and a voxel freed since
+        would be refused (the next repair re-checks the start on the installed World).
+
+        Raises:
+            ValueError: outside the map; StartInObstacleError: the voxel lies in the current O.
+        """
+        if self._pending is None:
+            return self.ds.set_anchor(start)
+        gr = self.ds.grid
+        si = gr.to_index(start, "new_start")
+        if self._pending.host_field().O[si]:
+            raise StartInObstacleError(f"new_start {np.asarray(start).tolist()} m (voxel {si}) lies in O")
+        self.ds.anchor = int(gr.lin(si))
+        return None
 
     def set_danger(self, danger) -> Path:
         """Replace Algorithm 3.3's danger set (bool[nx, ny, nz] or None) for both ways (the D* Lite state,
@@ -340,7 +357,7 @@ class Replanner:
 
     def move_start(self, new_start) -> Path:
         """Move the UAV to new_start float[3] (m) and replan (a start in O raises / fails as in D* Lite)."""
-        failed = guarded(self.throw, lambda: self.ds.set_anchor(new_start))
+        failed = guarded(self.throw, lambda: self._set_anchor(new_start))
         self._bucket = "off_path" if self._pending is None else self._bucket
         return failed if failed is not None else self._replan()
 

@@ -1,5 +1,5 @@
 """The replanning front door: its clock (CostModel.clock: the work figure makes the choices reproducible,
-measured ms does not) and its work figure."""
+measured ms does not), its work figure, a move while a World is pending."""
 
 import numpy as np
 import planning_maps as maps  # registered by tests/conftest.py
@@ -118,3 +118,33 @@ def test_clock_validated():
     with pytest.raises(ValueError, match="needs work_ms"):
         CostModel().observe("fresh", 10, 1.0)
 
+
+def test_move_with_a_world_pending_checks_the_current_O():
+    """A fresh search leaves its World pending; a move onto a voxel that World freed (in O in the D*
+    Lite state's older World) is accepted, and one onto a voxel it occupies is refused."""
+    rng = np.random.default_rng(3)
+    p = maps.PRESETS["tactical"]
+    amap = maps.random_aisle_map(rng, "tactical")
+    O = amap.O.copy()
+    world = jaxguide.World.from_map(jaxguide.make_map(O, True, voxel=amap.voxel), p)
+    s, t = amap.world(amap.start), amap.world(amap.goal)
+    rp = Replanner(world, s, t, p, model=CostModel(force="repair"), throw=False)
+    first = rp.plan()
+    v = np.asarray(first.indices[len(first) // 2])
+    O2 = O.copy()
+    O2[tuple(v)] = True
+    assert ok(rp.update(O2).status)  # repaired: the D* Lite state holds v in O
+    rp.model.force = "fresh"
+    assert ok(rp.update(O).status) and rp._pending is not None  # v free again, in the pending World only
+    got = rp.move_start(amap.world(v))
+    want = astar(rp.world, amap.world(v), t, p, throw=False)
+    assert ok(want.status) and ok(got.status) and got.cost == pytest.approx(want.cost, rel=1e-12)
+    rp.model.force = "repair"  # the repair installs the World and agrees
+    assert rp.move_start(amap.world(v)).cost == pytest.approx(want.cost, rel=1e-12)
+    u = np.asarray(first.indices[len(first) // 2 + 1])  # a neighbour of v on the first path
+    O3 = O.copy()
+    O3[tuple(u)] = True
+    rp.model.force = "fresh"
+    assert ok(rp.update(O3).status) and rp._pending is not None  # u in O in the pending World only
+    bad = rp.move_start(amap.world(u))
+    assert not ok(bad.status) and "lies in O" in bad.message
