@@ -277,9 +277,9 @@ def build_parser() -> argparse.ArgumentParser:
     mp.add_argument("--time-limit", type=float, default=900.0,
                     help="simulated seconds (default 900, a guard: two_story ends MAPPED at 520-600 s)")
     mp.add_argument("--replan", choices=["auto", "repair", "fresh"], default="auto",
-                    help="auto (default): the Replanner picks a D* Lite repair or a fresh A* by measured CPU time "
-                         "(equal costs; two runs may differ where equal-cost paths tie); repair or fresh: forced, "
-                         "the same seed gives the same metrics.json bit for bit")
+                    help="auto (default): the Replanner picks a D* Lite repair or a fresh A* by predicted work "
+                         "(a deterministic figure of node counts, not measured time; equal costs); repair or fresh: "
+                         "forced; either way the same seed gives the same metrics.json (its timings apart)")
     mp.add_argument("--small", action="store_true", help="the scenario's small variant")
     mp.add_argument("--animate", action="store_true", help="also write mission_top.gif")
     mp.add_argument("--profile", action="store_true",

@@ -67,9 +67,9 @@ camera may have seen the stairs).
 
 Seeds: ``seed=0`` starts at the scenario's r0 with yaw 0; another seed draws the start voxel from the
 free space reachable from r0 (with the planner clearance) and a yaw in [-pi, pi) from
-``numpy.random.default_rng(seed)``.  Everything else is deterministic except the Replanner's repair-or-fresh
-choice, which its CostModel predicts from measured milliseconds: with ``replan_choice`` forced the same seed
-gives the same metrics (the timings apart); unforced, an equal-cost path found the other way may differ.
+``numpy.random.default_rng(seed)``.  Everything else is deterministic, the Replanner's repair-or-fresh choice
+included: its CostModel predicts from work figures of counts (expanded nodes, changed nodes; not from
+measured milliseconds), so the same seed gives the same metrics (the timings apart), forced or not.
 """
 
 from __future__ import annotations
@@ -229,10 +229,10 @@ def run_mission(scenario="two_story", preset_name: str = "tactical", *, small: b
             :func:`sims.quadcopter.mjx_plant`, Bubble Bath corridors); tests pass
             ``jaxguide.control.Linear()``, :func:`sims.quadcopter.rigid_plant` and ``"box"`` for a cheap loop.
         animate: keep the explored set of every 5th chunk and write ``mission_top.gif`` (with out_dir).
-        replan_choice: None (the Replanner's CostModel predicts repair or fresh A* from measured
-            milliseconds: the fastest, but the choice follows the machine's load, and an equal-cost path
-            found the other way can differ, so the flight is not bit-reproducible), or "repair" / "fresh"
-            (forced: the same seed gives the same metrics; the slow same-seed test uses "repair").
+        replan_choice: None (the Replanner's CostModel predicts repair or fresh A* from deterministic
+            work figures of counts, :data:`jaxguide.planning.replan.WORK_COEF`, not from measured
+            milliseconds: the same seed gives the same metrics), or "repair" / "fresh" (forced, also
+            reproducible; the slow same-seed test uses "repair").
         divide_root: MAPPED only when no partition qualifies with the root divided (:func:`choose_goal`;
             default :data:`DIVIDE_ROOT`; False: Algorithm 3.1's printed rule, MAPPED once 90 % of all voxels
             are explored at mu1 = 0.9).
