@@ -95,7 +95,7 @@ def run(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--time-limit", type=float, default=900.0)
     ap.add_argument("--replan", choices=["auto", "repair", "fresh"], default="auto",
-                    help="run_mission's replan_choice (auto: the CostModel's, load-dependent; forced: reproducible)")
+                    help="run_mission's replan_choice (auto: the CostModel's, from work figures; all reproducible)")
     ap.add_argument("--label", default="")
     ap.add_argument("--append", action="store_true", help="append to --out instead of overwriting it")
     ap.add_argument("--arrays-dir", default=None, help="load DIR/<preset>/mission.npz + metrics.json if present, "

@@ -146,12 +146,10 @@ class Mission:
         return out
 
     def deterministic(self) -> dict:
-        """The metrics without the timings (equal for equal seeds).  ``replan_choices`` is left out too: the
-        Replanner's CostModel picks repair or fresh A* from measured milliseconds, so the split between
-        them follows the machine's load (the slow same-seed tests met
-        {'repair': 23, 'fresh': 19} against {'repair': 9, 'fresh': 33} with every other metric equal)."""
+        """The metrics without the timings (equal for equal seeds).  ``replan_choices`` stays: the
+        Replanner's CostModel picks repair or fresh A* from work figures of counts, not from measured
+        milliseconds (``CostModel.clock``), so the split is reproducible too."""
         d = self.metrics.to_dict()
-        for k in ("compile_time_s", "wall_time_s", "cpu_time_s", "real_time_factor", "load_average", "stage_wall_s",
-                  "replan_choices"):
+        for k in ("compile_time_s", "wall_time_s", "cpu_time_s", "real_time_factor", "load_average", "stage_wall_s"):
             d.pop(k)
         return d
