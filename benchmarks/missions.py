@@ -1,7 +1,7 @@
 """Coverage-mission benchmark (issue 16, item 8): seeds x presets on the small maps, one JSONL line each.
 
     python benchmarks/missions.py [--seeds 20] [--time-limit 180] [--out benchmarks/results/missions.jsonl]
-                                  [--scenarios two_story office random]
+                                  [--scenarios two_story office random] [--shard K/N]
     python benchmarks/missions.py --quick        # one small mission of 20 s simulated
 
 Jobs, seed-major: for each seed s in [0, seeds) and preset (tactical, reckless): the small two_story and the
@@ -100,7 +100,13 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "missions.jsonl"))
     ap.add_argument("--scenarios", nargs="+", choices=SCENARIOS, default=list(SCENARIOS))
     ap.add_argument("--quick", action="store_true", help="one small mission of 20 s simulated")
+    ap.add_argument("--shard", default="0/1", help="K/N: only the jobs whose index is K mod N (parallel processes)")
     a = ap.parse_args(argv)
+    try:
+        k_sh, n_sh = (int(x) for x in a.shard.split("/"))
+        assert n_sh >= 1 and 0 <= k_sh < n_sh
+    except (ValueError, AssertionError):
+        ap.error(f"--shard must be K/N with 0 <= K < N, got {a.shard!r}")
     import jax
 
     jax.config.update("jax_enable_x64", True)
@@ -123,8 +129,8 @@ def main(argv=None) -> int:
             if line.strip():
                 d = json.loads(line)
                 done[d["job"]] = d
-    for j in jobs(a.seeds, scenarios=tuple(a.scenarios)):
-        if key(j) in done:
+    for n, j in enumerate(jobs(a.seeds, scenarios=tuple(a.scenarios))):
+        if key(j) in done or n % n_sh != k_sh:
             continue
         d = run_one(j, a.time_limit)
         done[key(j)] = d

@@ -196,9 +196,9 @@ def test_cli_mission_start_without_clearance(capsys, tmp_path):
 
 @pytest.mark.slow
 def test_small_mission_to_its_end_and_same_seed_same_metrics(tmp_path):
-    # replan_choice forced: the CostModel's timing-driven repair/fresh choice made two unforced runs differ
-    # (explored 0.71821 against 0.71823 of observable, same seed)
-    kw = dict(small=True, time_limit=60.0, progress=False, replan_choice="repair")
+    # replan_choice unforced (the default): the CostModel's work clock (counts, not measured ms) makes the
+    # repair/fresh choice reproducible; the ms clock made two unforced runs differ (0.71821 vs 0.71823 explored)
+    kw = dict(small=True, time_limit=60.0, progress=False, replan_choice=None)
     a = mission.run_mission("two_story", "tactical", out_dir=tmp_path, **kw)
     m = a.metrics
     assert m.status in mission.END_STATUSES
