@@ -27,10 +27,12 @@ from pathlib import Path as FsPath
 import numpy as np
 from scipy.optimize import nnls
 
-import jaxguide
-from benchmarks.planners import PRESETS, machine, obstacle_cubes, warmup
-from jaxguide.planning import CostModel, PlanningError, Replanner
-from sims import scenarios
+sys.path.insert(0, str(FsPath(__file__).resolve().parents[1]))  # `python benchmarks/replan_work.py` from a clone
+
+import jaxguide  # noqa: E402
+from benchmarks.planners import PRESETS, machine, obstacle_cubes, warmup  # noqa: E402
+from jaxguide.planning import CostModel, PlanningError, Replanner  # noqa: E402
+from sims import scenarios  # noqa: E402
 
 RESULTS = FsPath(__file__).resolve().parent / "results"
 TERMS = {"repair": ("expanded", "changed", "compared", "call"), "fresh": ("expanded", "voxels", "call")}
