@@ -124,6 +124,11 @@ def seen_safe(explored: np.ndarray, occupied: np.ndarray, voxel, radius: float, 
     from scipy import ndimage
 
     e = np.asarray(explored, bool)
+    shapes = {np.shape(occupied), None if known_free is None else np.shape(known_free)} - {None}
+    if e.ndim != 3 or shapes != {e.shape} or radius < 0 or column < 0:
+        raise ValueError(f"seen_safe: explored, occupied (and known_free) must be bool[nx, ny, nz] of one shape "
+                         f"(got {e.shape}, {sorted(shapes)}), radius >= 0 m and column >= 0 voxels "
+                         f"(got {radius}, {column})")
     k = np.asarray(occupied, bool) & e
     seen = e if known_free is None else e | np.asarray(known_free, bool)
     cube = np.ones((3, 3, 3), np.int32)
@@ -149,7 +154,7 @@ def mark_sphere(mask: np.ndarray, origin, voxel, points: np.ndarray, radius: flo
     (VoxelMap), boxes the voxel-sized cubes around them."""
     vox = np.broadcast_to(np.asarray(voxel, float), (3,))
     pts = np.asarray(points, float).reshape(-1, 3)
-    if not len(pts):
+    if not len(pts) or radius < 0 or (strict and radius == 0):  # an empty ball (radius**2 would not say so)
         return mask
     reach = np.ceil(radius / vox).astype(int) + 1
     off = np.stack(np.meshgrid(*[np.arange(-r, r + 1) for r in reach], indexing="ij"), -1).reshape(-1, 3)

@@ -5,6 +5,7 @@ collision voxels, exact distance ties, grid edges) and random maps (hypothesis).
 import itertools
 
 import numpy as np
+import pytest
 from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
@@ -115,3 +116,29 @@ def test_mark_sphere_matches_brute_force(seed, radius, strict):
         d = np.sqrt(((origin + np.asarray(i) * vox - pts) ** 2).sum(axis=1))
         want[i] = bool(((d < radius) if strict else (d <= radius + 1e-9)).any())
     np.testing.assert_array_equal(got, want)
+
+
+def test_mark_sphere_empty_balls_and_no_points():
+    m = np.zeros((4, 4, 4), bool)
+    origin, vox = np.zeros(3), 0.2
+    at_centre = np.array([[0.2, 0.2, 0.2]])
+    assert not mark_sphere(m.copy(), origin, vox, at_centre, -0.1).any()  # negative radius: not a 0.1 m ball
+    assert not mark_sphere(m.copy(), origin, vox, at_centre, 0.0, strict=True).any()
+    got = mark_sphere(m.copy(), origin, vox, at_centre, 0.0)  # radius 0, inclusive: the voxel at the point
+    assert got.sum() == 1 and got[1, 1, 1]
+    assert not mark_sphere(m.copy(), origin, vox, np.zeros((0, 3)), 1.0).any()
+    outside = mark_sphere(m.copy(), origin, vox, np.array([[-5.0, -5.0, -5.0]]), 0.3)  # beyond the map edge
+    assert not outside.any()
+
+
+def test_seen_safe_bad_input_named_errors():
+    e = np.ones((3, 4, 5), bool)
+    with pytest.raises(ValueError, match="one shape"):
+        seen_safe(e, np.zeros((3, 4, 4), bool), 0.2, 0.45)
+    with pytest.raises(ValueError, match="one shape"):
+        seen_safe(e, e, 0.2, 0.45, 0, np.zeros((4, 4, 5), bool))
+    with pytest.raises(ValueError, match="radius >= 0"):
+        seen_safe(e, e, 0.2, -0.1)
+    with pytest.raises(ValueError, match="column >= 0"):
+        seen_safe(e, e, 0.2, 0.4, -1)
+    assert seen_safe(np.ones((1, 1, 1), bool), np.zeros((1, 1, 1), bool), 0.2, 0.45, 3).all()  # one voxel
